@@ -1,0 +1,61 @@
+"""pytest-policysafety: safety specs for trained RL policies, falsified by Bayesian optimisation.
+
+Write a spec::
+
+    from pytest_policysafety import safety_spec
+
+    @safety_spec(env="CartPole-v1", bounds={"masspole": (0.05, 0.15)})
+    def test_cart_stays_on_track(trajectory):
+        return 2.4 - abs(trajectory.observations[:, 0]).max()
+
+and run ``pytest --policy=policy.zip``.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
+
+# Imported on first use, so that loading the pytest plugin does not import gymnasium,
+# scikit-learn or torch in sessions that run no safety spec.
+_EXPORTS = {
+    "Counterexample": "result",
+    "EnvAdapter": "adapters",
+    "Evaluation": "result",
+    "ParameterInfo": "adapters",
+    "PolicyError": "errors",
+    "SafetySpec": "spec",
+    "SafetySpecFailure": "falsify",
+    "SpecError": "errors",
+    "SpecResult": "result",
+    "Trajectory": "trajectory",
+    "find_counterexamples": "falsify",
+    "load_policy": "policies",
+    "register_adapter": "adapters",
+    "replay": "falsify",
+    "safety_spec": "spec",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _EXPORTS:
+        raise AttributeError(f"module 'pytest_policysafety' has no attribute {name!r}")
+    value = getattr(importlib.import_module(f".{_EXPORTS[name]}", __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return __all__
+
+
+if TYPE_CHECKING:
+    from .adapters import EnvAdapter, ParameterInfo, register_adapter
+    from .errors import PolicyError, SpecError
+    from .falsify import SafetySpecFailure, find_counterexamples, replay
+    from .policies import load_policy
+    from .result import Counterexample, Evaluation, SpecResult
+    from .spec import SafetySpec, safety_spec
+    from .trajectory import Trajectory

@@ -1,0 +1,143 @@
+"""Parameter adapters: how named parameters reach a simulator.
+
+An adapter knows, for one environment family, which parameters exist, their nominal values and
+valid ranges, and how to write them into a freshly reset environment so that the physics uses
+them (not only the first observation). Register your own with :func:`register_adapter`; a spec's
+``setup(env, params)`` hook handles any name no adapter knows.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+
+import gymnasium as gym
+import numpy as np
+
+from .errors import SpecError
+from .space import ParameterSpace, Params
+
+
+@dataclass(frozen=True)
+class ParameterInfo:
+    """What an adapter knows of one parameter.
+
+    ``nominal`` is the environment's own value (a list for vector parameters); values must lie in
+    the open interval ``valid``.
+    """
+
+    nominal: float | tuple[float, ...]
+    valid: tuple[float, float] = (-math.inf, math.inf)
+    doc: str = ""
+
+    @property
+    def size(self) -> int:
+        return len(self.nominal) if isinstance(self.nominal, tuple) else 1
+
+
+@dataclass
+class EnvAdapter:
+    """Base adapter: subclasses fill ``parameters`` and implement :meth:`apply`.
+
+    ``channels`` names observation components for ``Trajectory.signal``.
+    """
+
+    parameters: dict[str, ParameterInfo] = field(default_factory=dict)
+    channels: dict[str, int] = field(default_factory=dict)
+
+    def check(self, spec_name: str, space: ParameterSpace, *, has_setup: bool) -> None:
+        """Raise :class:`SpecError` for unknown names (without ``setup``), wrong vector sizes, or
+        bounds outside a parameter's valid range."""
+        for p in space.parameters:
+            info = self.parameters.get(p.name)
+            if info is None:
+                if not has_setup:
+                    raise SpecError(
+                        spec_name,
+                        f"unknown parameter {p.name!r} for this environment; valid names are "
+                        f"{sorted(self.parameters)} (or pass setup=... to apply others yourself)",
+                    )
+                continue
+            if info.size != p.size or (info.size > 1) != p.vector:
+                shape = f"a list of {info.size} (low, high) pairs" if info.size > 1 else "(low, high)"
+                raise SpecError(spec_name, f"parameter {p.name!r} takes {shape}")
+            lo, hi = info.valid
+            if min(p.low) <= lo or max(p.high) >= hi:
+                raise SpecError(
+                    spec_name,
+                    f"bounds of {p.name!r} ({min(p.low)}, {max(p.high)}) leave its valid range "
+                    f"({lo}, {hi})",
+                )
+
+    def nominal(self, space: ParameterSpace) -> dict[str, float | list[float]]:
+        """Nominal values for the names this adapter knows, shaped like the bounds."""
+        out: dict[str, float | list[float]] = {}
+        for p in space.parameters:
+            info = self.parameters.get(p.name)
+            if info is not None:
+                nominal = info.nominal
+                out[p.name] = list(nominal) if isinstance(nominal, tuple) else float(nominal)
+        return out
+
+    def apply(self, env: gym.Env, params: Params) -> np.ndarray | None:
+        """Write the known ``params`` into ``env`` right after ``reset``.
+
+        Returns the new initial observation when the state changed, else None.
+        """
+        raise NotImplementedError
+
+
+class CartPoleAdapter(EnvAdapter):
+    """CartPole-v0/v1: physical constants and the initial state ``[x, x_dot, theta, theta_dot]``.
+
+    ``total_mass`` and ``polemass_length`` are derived in ``CartPoleEnv.__init__`` only, so they
+    are recomputed here whenever a mass or the length changes.
+    """
+
+    def __init__(self) -> None:
+        positive = (0.0, math.inf)
+        super().__init__(
+            parameters={
+                "masscart": ParameterInfo(1.0, positive, "mass of the cart (kg)"),
+                "masspole": ParameterInfo(0.1, positive, "mass of the pole (kg)"),
+                "length": ParameterInfo(0.5, positive, "half the pole's length (m)"),
+                "force_mag": ParameterInfo(10.0, positive, "force of one push (N)"),
+                "gravity": ParameterInfo(9.8, positive, "gravitational acceleration (m/s^2)"),
+                "state": ParameterInfo((0.0, 0.0, 0.0, 0.0), doc="initial [x, x_dot, theta, theta_dot]"),
+            },
+            channels={"x": 0, "x_dot": 1, "theta": 2, "theta_dot": 3},
+        )
+
+    def apply(self, env: gym.Env, params: Params) -> np.ndarray | None:
+        cartpole = env.unwrapped
+        for name in ("masscart", "masspole", "length", "force_mag", "gravity"):
+            setattr(cartpole, name, float(params.get(name, self.parameters[name].nominal)))
+        cartpole.total_mass = cartpole.masspole + cartpole.masscart
+        cartpole.polemass_length = cartpole.masspole * cartpole.length
+        if "state" in params:
+            cartpole.state = np.array(params["state"], dtype=np.float64)
+            return np.array(cartpole.state, dtype=np.float32)
+        return None
+
+
+_ADAPTERS: dict[str, EnvAdapter] = {}
+
+
+def register_adapter(env_id: str, adapter: EnvAdapter) -> None:
+    """Use ``adapter`` for every spec whose environment has id ``env_id`` (replaces any other)."""
+    _ADAPTERS[env_id] = adapter
+
+
+def adapter_for(env_id: str | None) -> EnvAdapter | None:
+    """The adapter registered for ``env_id``, or None."""
+    return _ADAPTERS.get(env_id) if env_id else None
+
+
+def known_parameters(env_id: str | None) -> Mapping[str, ParameterInfo]:
+    adapter = adapter_for(env_id)
+    return adapter.parameters if adapter else {}
+
+
+for _id in ("CartPole-v0", "CartPole-v1"):
+    register_adapter(_id, CartPoleAdapter())

@@ -1,0 +1,236 @@
+"""Load trained policies and run them deterministically.
+
+Two formats:
+
+* Stable-Baselines3 ``.zip`` (PPO, A2C; ``MlpPolicy`` on vector observations, discrete or
+  continuous actions). Read without unpickling anything: the weights come from ``policy.pth``
+  via ``torch.load(weights_only=True)`` and the activation from the readable part of ``data``.
+  The network runs as a numpy forward pass, which costs less per step than the simulators.
+* TorchScript ``.pt``: ``forward`` maps a batch of observations ``(B, obs_dim)`` to logits
+  (discrete actions) or action means (continuous); an optional ``log_std`` parameter is kept for
+  refinement. Deterministic actions are ``argmax`` of the logits, or the means clipped to the
+  action space.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import re
+import warnings
+import zipfile
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from .errors import PolicyError
+
+Actor = Callable[[np.ndarray], Any]
+
+_ACTIVATIONS: dict[str, Callable[[np.ndarray], np.ndarray]] = {
+    "Tanh": np.tanh,
+    "ReLU": lambda h: np.maximum(h, 0.0, dtype=h.dtype),
+    "ELU": lambda h: np.where(h > 0, h, np.expm1(h)).astype(h.dtype),
+    "LeakyReLU": lambda h: np.where(h > 0, h, h * np.float32(0.01)).astype(h.dtype),
+    "Sigmoid": lambda h: (1.0 / (1.0 + np.exp(-h))).astype(h.dtype),
+    "Identity": lambda h: h,
+}
+
+
+def _flat_dim(space: gym.Space) -> int:
+    return int(np.prod(space.shape)) if space.shape else 1
+
+
+def _deterministic_action(space: gym.Space, out: np.ndarray) -> Any:
+    """The deterministic action for network output ``out`` (out_dim,) in ``space``."""
+    if isinstance(space, gym.spaces.Discrete):
+        return np.int64(int(np.argmax(out)) + int(space.start))
+    return np.clip(out.reshape(space.shape), space.low, space.high).astype(space.dtype)
+
+
+def _check_spaces(policy: Policy, obs_dim: int, out_dim: int, observation_space: gym.Space,
+                  action_space: gym.Space) -> None:
+    if not isinstance(observation_space, gym.spaces.Box):
+        raise PolicyError(f"{policy.path}: only Box observation spaces are supported, "
+                          f"the environment has {observation_space}")
+    if _flat_dim(observation_space) != obs_dim:
+        raise PolicyError(
+            f"{policy.path}: the policy takes observations of size {obs_dim}, the environment's "
+            f"observation space is {observation_space}"
+        )
+    if isinstance(action_space, gym.spaces.Discrete):
+        expected = int(action_space.n)
+    elif isinstance(action_space, gym.spaces.Box):
+        expected = _flat_dim(action_space)
+    else:
+        raise PolicyError(f"{policy.path}: action space {action_space} is not supported "
+                          "(Discrete or Box only)")
+    if expected != out_dim:
+        raise PolicyError(
+            f"{policy.path}: the policy outputs {out_dim} values, the environment's action space "
+            f"{action_space} needs {expected}"
+        )
+
+
+@dataclass(eq=False)
+class MlpPolicy:
+    """A multilayer perceptron policy evaluated in numpy (float32, like the torch original).
+
+    ``layers``: [(W (out, in), b (out,)), ...], the activation after every layer but the last.
+    ``log_std``: (act_dim,) for Gaussian policies, None for categorical ones.
+    """
+
+    path: str
+    format: str
+    layers: list[tuple[np.ndarray, np.ndarray]]
+    activation: str
+    log_std: np.ndarray | None = None
+
+    @property
+    def obs_dim(self) -> int:
+        return int(self.layers[0][0].shape[1])
+
+    @property
+    def out_dim(self) -> int:
+        return int(self.layers[-1][0].shape[0])
+
+    def forward(self, observations: np.ndarray) -> np.ndarray:
+        """Logits or action means: observations (B, obs_dim) -> (B, out_dim), float32."""
+        h = np.asarray(observations, dtype=np.float32)
+        act = _ACTIVATIONS[self.activation]
+        for i, (w, b) in enumerate(self.layers):
+            h = h @ w.T + b
+            if i < len(self.layers) - 1:
+                h = act(h)
+        return h
+
+    def bind(self, observation_space: gym.Space, action_space: gym.Space) -> Actor:
+        """The deterministic actor for this environment; raises :class:`PolicyError` on a mismatch."""
+        _check_spaces(self, self.obs_dim, self.out_dim, observation_space, action_space)
+        act = _ACTIVATIONS[self.activation]
+        hidden, (w_out, b_out) = self.layers[:-1], self.layers[-1]
+
+        def actor(observation: np.ndarray) -> Any:
+            h = np.asarray(observation, dtype=np.float32).reshape(-1)
+            for w, b in hidden:
+                h = act(w @ h + b)
+            return _deterministic_action(action_space, w_out @ h + b_out)
+
+        return actor
+
+
+@dataclass(eq=False)
+class TorchScriptPolicy:
+    """A TorchScript module: (B, obs_dim) -> logits or means (B, out_dim)."""
+
+    path: str
+    module: Any
+    format: str = "torchscript"
+
+    def forward(self, observations: np.ndarray) -> np.ndarray:
+        import torch
+
+        with torch.inference_mode():
+            out = self.module(torch.as_tensor(np.asarray(observations, dtype=np.float32)))
+        return out.detach().cpu().numpy().reshape(len(observations), -1)
+
+    def bind(self, observation_space: gym.Space, action_space: gym.Space) -> Actor:
+        obs_dim = _flat_dim(observation_space)
+        try:
+            out_dim = self.forward(np.zeros((1, obs_dim), dtype=np.float32)).shape[1]
+        except Exception as exc:  # the module's own error says what it expected
+            raise PolicyError(
+                f"{self.path}: the module fails on a batch of observations of shape (1, {obs_dim}) "
+                f"from {observation_space}: {exc}"
+            ) from exc
+        _check_spaces(self, obs_dim, out_dim, observation_space, action_space)
+
+        def actor(observation: np.ndarray) -> Any:
+            out = self.forward(np.asarray(observation, dtype=np.float32).reshape(1, -1))[0]
+            return _deterministic_action(action_space, out)
+
+        return actor
+
+
+Policy = MlpPolicy | TorchScriptPolicy
+
+
+def _readable_activation(data: dict[str, Any]) -> str:
+    kwargs = data.get("policy_kwargs") or {}
+    text = kwargs.get("activation_fn") if isinstance(kwargs, dict) else None
+    if text is None:
+        return "Tanh"  # ActorCriticPolicy's default
+    match = re.search(r"\.(\w+)'>$", str(text))
+    name = match.group(1) if match else str(text)
+    if name not in _ACTIVATIONS:
+        raise PolicyError(f"activation {name!r} is not supported; known: {sorted(_ACTIVATIONS)}")
+    return name
+
+
+def _load_sb3(path: Path) -> MlpPolicy:
+    import torch
+
+    try:
+        with zipfile.ZipFile(path) as archive:
+            names = set(archive.namelist())
+            if "data" not in names or "policy.pth" not in names:
+                raise PolicyError(f"{path}: not a Stable-Baselines3 archive (no 'data' or 'policy.pth')")
+            data = json.loads(archive.read("data"))
+            state = torch.load(io.BytesIO(archive.read("policy.pth")), map_location="cpu",
+                               weights_only=True)
+    except (zipfile.BadZipFile, EOFError, json.JSONDecodeError, RuntimeError) as exc:
+        raise PolicyError(f"{path}: unreadable Stable-Baselines3 archive: {exc}") from exc
+    if data.get("use_sde"):
+        raise PolicyError(f"{path}: policies trained with gSDE (use_sde=True) are not supported")
+    extractor = [k for k in state if "features_extractor" in k]
+    if extractor or "action_net.weight" not in state:
+        raise PolicyError(
+            f"{path}: only actor-critic MlpPolicy networks (PPO, A2C) on vector observations are "
+            f"supported; found parameters {sorted(state)[:6]}..."
+        )
+    indices = sorted(
+        int(m.group(1))
+        for k in state
+        if (m := re.fullmatch(r"mlp_extractor\.policy_net\.(\d+)\.weight", k))
+    )
+    to_np = lambda t: t.detach().cpu().numpy().astype(np.float32)  # noqa: E731
+    layers = [(to_np(state[f"mlp_extractor.policy_net.{i}.weight"]),
+               to_np(state[f"mlp_extractor.policy_net.{i}.bias"])) for i in indices]
+    layers.append((to_np(state["action_net.weight"]), to_np(state["action_net.bias"])))
+    log_std = to_np(state["log_std"]) if "log_std" in state else None
+    return MlpPolicy(str(path), "sb3", layers, _readable_activation(data), log_std)
+
+
+def _load_torchscript(path: Path) -> TorchScriptPolicy:
+    import torch
+
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*torch.jit.load.*is deprecated", category=DeprecationWarning)
+        try:
+            module = torch.jit.load(str(path), map_location="cpu")
+        except RuntimeError as exc:
+            raise PolicyError(f"{path}: not a loadable TorchScript module: {exc}") from exc
+    module.eval()
+    return TorchScriptPolicy(str(path), module)
+
+
+def load_policy(path: str | Path) -> Policy:
+    """Load a policy file without running code stored in it.
+
+    Raises :class:`PolicyError` for a missing, truncated or unknown file.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise PolicyError(f"{path}: no such policy file")
+    if zipfile.is_zipfile(path):
+        with zipfile.ZipFile(path) as archive:
+            is_torchscript = any(n.endswith("/constants.pkl") or n.endswith("/code/") or
+                                 "/code/" in n for n in archive.namelist())
+        return _load_torchscript(path) if is_torchscript else _load_sb3(path)
+    raise PolicyError(
+        f"{path}: unknown policy format: expected a Stable-Baselines3 .zip or a TorchScript .pt"
+    )

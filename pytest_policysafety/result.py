@@ -1,0 +1,186 @@
+"""What a falsification run found, as data, as JSON and as the failure a user reads."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+from .space import Params
+from .trajectory import Trajectory
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """One rollout of the search: ``index`` is 1-based, ``elapsed_s`` since the search began."""
+
+    index: int
+    params: Params
+    robustness: dict[str, float]
+    elapsed_s: float
+
+    @property
+    def lowest(self) -> float:
+        return min(self.robustness.values())
+
+    @property
+    def failed(self) -> bool:
+        return self.lowest < 0
+
+    def to_json(self) -> dict[str, Any]:
+        return {"params": self.params, "robustness": self.robustness, "elapsed_s": round(self.elapsed_s, 6)}
+
+
+@dataclass(frozen=True)
+class Counterexample:
+    """A failing rollout with its trajectory; ``region``: index of its distinct failure region."""
+
+    params: Params
+    robustness: dict[str, float]
+    saddle_step: int | None
+    trajectory: Trajectory
+    region: int | None = None
+    evaluation: int | None = None
+
+    @property
+    def violated(self) -> list[str]:
+        return [k for k, v in self.robustness.items() if v < 0]
+
+    def to_json(self) -> dict[str, Any]:
+        out: dict[str, Any] = {
+            "params": self.params,
+            "robustness": self.robustness,
+            "saddle_step": self.saddle_step,
+            "steps": len(self.trajectory),
+            "seed": self.trajectory.seed,
+        }
+        if self.evaluation is not None:
+            out["evaluation"] = self.evaluation
+        if self.region is not None:
+            out["region"] = self.region
+        return out
+
+
+@dataclass
+class SpecResult:
+    """Outcome of one spec against one policy.
+
+    ``evaluations``: every search rollout, in order (``len == budget`` for BO and random).
+    ``counterexamples``: the first failure of each distinct region, in order of discovery.
+    ``failures``: every failing search rollout, with its trajectory (for refinement).
+    ``shrunk``: the shrunk form of the most severe failure, or None when nothing failed.
+    """
+
+    spec: str
+    search: str
+    seed: int
+    budget: int
+    horizon: int
+    distinct_radius: float
+    evaluations: list[Evaluation] = field(default_factory=list)
+    counterexamples: list[Counterexample] = field(default_factory=list)
+    failures: list[Counterexample] = field(default_factory=list)
+    most_severe: Counterexample | None = None
+    shrunk: Counterexample | None = None
+    shrink_tries: int = 0
+    timing: dict[str, float] = field(default_factory=lambda: {"rollout_s": 0.0, "search_s": 0.0, "shrink_s": 0.0})
+
+    @property
+    def passed(self) -> bool:
+        return not self.failures
+
+    @property
+    def first_failure_at(self) -> int | None:
+        return next((e.index for e in self.evaluations if e.failed), None)
+
+    @property
+    def lowest(self) -> tuple[str, float] | None:
+        """(predicate, value) of the lowest robustness seen in the search."""
+        pairs = [(k, v) for e in self.evaluations for k, v in e.robustness.items()]
+        return min(pairs, key=lambda p: p[1]) if pairs else None
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "outcome": "passed" if self.passed else "failed",
+            "search": self.search,
+            "seed": self.seed,
+            "budget": self.budget,
+            "evaluations": len(self.evaluations),
+            "first_failure_at": self.first_failure_at,
+            "failing_evaluations": len(self.failures),
+            "distinct_counterexamples": len(self.counterexamples),
+            "distinct_radius": self.distinct_radius,
+            "counterexamples": [c.to_json() for c in self.counterexamples],
+            "most_severe": self.most_severe.to_json() if self.most_severe else None,
+            "shrunk": (
+                {**self.shrunk.to_json(), "tries": self.shrink_tries} if self.shrunk else None
+            ),
+            "history": [e.to_json() for e in self.evaluations],
+            "timing": {k: round(v, 6) for k, v in self.timing.items()},
+        }
+
+
+def format_params(params: Params) -> str:
+    """A Python dict literal of ``params`` that can be pasted back into code."""
+    return "{" + ", ".join(f"{k!r}: {v!r}" for k, v in params.items()) + "}"
+
+
+def _format_robustness(robustness: dict[str, float]) -> str:
+    return ", ".join(
+        f"{k}={v:.6g}" + (" (violated)" if v < 0 else "") for k, v in robustness.items()
+    )
+
+
+def _describe(c: Counterexample, horizon: int) -> list[str]:
+    saddle = (
+        f"saddle step: {c.saddle_step} of {len(c.trajectory)} steps "
+        "(first step at which the spec is violated)"
+        if c.saddle_step is not None
+        else f"saddle step: none (only the whole episode of {len(c.trajectory)} steps violates it)"
+    )
+    return [
+        f"    params = {format_params(c.params)}",
+        f"    robustness: {_format_robustness(c.robustness)}",
+        f"    {saddle}",
+    ]
+
+
+def failure_message(result: SpecResult) -> str:
+    """The one-line assertion message of a failed spec."""
+    worst = result.shrunk or result.most_severe
+    assert worst is not None
+    violated = ", ".join(f"{k!r} ({worst.robustness[k]:.6g})" for k in worst.violated)
+    return (
+        f"safety spec {result.spec!r} violated: {violated}; {len(result.failures)} failing rollouts "
+        f"of {len(result.evaluations)}, {len(result.counterexamples)} distinct"
+    )
+
+
+def failure_notes(result: SpecResult, reproduce: str | None) -> list[str]:
+    """Exception notes for a failed spec: shrunk and most severe counterexamples, counts, seed."""
+    notes: list[str] = []
+    if result.shrunk is not None:
+        notes.append(
+            f"Shrunk counterexample ({result.shrink_tries} shrinking rollouts):\n"
+            + "\n".join(_describe(result.shrunk, result.horizon))
+        )
+    if result.most_severe is not None:
+        notes.append(
+            f"Most severe counterexample (rollout {result.most_severe.evaluation} of "
+            f"{len(result.evaluations)}):\n" + "\n".join(_describe(result.most_severe, result.horizon))
+        )
+    notes.append(
+        f"{len(result.failures)} failing rollouts of {len(result.evaluations)} "
+        f"({result.search} search, seed {result.seed}), {len(result.counterexamples)} distinct "
+        f"(failures closer than {result.distinct_radius:g} x the unit cube's diagonal count once); "
+        f"first failure at rollout {result.first_failure_at}"
+    )
+    if reproduce:
+        notes.append(f"Reproduce: {reproduce}")
+    return notes
+
+
+def passed_summary(result: SpecResult) -> str:
+    """What a passing spec tried, for ``-v`` output."""
+    lowest = result.lowest
+    low = f", lowest robustness {lowest[1]:.4g} ({lowest[0]})" if lowest else ""
+    return f"{len(result.evaluations)} rollouts, {result.search} search, seed {result.seed}{low}"

@@ -1,0 +1,149 @@
+"""Run a policy for one episode under given parameters, in one reused environment."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from .adapters import EnvAdapter, adapter_for
+from .errors import SpecError
+from .space import ParameterSpace, Params
+from .trajectory import Trajectory
+
+EnvSource = str | Callable[[], gym.Env]
+Setup = Callable[[gym.Env, Params], Any]
+Actor = Callable[[np.ndarray], Any]
+
+
+class Simulator:
+    """Episodes of one spec's environment, made once and reset for every rollout.
+
+    Guarantees: ``rollout(actor, params, seed)`` is a function of its arguments, bit for bit —
+    the environment is reset with ``seed`` and every parameter is written after each reset, so
+    nothing carries over from an earlier episode.
+    """
+
+    def __init__(
+        self,
+        spec_name: str,
+        env: EnvSource,
+        space: ParameterSpace,
+        *,
+        env_kwargs: Mapping[str, Any] | None = None,
+        setup: Setup | None = None,
+        horizon: int | None = None,
+    ) -> None:
+        self.spec_name = spec_name
+        self.env_source = env
+        self.space = space
+        self.env_kwargs = dict(env_kwargs or {})
+        self.setup = setup
+        self.requested_horizon = horizon
+        self._env: gym.Env | None = None
+        self._adapter: EnvAdapter | None = None
+        self._horizon: int | None = None
+
+    @property
+    def env(self) -> gym.Env:
+        """The environment, created on first use and checked against the spec's bounds."""
+        if self._env is None:
+            self._env = self._make()
+        return self._env
+
+    @property
+    def adapter(self) -> EnvAdapter | None:
+        self.env  # noqa: B018 - the adapter is known once the environment exists
+        return self._adapter
+
+    @property
+    def horizon(self) -> int:
+        self.env  # noqa: B018
+        assert self._horizon is not None
+        return self._horizon
+
+    def _make(self) -> gym.Env:
+        if isinstance(self.env_source, str):
+            kwargs = dict(self.env_kwargs)
+            if self.requested_horizon is not None:
+                kwargs["max_episode_steps"] = self.requested_horizon
+            try:
+                env = gym.make(self.env_source, **kwargs)
+            except gym.error.Error as exc:
+                raise SpecError(self.spec_name, f"cannot make environment {self.env_source!r}: {exc}") from exc
+        else:
+            env = self.env_source()
+            if not isinstance(env, gym.Env):
+                raise SpecError(
+                    self.spec_name,
+                    f"env callable returned {type(env).__name__}, not a gymnasium.Env",
+                )
+        env_id = env.spec.id if env.spec is not None else None
+        self._adapter = adapter_for(env_id)
+        if self._adapter is not None:
+            self._adapter.check(self.spec_name, self.space, has_setup=self.setup is not None)
+        elif self.setup is None:
+            raise SpecError(
+                self.spec_name,
+                f"no parameter adapter is registered for environment {env_id!r}, so parameters "
+                f"{list(self.space.names)} cannot be applied: pass setup=... or register an adapter",
+            )
+        limit = env.spec.max_episode_steps if env.spec is not None else None
+        horizon = self.requested_horizon or limit
+        if horizon is None:
+            raise SpecError(self.spec_name, "the environment has no time limit: pass horizon=...")
+        if int(horizon) < 1:
+            raise SpecError(self.spec_name, f"horizon must be at least 1, got {horizon}")
+        self._horizon = int(horizon)
+        return env
+
+    def reset(self, params: Params, seed: int) -> np.ndarray:
+        """Reset with ``seed`` and apply ``params``; returns the initial observation."""
+        env = self.env
+        obs, _ = env.reset(seed=seed)
+        if self._adapter is not None:
+            applied = self._adapter.apply(env, params)
+            if applied is not None:
+                obs = applied
+        if self.setup is not None:
+            applied = self.setup(env, params)
+            if applied is not None:
+                obs = applied
+        return obs
+
+    def rollout(self, actor: Actor, params: Params, seed: int) -> Trajectory:
+        """One episode of at most ``horizon`` steps with the deterministic ``actor``."""
+        env = self.env
+        obs = self.reset(params, seed)
+        observations = [np.asarray(obs)]
+        actions, rewards = [], []
+        terminated = truncated = False
+        for _ in range(self.horizon):
+            action = actor(obs)
+            obs, reward, terminated, truncated, _ = env.step(action)
+            observations.append(np.asarray(obs))
+            actions.append(action)
+            rewards.append(float(reward))
+            if terminated or truncated:
+                break
+        else:
+            truncated = True
+        space = env.action_space
+        action_shape = space.shape if space.shape is not None else ()
+        return Trajectory(
+            observations=np.stack(observations),
+            actions=np.asarray(actions) if actions else np.empty((0, *action_shape)),
+            rewards=np.asarray(rewards, dtype=float),
+            params=params,
+            terminated=bool(terminated),
+            truncated=bool(truncated and not terminated),
+            seed=seed,
+            channels=self._adapter.channels if self._adapter is not None else {},
+        )
+
+    def close(self) -> None:
+        if self._env is not None:
+            self._env.close()
+            self._env = None

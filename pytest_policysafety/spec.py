@@ -1,0 +1,204 @@
+"""``@safety_spec``: a pytest test function that scores a trajectory.
+
+The decorated function takes ``trajectory`` (and any pytest fixtures) and returns robustness:
+a float, or a mapping name -> float with one entry per predicate. Negative means violated.
+"""
+
+from __future__ import annotations
+
+import functools
+import inspect
+import math
+import numbers
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import numpy as np
+
+from .adapters import adapter_for
+from .errors import SpecError
+from .rollout import EnvSource, Setup
+from .space import ParameterSpace, Params
+from .trajectory import Trajectory
+
+Robustness = dict[str, float]
+
+#: The pytest fixture the plugin provides with the loaded policy (``--policy``).
+POLICY_FIXTURE = "safety_policy"
+
+
+class SafetySpec:
+    """A safety specification: environment, parameter box, search settings and scoring function.
+
+    ``robustness(trajectory)`` returns ``{predicate: value}`` with finite values and the same
+    predicate names on every call, or raises :class:`SpecError`.
+    """
+
+    def __init__(
+        self,
+        fn: Callable[..., Any],
+        env: EnvSource,
+        bounds: Mapping[str, Any],
+        *,
+        budget: int = 200,
+        nominal: Mapping[str, Any] | None = None,
+        setup: Setup | None = None,
+        horizon: int | None = None,
+        seed: int = 0,
+        env_kwargs: Mapping[str, Any] | None = None,
+        shrink_budget: int = 100,
+        distinct_radius: float = 0.1,
+    ) -> None:
+        self.fn = fn
+        self.name = fn.__name__
+        if not (isinstance(env, str) or callable(env)):
+            raise SpecError(self.name, f"env must be a gymnasium id or a callable returning an Env, got {env!r}")
+        self.env = env
+        self.space = ParameterSpace(self.name, bounds)
+        for label, value in (("budget", budget), ("shrink_budget", shrink_budget)):
+            if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < (1 if label == "budget" else 0):
+                raise SpecError(self.name, f"{label} must be a positive integer, got {value!r}")
+        self.budget = int(budget)
+        self.shrink_budget = int(shrink_budget)
+        if horizon is not None and (not isinstance(horizon, numbers.Integral) or horizon < 1):
+            raise SpecError(self.name, f"horizon must be a positive integer, got {horizon!r}")
+        self.horizon = horizon
+        self.seed = int(seed)
+        self.setup = setup
+        self.env_kwargs = dict(env_kwargs or {})
+        if not 0 < distinct_radius <= 1:
+            raise SpecError(self.name, f"distinct_radius must be in (0, 1], got {distinct_radius!r}")
+        self.distinct_radius = float(distinct_radius)
+        self.predicates: tuple[str, ...] | None = None
+        adapter = adapter_for(env) if isinstance(env, str) else None
+        if adapter is not None:
+            adapter.check(self.name, self.space, has_setup=setup is not None)
+        self.nominal = self._nominal(nominal, adapter.nominal(self.space) if adapter else {})
+
+    def _nominal(self, given: Mapping[str, Any] | None, known: Params) -> np.ndarray:
+        """Nominal point (dim,): given values, else the adapter's, else the middle; clipped to bounds."""
+        given = dict(given or {})
+        unknown = [n for n in given if n not in self.space.names]
+        if unknown:
+            raise SpecError(self.name, f"nominal names {unknown} are not in bounds {list(self.space.names)}")
+        middle = self.space.to_params((self.space.low + self.space.high) / 2)
+        merged = {n: given.get(n, known.get(n, middle[n])) for n in self.space.names}
+        point = self.space.to_vector(merged, what="nominal")
+        return np.clip(point, self.space.low, self.space.high)
+
+    def robustness(self, trajectory: Trajectory, fixtures: Mapping[str, Any] | None = None) -> Robustness:
+        """Score ``trajectory``; values are finite floats keyed by predicate name."""
+        value = self.fn(trajectory=trajectory, **(fixtures or {}))
+        scores = self._normalise(value)
+        names = tuple(scores)
+        if self.predicates is None:
+            self.predicates = names
+        elif names != self.predicates:
+            raise SpecError(
+                self.name,
+                f"returned predicates {list(names)}, but earlier calls returned {list(self.predicates)}",
+            )
+        return scores
+
+    def _normalise(self, value: Any) -> Robustness:
+        if isinstance(value, Mapping):
+            if not value:
+                raise SpecError(self.name, "returned an empty mapping; return name -> robustness")
+            items = list(value.items())
+        else:
+            items = [(self.name, value)]
+        scores: Robustness = {}
+        for key, v in items:
+            label = f"predicate {key!r}" if isinstance(value, Mapping) else "the spec"
+            if hasattr(v, "robustness") and not isinstance(v, numbers.Real):
+                v = v.robustness
+            if isinstance(v, np.ndarray) and v.size == 1:
+                v = v.reshape(())[()]
+            if isinstance(v, bool) or not isinstance(v, numbers.Real):
+                raise SpecError(
+                    self.name,
+                    f"{label} returned {v!r} ({type(v).__name__}); return a float robustness "
+                    "(negative = violated) or a mapping name -> float",
+                )
+            f = float(v)
+            if not math.isfinite(f):
+                raise SpecError(self.name, f"{label} returned {f}; robustness must be finite")
+            scores[str(key)] = f
+        return scores
+
+    def saddle_step(self, trajectory: Trajectory, fixtures: Mapping[str, Any] | None = None) -> int | None:
+        """The first step ``t`` at which the robustness of ``trajectory.prefix(t)`` is negative.
+
+        ``observations[t]`` is then the first state at which the spec is violated and
+        ``observations[:t]`` the states before it. None if no prefix is violated.
+        """
+        for t in range(len(trajectory) + 1):
+            scores = self._normalise(self.fn(trajectory=trajectory.prefix(t), **(fixtures or {})))
+            if min(scores.values()) < 0:
+                return t
+        return None
+
+
+def safety_spec(
+    env: EnvSource,
+    bounds: Mapping[str, Any],
+    *,
+    budget: int = 200,
+    nominal: Mapping[str, Any] | None = None,
+    setup: Setup | None = None,
+    horizon: int | None = None,
+    seed: int = 0,
+    env_kwargs: Mapping[str, Any] | None = None,
+    shrink_budget: int = 100,
+    distinct_radius: float = 0.1,
+) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
+    """Turn a function ``f(trajectory, **fixtures) -> robustness`` into a pytest safety test.
+
+    Args:
+        env: a gymnasium id, or a zero-argument callable returning a ``gymnasium.Env``.
+        bounds: name -> ``(low, high)``, or a list of ``(low, high)`` for a vector parameter.
+        budget: rollouts the falsifier may spend (``--safety-budget`` overrides it).
+        nominal: values shrinking moves toward; default the environment's own values where the
+            adapter knows them, else the middle of the bounds.
+        setup: ``setup(env, params)`` applies parameters no adapter knows, after reset; returns
+            the initial observation or None to keep reset's.
+        horizon: step limit; default the environment's time limit.
+        seed: seeds the search and every episode's ``reset`` (``--safety-seed`` overrides it).
+        env_kwargs: keyword arguments for ``gymnasium.make``.
+        shrink_budget: rollouts the shrinker may spend on the most severe failure.
+        distinct_radius: two failures are the same counterexample when they lie within this
+            distance of each other in the unit cube, scaled by ``sqrt(dim)`` (a fraction of the
+            cube's diagonal).
+
+    The returned test takes the original function's fixtures plus the plugin's policy fixture;
+    the :class:`SafetySpec` is available as its ``.safety_spec`` attribute.
+    """
+
+    def decorate(fn: Callable[..., Any]) -> Callable[..., Any]:
+        signature = inspect.signature(fn)
+        if "trajectory" not in signature.parameters:
+            raise SpecError(fn.__name__, "the spec function must take a 'trajectory' argument")
+        spec = SafetySpec(
+            fn, env, bounds, budget=budget, nominal=nominal, setup=setup, horizon=horizon,
+            seed=seed, env_kwargs=env_kwargs, shrink_budget=shrink_budget,
+            distinct_radius=distinct_radius,
+        )
+        fixture_names = [n for n in signature.parameters if n != "trajectory"]
+        wrapper_params = [signature.parameters[n] for n in fixture_names]
+        extra = [n for n in ("request", POLICY_FIXTURE) if n not in fixture_names]
+        wrapper_params += [inspect.Parameter(n, inspect.Parameter.KEYWORD_ONLY) for n in extra]
+
+        @functools.wraps(fn)
+        def test(**kwargs: Any) -> None:
+            from .spec_test import run_spec_test
+
+            __tracebackhide__ = True
+            fixtures = {n: kwargs[n] for n in fixture_names}
+            run_spec_test(spec, kwargs[POLICY_FIXTURE], kwargs["request"], fixtures)
+
+        test.__signature__ = inspect.Signature(wrapper_params)  # type: ignore[attr-defined]
+        del test.__wrapped__  # pytest must see the wrapper's signature, not fn's
+        test.safety_spec = spec  # type: ignore[attr-defined]
+        return test
+
+    return decorate

@@ -1,0 +1,36 @@
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+CARTPOLE_POLICY = ROOT / "example_project" / "policies" / "cartpole.zip"
+
+
+@pytest.fixture(scope="session")
+def cartpole_policy_path() -> Path:
+    """The committed PPO CartPole policy (trained by example_project/train.py)."""
+    return CARTPOLE_POLICY
+
+
+@pytest.fixture(scope="session")
+def cartpole_policy(cartpole_policy_path):
+    from pytest_policysafety import load_policy
+
+    return load_policy(cartpole_policy_path)
+
+
+@pytest.fixture(scope="session")
+def pendulum_sb3_path(tmp_path_factory) -> Path:
+    """A small continuous-action PPO policy, really trained (briefly) on Pendulum-v1."""
+    import torch
+    from stable_baselines3 import PPO
+
+    torch.set_num_threads(1)
+    model = PPO("MlpPolicy", "Pendulum-v1", n_steps=256, batch_size=64, n_epochs=2, seed=0,
+                device="cpu", policy_kwargs={"net_arch": [32, 32]})
+    model.learn(total_timesteps=512)
+    path = tmp_path_factory.mktemp("policies") / "pendulum.zip"
+    model.save(path)
+    return path
