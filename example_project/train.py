@@ -19,6 +19,7 @@ import numpy as np
 import torch
 from stable_baselines3 import PPO
 from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.vec_env import VecNormalize
 
 HERE = Path(__file__).parent
 
@@ -40,6 +41,52 @@ RECIPES = {
             clip_range=lambda f: 0.2 * f,
         ),
     },
+    "pendulum": {
+        "env_id": "Pendulum-v1",
+        "env_kwargs": {},
+        "steps": 300_000,
+        "n_envs": 4,
+        "ppo": dict(
+            n_steps=1024,
+            gae_lambda=0.95,
+            gamma=0.9,
+            n_epochs=10,
+            ent_coef=0.0,
+            learning_rate=1e-3,
+            clip_range=0.2,
+        ),
+    },
+    "lunarlander": {
+        "env_id": "LunarLander-v3",
+        "env_kwargs": {"continuous": True},
+        "steps": 1_000_000,
+        "n_envs": 16,
+        "ppo": dict(
+            n_steps=1024,
+            batch_size=64,
+            gae_lambda=0.98,
+            gamma=0.999,
+            n_epochs=4,
+            ent_coef=0.01,
+        ),
+    },
+    "bipedalwalker": {
+        "env_id": "BipedalWalker-v3",
+        "env_kwargs": {},
+        "steps": 3_000_000,
+        "n_envs": 32,
+        "normalize": True,
+        "ppo": dict(
+            n_steps=2048,
+            batch_size=64,
+            gae_lambda=0.95,
+            gamma=0.999,
+            n_epochs=10,
+            ent_coef=0.0,
+            learning_rate=2.5e-4,
+            clip_range=0.2,
+        ),
+    },
 }
 
 
@@ -59,14 +106,34 @@ def evaluate(model: PPO, env_id: str, env_kwargs: dict, episodes: int = 20) -> t
     return float(np.mean(returns)), float(np.std(returns))
 
 
+def fold_observation_normalisation(model: PPO, normaliser: VecNormalize) -> None:
+    """Fold VecNormalize's observation scaling into the first layer of each network.
+
+    ``W (obs - mean) / std + b == (W / std) obs + (b - (W / std) mean)``, so the saved policy
+    takes raw observations and needs no normalisation file. Exact except where a normalised
+    observation would have been clipped (beyond ``clip_obs`` standard deviations).
+    """
+    mean = torch.as_tensor(normaliser.obs_rms.mean, dtype=torch.float32)
+    std = torch.sqrt(torch.as_tensor(normaliser.obs_rms.var, dtype=torch.float32) + normaliser.epsilon)
+    with torch.no_grad():
+        for net in (model.policy.mlp_extractor.policy_net, model.policy.mlp_extractor.value_net):
+            first = net[0]
+            first.weight.div_(std)
+            first.bias.sub_(first.weight @ mean)
+
+
 def train(name: str, seed: int) -> None:
     recipe = RECIPES[name]
     torch.set_num_threads(1)
     env = make_vec_env(recipe["env_id"], n_envs=recipe["n_envs"], seed=seed, env_kwargs=recipe["env_kwargs"])
+    if recipe.get("normalize"):
+        env = VecNormalize(env, norm_obs=True, norm_reward=True, clip_obs=10.0)
     model = PPO("MlpPolicy", env, seed=seed, verbose=0, device="cpu", **recipe["ppo"])
     start = time.perf_counter()
     model.learn(total_timesteps=recipe["steps"])
     elapsed = time.perf_counter() - start
+    if recipe.get("normalize"):
+        fold_observation_normalisation(model, env)
     out = HERE / "policies" / f"{name}.zip"
     model.save(out)
     mean, std = evaluate(model, recipe["env_id"], recipe["env_kwargs"])

@@ -36,7 +36,23 @@ _EXPORTS = {
     "safety_spec": "spec",
 }
 
-__all__ = sorted(_EXPORTS)
+__all__ = [
+    "Counterexample",
+    "EnvAdapter",
+    "Evaluation",
+    "ParameterInfo",
+    "PolicyError",
+    "SafetySpec",
+    "SafetySpecFailure",
+    "SpecError",
+    "SpecResult",
+    "Trajectory",
+    "find_counterexamples",
+    "load_policy",
+    "register_adapter",
+    "replay",
+    "safety_spec",
+]
 
 
 def __getattr__(name: str) -> Any:

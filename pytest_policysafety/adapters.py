@@ -66,8 +66,7 @@ class EnvAdapter:
             if min(p.low) <= lo or max(p.high) >= hi:
                 raise SpecError(
                     spec_name,
-                    f"bounds of {p.name!r} ({min(p.low)}, {max(p.high)}) leave its valid range "
-                    f"({lo}, {hi})",
+                    f"bounds of {p.name!r} ({min(p.low)}, {max(p.high)}) leave its valid range ({lo}, {hi})",
                 )
 
     def nominal(self, space: ParameterSpace) -> dict[str, float | list[float]]:

@@ -27,6 +27,8 @@ assert tuple(SEARCHES) == SEARCH_NAMES
 class SafetySpecFailure(AssertionError):
     """A spec was violated; the counterexamples are in ``result`` and in the exception notes."""
 
+    __module__ = "pytest_policysafety"
+
     def __init__(self, message: str, result: SpecResult) -> None:
         super().__init__(message)
         self.result = result
@@ -60,8 +62,9 @@ def find_counterexamples(
     budget = spec.budget if budget is None else int(budget)
     seed = spec.seed if seed is None else int(seed)
     space = spec.space
-    simulator = Simulator(spec.name, spec.env, space, env_kwargs=spec.env_kwargs,
-                          setup=spec.setup, horizon=spec.horizon)
+    simulator = Simulator(
+        spec.name, spec.env, space, env_kwargs=spec.env_kwargs, setup=spec.setup, horizon=spec.horizon
+    )
     actor = _bind(spec, policy, simulator)
     result = SpecResult(spec.name, search, seed, budget, simulator.horizon, spec.distinct_radius)
     regions = FailureRegions(space.dim, spec.distinct_radius)
@@ -80,13 +83,15 @@ def find_counterexamples(
         x = space.from_unit(u)
         trajectory, robustness, rollout_s = run(x)
         spent["rollout_s"] += rollout_s
-        evaluation = Evaluation(len(result.evaluations) + 1, trajectory.params, robustness,
-                                time.perf_counter() - search_started)
+        evaluation = Evaluation(
+            len(result.evaluations) + 1, trajectory.params, robustness, time.perf_counter() - search_started
+        )
         result.evaluations.append(evaluation)
         if evaluation.failed:
             region, new = regions.add(space.to_unit(x))
-            failure = Counterexample(trajectory.params, robustness, None, trajectory, region,
-                                     evaluation.index)
+            failure = Counterexample(
+                trajectory.params, robustness, None, trajectory, region, evaluation.index
+            )
             result.failures.append(failure)
             if new:
                 result.counterexamples.append(failure)
@@ -99,13 +104,19 @@ def find_counterexamples(
 
     if result.failures:
         with_saddle = lambda c: Counterexample(  # noqa: E731
-            c.params, c.robustness, spec.saddle_step(c.trajectory, fixtures), c.trajectory,
-            c.region, c.evaluation)
+            c.params,
+            c.robustness,
+            spec.saddle_step(c.trajectory, fixtures),
+            c.trajectory,
+            c.region,
+            c.evaluation,
+        )
         result.counterexamples = [with_saddle(c) for c in result.counterexamples]
         severe = min(result.failures, key=lambda c: min(c.robustness.values()))
         result.most_severe = with_saddle(severe)
         result.shrunk, result.shrink_tries, result.timing["shrink_s"] = _shrink(
-            spec, result.most_severe, run, fixtures)
+            spec, result.most_severe, run, fixtures
+        )
     simulator.close()
     return result
 
@@ -122,17 +133,28 @@ def _shrink(spec, severe: Counterexample, run, fixtures) -> tuple[Counterexample
         return robustness[predicate] < 0, robustness
 
     start = space.to_vector(severe.params)
-    shrunk = shrink(still_fails, start, severe.robustness, spec.nominal, space.low, space.high,
-                    spec.shrink_budget)
+    shrunk = shrink(
+        still_fails, start, severe.robustness, spec.nominal, space.low, space.high, spec.shrink_budget
+    )
     trajectory = trajectories.get(shrunk.x.tobytes(), severe.trajectory)
     counterexample = Counterexample(
-        space.to_params(shrunk.x), shrunk.robustness, spec.saddle_step(trajectory, fixtures),
-        trajectory, severe.region, None)
+        space.to_params(shrunk.x),
+        shrunk.robustness,
+        spec.saddle_step(trajectory, fixtures),
+        trajectory,
+        severe.region,
+        None,
+    )
     return counterexample, shrunk.tries, time.perf_counter() - started
 
 
-def replay(spec: SafetySpec | Any, policy: Policy, params: Mapping[str, Any], seed: int | None = None,
-           fixtures: Mapping[str, Any] | None = None) -> tuple[Trajectory, dict[str, float]]:
+def replay(
+    spec: SafetySpec | Any,
+    policy: Policy,
+    params: Mapping[str, Any],
+    seed: int | None = None,
+    fixtures: Mapping[str, Any] | None = None,
+) -> tuple[Trajectory, dict[str, float]]:
     """Re-run one rollout of ``spec`` (a spec or a decorated test) under ``params``.
 
     Returns the trajectory and its robustness; with a reported counterexample's params and seed
@@ -142,11 +164,13 @@ def replay(spec: SafetySpec | Any, policy: Policy, params: Mapping[str, Any], se
     x = spec.space.to_vector(params)
     if not spec.space.contains(x):
         raise SpecError(spec.name, f"params {dict(params)} lie outside the bounds")
-    simulator = Simulator(spec.name, spec.env, spec.space, env_kwargs=spec.env_kwargs,
-                          setup=spec.setup, horizon=spec.horizon)
+    simulator = Simulator(
+        spec.name, spec.env, spec.space, env_kwargs=spec.env_kwargs, setup=spec.setup, horizon=spec.horizon
+    )
     try:
-        trajectory = simulator.rollout(_bind(spec, policy, simulator), spec.space.to_params(x),
-                                       spec.seed if seed is None else int(seed))
+        trajectory = simulator.rollout(
+            _bind(spec, policy, simulator), spec.space.to_params(x), spec.seed if seed is None else int(seed)
+        )
     finally:
         simulator.close()
     return trajectory, spec.robustness(trajectory, fixtures)

@@ -15,15 +15,51 @@ _RECORDS = pytest.StashKey[list]()
 def pytest_addoption(parser: pytest.Parser) -> None:
     group = parser.getgroup("policysafety", "safety specs for RL policies (pytest-policysafety)")
     options = [
-        ("--policy", "policy", "safety_policy", "policy file to test: Stable-Baselines3 .zip or TorchScript .pt", None),
-        ("--safety-budget", "safety_budget", "safety_budget", "rollouts per spec, overriding every spec's budget", None),
-        ("--safety-seed", "safety_seed", "safety_seed", "seed for every spec, overriding the specs' own", None),
-        ("--safety-search", "safety_search", "safety_search", f"falsifier: {', '.join(SEARCH_NAMES)} (default bo)", SEARCH_NAMES),
-        ("--safety-report", "safety_report", "safety_report", "write a JSON report of every spec to this path", None),
+        (
+            "--policy",
+            "policy",
+            "safety_policy",
+            "policy file to test: Stable-Baselines3 .zip or TorchScript .pt",
+            None,
+        ),
+        (
+            "--safety-budget",
+            "safety_budget",
+            "safety_budget",
+            "rollouts per spec, overriding every spec's budget",
+            None,
+        ),
+        (
+            "--safety-seed",
+            "safety_seed",
+            "safety_seed",
+            "seed for every spec, overriding the specs' own",
+            None,
+        ),
+        (
+            "--safety-search",
+            "safety_search",
+            "safety_search",
+            f"falsifier: {', '.join(SEARCH_NAMES)} (default bo)",
+            SEARCH_NAMES,
+        ),
+        (
+            "--safety-report",
+            "safety_report",
+            "safety_report",
+            "write a JSON report of every spec to this path",
+            None,
+        ),
     ]
     for flag, dest, ini, help_text, choices in options:
-        group.addoption(flag, dest=dest, default=None, choices=choices, metavar=None if choices else "VALUE",
-                        help=f"{help_text} (ini: {ini})")
+        group.addoption(
+            flag,
+            dest=dest,
+            default=None,
+            choices=choices,
+            metavar=None if choices else "VALUE",
+            help=f"{help_text} (ini: {ini})",
+        )
         parser.addini(ini, help=help_text, default="")
 
 

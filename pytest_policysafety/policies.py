@@ -52,11 +52,14 @@ def _deterministic_action(space: gym.Space, out: np.ndarray) -> Any:
     return np.clip(out.reshape(space.shape), space.low, space.high).astype(space.dtype)
 
 
-def _check_spaces(policy: Policy, obs_dim: int, out_dim: int, observation_space: gym.Space,
-                  action_space: gym.Space) -> None:
+def _check_spaces(
+    policy: Policy, obs_dim: int, out_dim: int, observation_space: gym.Space, action_space: gym.Space
+) -> None:
     if not isinstance(observation_space, gym.spaces.Box):
-        raise PolicyError(f"{policy.path}: only Box observation spaces are supported, "
-                          f"the environment has {observation_space}")
+        raise PolicyError(
+            f"{policy.path}: only Box observation spaces are supported, "
+            f"the environment has {observation_space}"
+        )
     if _flat_dim(observation_space) != obs_dim:
         raise PolicyError(
             f"{policy.path}: the policy takes observations of size {obs_dim}, the environment's "
@@ -67,8 +70,9 @@ def _check_spaces(policy: Policy, obs_dim: int, out_dim: int, observation_space:
     elif isinstance(action_space, gym.spaces.Box):
         expected = _flat_dim(action_space)
     else:
-        raise PolicyError(f"{policy.path}: action space {action_space} is not supported "
-                          "(Discrete or Box only)")
+        raise PolicyError(
+            f"{policy.path}: action space {action_space} is not supported (Discrete or Box only)"
+        )
     if expected != out_dim:
         raise PolicyError(
             f"{policy.path}: the policy outputs {out_dim} values, the environment's action space "
@@ -180,8 +184,7 @@ def _load_sb3(path: Path) -> MlpPolicy:
             if "data" not in names or "policy.pth" not in names:
                 raise PolicyError(f"{path}: not a Stable-Baselines3 archive (no 'data' or 'policy.pth')")
             data = json.loads(archive.read("data"))
-            state = torch.load(io.BytesIO(archive.read("policy.pth")), map_location="cpu",
-                               weights_only=True)
+            state = torch.load(io.BytesIO(archive.read("policy.pth")), map_location="cpu", weights_only=True)
     except (zipfile.BadZipFile, EOFError, json.JSONDecodeError, RuntimeError) as exc:
         raise PolicyError(f"{path}: unreadable Stable-Baselines3 archive: {exc}") from exc
     if data.get("use_sde"):
@@ -193,13 +196,16 @@ def _load_sb3(path: Path) -> MlpPolicy:
             f"supported; found parameters {sorted(state)[:6]}..."
         )
     indices = sorted(
-        int(m.group(1))
-        for k in state
-        if (m := re.fullmatch(r"mlp_extractor\.policy_net\.(\d+)\.weight", k))
+        int(m.group(1)) for k in state if (m := re.fullmatch(r"mlp_extractor\.policy_net\.(\d+)\.weight", k))
     )
     to_np = lambda t: t.detach().cpu().numpy().astype(np.float32)  # noqa: E731
-    layers = [(to_np(state[f"mlp_extractor.policy_net.{i}.weight"]),
-               to_np(state[f"mlp_extractor.policy_net.{i}.bias"])) for i in indices]
+    layers = [
+        (
+            to_np(state[f"mlp_extractor.policy_net.{i}.weight"]),
+            to_np(state[f"mlp_extractor.policy_net.{i}.bias"]),
+        )
+        for i in indices
+    ]
     layers.append((to_np(state["action_net.weight"]), to_np(state["action_net.bias"])))
     log_std = to_np(state["log_std"]) if "log_std" in state else None
     return MlpPolicy(str(path), "sb3", layers, _readable_activation(data), log_std)
@@ -209,7 +215,9 @@ def _load_torchscript(path: Path) -> TorchScriptPolicy:
     import torch
 
     with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message=".*torch.jit.load.*is deprecated", category=DeprecationWarning)
+        warnings.filterwarnings(
+            "ignore", message=".*torch.jit.load.*is deprecated", category=DeprecationWarning
+        )
         try:
             module = torch.jit.load(str(path), map_location="cpu")
         except RuntimeError as exc:
@@ -228,8 +236,10 @@ def load_policy(path: str | Path) -> Policy:
         raise PolicyError(f"{path}: no such policy file")
     if zipfile.is_zipfile(path):
         with zipfile.ZipFile(path) as archive:
-            is_torchscript = any(n.endswith("/constants.pkl") or n.endswith("/code/") or
-                                 "/code/" in n for n in archive.namelist())
+            is_torchscript = any(
+                n.endswith("/constants.pkl") or n.endswith("/code/") or "/code/" in n
+                for n in archive.namelist()
+            )
         return _load_torchscript(path) if is_torchscript else _load_sb3(path)
     raise PolicyError(
         f"{path}: unknown policy format: expected a Stable-Baselines3 .zip or a TorchScript .pt"

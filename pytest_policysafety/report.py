@@ -31,13 +31,22 @@ def summary_lines(records: Iterable[dict[str, Any]]) -> list[str]:
     rows = [("spec", "outcome", "rollouts", "failing", "distinct", "lowest", "time s")]
     for r in sorted(records, key=lambda r: r["nodeid"]):
         lows = [v for e in r["history"] for v in e["robustness"].values()]
-        rows.append((
-            r["nodeid"], r["outcome"], str(r["evaluations"]), str(r["failing_evaluations"]),
-            str(r["distinct_counterexamples"]), f"{min(lows):.4g}" if lows else "-",
-            f"{sum(r['timing'].values()):.1f}",
-        ))
+        rows.append(
+            (
+                r["nodeid"],
+                r["outcome"],
+                str(r["evaluations"]),
+                str(r["failing_evaluations"]),
+                str(r["distinct_counterexamples"]),
+                f"{min(lows):.4g}" if lows else "-",
+                f"{sum(r['timing'].values()):.1f}",
+            )
+        )
     widths = [max(len(row[i]) for row in rows) for i in range(len(rows[0]))]
     return [
-        "  ".join(cell.ljust(w) if i < 2 else cell.rjust(w) for i, (cell, w) in enumerate(zip(row, widths)))
+        "  ".join(
+            cell.ljust(w) if i < 2 else cell.rjust(w)
+            for i, (cell, w) in enumerate(zip(row, widths, strict=True))
+        )
         for row in rows
     ]

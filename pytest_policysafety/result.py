@@ -82,7 +82,9 @@ class SpecResult:
     most_severe: Counterexample | None = None
     shrunk: Counterexample | None = None
     shrink_tries: int = 0
-    timing: dict[str, float] = field(default_factory=lambda: {"rollout_s": 0.0, "search_s": 0.0, "shrink_s": 0.0})
+    timing: dict[str, float] = field(
+        default_factory=lambda: {"rollout_s": 0.0, "search_s": 0.0, "shrink_s": 0.0}
+    )
 
     @property
     def passed(self) -> bool:
@@ -111,9 +113,7 @@ class SpecResult:
             "distinct_radius": self.distinct_radius,
             "counterexamples": [c.to_json() for c in self.counterexamples],
             "most_severe": self.most_severe.to_json() if self.most_severe else None,
-            "shrunk": (
-                {**self.shrunk.to_json(), "tries": self.shrink_tries} if self.shrunk else None
-            ),
+            "shrunk": ({**self.shrunk.to_json(), "tries": self.shrink_tries} if self.shrunk else None),
             "history": [e.to_json() for e in self.evaluations],
             "timing": {k: round(v, 6) for k, v in self.timing.items()},
         }
@@ -125,9 +125,7 @@ def format_params(params: Params) -> str:
 
 
 def _format_robustness(robustness: dict[str, float]) -> str:
-    return ", ".join(
-        f"{k}={v:.6g}" + (" (violated)" if v < 0 else "") for k, v in robustness.items()
-    )
+    return ", ".join(f"{k}={v:.6g}" + (" (violated)" if v < 0 else "") for k, v in robustness.items())
 
 
 def _describe(c: Counterexample, horizon: int) -> list[str]:

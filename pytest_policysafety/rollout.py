@@ -72,7 +72,9 @@ class Simulator:
             try:
                 env = gym.make(self.env_source, **kwargs)
             except gym.error.Error as exc:
-                raise SpecError(self.spec_name, f"cannot make environment {self.env_source!r}: {exc}") from exc
+                raise SpecError(
+                    self.spec_name, f"cannot make environment {self.env_source!r}: {exc}"
+                ) from exc
         else:
             env = self.env_source()
             if not isinstance(env, gym.Env):

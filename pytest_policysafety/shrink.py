@@ -9,7 +9,7 @@ Guarantees for the result ``x`` of :func:`shrink`, started from a failing ``star
 
 Passes, each try one rollout: all dimensions to nominal at once; each dimension to nominal;
 bisection of each dimension towards nominal; then each value rounded towards nominal to as few
-decimals as keep the failure.
+decimals as keep the failure, and stepped towards nominal on that decimal grid while it fails.
 """
 
 from __future__ import annotations
@@ -97,5 +97,12 @@ def shrink(
             c = x.copy()
             c[i] = _toward(float(x[i]), float(nominal[i]), decimals)
             if c[i] == x[i] or attempt(c):
+                # then walk towards nominal on that decimal grid while it still fails
+                step = math.copysign(10.0 ** (-decimals), nominal[i] - x[i])
+                for _ in range(3):
+                    c = x.copy()
+                    c[i] = round(x[i] + step, max(decimals, 0))
+                    if (c[i] - nominal[i]) * (x[i] - nominal[i]) < 0 or not attempt(c):
+                        break
                 break
     return Shrunk(x, best, tries)

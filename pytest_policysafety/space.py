@@ -71,9 +71,7 @@ class ParameterSpace:
                 pairs = [_pair(spec_name, f"{name}[{i}]", v) for i, v in enumerate(value)]
             else:
                 pairs = [_pair(spec_name, name, value)]
-            params.append(
-                Parameter(name, tuple(p[0] for p in pairs), tuple(p[1] for p in pairs), is_vector)
-            )
+            params.append(Parameter(name, tuple(p[0] for p in pairs), tuple(p[1] for p in pairs), is_vector))
         self.parameters: tuple[Parameter, ...] = tuple(params)
         self.low = np.array([v for p in params for v in p.low], dtype=float)
         self.high = np.array([v for p in params for v in p.high], dtype=float)
@@ -88,9 +86,7 @@ class ParameterSpace:
 
     def labels(self) -> list[str]:
         """One label per dimension: ``name`` or ``name[i]`` for vector components."""
-        return [
-            f"{p.name}[{i}]" if p.vector else p.name for p in self.parameters for i in range(p.size)
-        ]
+        return [f"{p.name}[{i}]" if p.vector else p.name for p in self.parameters for i in range(p.size)]
 
     def from_unit(self, u: np.ndarray) -> np.ndarray:
         """Map points of the unit cube to the box: ``u`` (..., dim) -> (..., dim)."""
@@ -129,9 +125,7 @@ class ParameterSpace:
             value = params[p.name]
             if p.vector:
                 if not isinstance(value, Sequence) or len(value) != p.size:
-                    raise SpecError(
-                        self.spec_name, f"{what}[{p.name!r}] must be a list of {p.size} numbers"
-                    )
+                    raise SpecError(self.spec_name, f"{what}[{p.name!r}] must be a list of {p.size} numbers")
                 values.extend(float(v) for v in value)
             else:
                 values.append(float(value))  # type: ignore[arg-type]

@@ -1,7 +1,8 @@
 """``@safety_spec``: a pytest test function that scores a trajectory.
 
 The decorated function takes ``trajectory`` (and any pytest fixtures) and returns robustness:
-a float, or a mapping name -> float with one entry per predicate. Negative means violated.
+a float (one predicate, named ``"robustness"``), or a mapping name -> float with one entry per
+predicate. Negative means violated.
 """
 
 from __future__ import annotations
@@ -52,11 +53,17 @@ class SafetySpec:
         self.fn = fn
         self.name = fn.__name__
         if not (isinstance(env, str) or callable(env)):
-            raise SpecError(self.name, f"env must be a gymnasium id or a callable returning an Env, got {env!r}")
+            raise SpecError(
+                self.name, f"env must be a gymnasium id or a callable returning an Env, got {env!r}"
+            )
         self.env = env
         self.space = ParameterSpace(self.name, bounds)
         for label, value in (("budget", budget), ("shrink_budget", shrink_budget)):
-            if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < (1 if label == "budget" else 0):
+            if (
+                isinstance(value, bool)
+                or not isinstance(value, numbers.Integral)
+                or value < (1 if label == "budget" else 0)
+            ):
                 raise SpecError(self.name, f"{label} must be a positive integer, got {value!r}")
         self.budget = int(budget)
         self.shrink_budget = int(shrink_budget)
@@ -106,7 +113,7 @@ class SafetySpec:
                 raise SpecError(self.name, "returned an empty mapping; return name -> robustness")
             items = list(value.items())
         else:
-            items = [(self.name, value)]
+            items = [("robustness", value)]
         scores: Robustness = {}
         for key, v in items:
             label = f"predicate {key!r}" if isinstance(value, Mapping) else "the spec"
@@ -179,8 +186,16 @@ def safety_spec(
         if "trajectory" not in signature.parameters:
             raise SpecError(fn.__name__, "the spec function must take a 'trajectory' argument")
         spec = SafetySpec(
-            fn, env, bounds, budget=budget, nominal=nominal, setup=setup, horizon=horizon,
-            seed=seed, env_kwargs=env_kwargs, shrink_budget=shrink_budget,
+            fn,
+            env,
+            bounds,
+            budget=budget,
+            nominal=nominal,
+            setup=setup,
+            horizon=horizon,
+            seed=seed,
+            env_kwargs=env_kwargs,
+            shrink_budget=shrink_budget,
             distinct_radius=distinct_radius,
         )
         fixture_names = [n for n in signature.parameters if n != "trajectory"]

@@ -76,8 +76,9 @@ def run_spec_test(spec: SafetySpec, policy: Policy, request: Any, fixtures: Mapp
     options = read_options(request.config)
     budget = options.budget if options.budget is not None else spec.budget
     seed = options.seed if options.seed is not None else spec.seed
-    result = find_counterexamples(spec, policy, budget=budget, seed=seed, search=options.search,
-                                  fixtures=fixtures)
+    result = find_counterexamples(
+        spec, policy, budget=budget, seed=seed, search=options.search, fixtures=fixtures
+    )
     request.node.stash[RESULT_KEY] = result
     if result.passed:
         return

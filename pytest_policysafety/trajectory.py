@@ -44,9 +44,7 @@ class Trajectory:
         """Observation component over time, (T + 1,): by index, or by the adapter's channel name."""
         if isinstance(channel, str):
             if channel not in self.channels:
-                raise KeyError(
-                    f"no observation channel {channel!r}; known: {sorted(self.channels)}"
-                )
+                raise KeyError(f"no observation channel {channel!r}; known: {sorted(self.channels)}")
             channel = self.channels[channel]
         return self.observations[:, channel]
 

@@ -2,7 +2,12 @@ from __future__ import annotations
 
 from pathlib import Path
 
+# pytester's in-process runs drop modules first imported inside them; torch cannot be imported
+# twice in one process, so the heavy dependencies are imported once here, up front.
+import gymnasium  # noqa: F401
 import pytest
+import sklearn.gaussian_process  # noqa: F401
+import torch  # noqa: F401
 
 ROOT = Path(__file__).resolve().parent.parent
 CARTPOLE_POLICY = ROOT / "example_project" / "policies" / "cartpole.zip"
@@ -24,12 +29,19 @@ def cartpole_policy(cartpole_policy_path):
 @pytest.fixture(scope="session")
 def pendulum_sb3_path(tmp_path_factory) -> Path:
     """A small continuous-action PPO policy, really trained (briefly) on Pendulum-v1."""
-    import torch
     from stable_baselines3 import PPO
 
     torch.set_num_threads(1)
-    model = PPO("MlpPolicy", "Pendulum-v1", n_steps=256, batch_size=64, n_epochs=2, seed=0,
-                device="cpu", policy_kwargs={"net_arch": [32, 32]})
+    model = PPO(
+        "MlpPolicy",
+        "Pendulum-v1",
+        n_steps=256,
+        batch_size=64,
+        n_epochs=2,
+        seed=0,
+        device="cpu",
+        policy_kwargs={"net_arch": [32, 32]},
+    )
     model.learn(total_timesteps=512)
     path = tmp_path_factory.mktemp("policies") / "pendulum.zip"
     model.save(path)

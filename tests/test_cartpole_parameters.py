@@ -46,11 +46,19 @@ def test_first_step_matches_the_equations_of_motion_for_random_parameters(seed):
     action = int(rng.integers(2))
     trajectory = simulator().rollout(lambda obs: action, params, seed=seed)
     assert trajectory.observations[0].tolist() == pytest.approx(params["state"], abs=1e-7)
-    assert trajectory.observations[1].tolist() == pytest.approx(expected_first_step(params, action), rel=1e-5, abs=1e-6)
+    assert trajectory.observations[1].tolist() == pytest.approx(
+        expected_first_step(params, action), rel=1e-5, abs=1e-6
+    )
 
 
-NOMINAL = {"masspole": 0.1, "masscart": 1.0, "length": 0.5, "force_mag": 10.0, "gravity": 9.8,
-           "state": [0.0, 0.0, 0.05, 0.0]}
+NOMINAL = {
+    "masspole": 0.1,
+    "masscart": 1.0,
+    "length": 0.5,
+    "force_mag": 10.0,
+    "gravity": 9.8,
+    "state": [0.0, 0.0, 0.05, 0.0],
+}
 
 
 @pytest.mark.parametrize(
@@ -65,7 +73,8 @@ def test_each_physical_constant_changes_the_trajectory(name, value):
     steps = min(len(nominal), len(changed))
     assert not np.allclose(nominal.observations[:steps], changed.observations[:steps])
     assert changed.observations[1].tolist() == pytest.approx(
-        expected_first_step({**NOMINAL, name: value}, 1), rel=1e-5, abs=1e-6)
+        expected_first_step({**NOMINAL, name: value}, 1), rel=1e-5, abs=1e-6
+    )
 
 
 def test_derived_constants_are_recomputed():

@@ -14,7 +14,11 @@ from pytest_policysafety.search.regions import FailureRegions
 def branin(u):
     """Branin on the unit square (minimum 0.397887 at three points)."""
     x1, x2 = 15 * u[..., 0] - 5, 15 * u[..., 1]
-    return (x2 - 5.1 / (4 * np.pi**2) * x1**2 + 5 / np.pi * x1 - 6) ** 2 + 10 * (1 - 1 / (8 * np.pi)) * np.cos(x1) + 10
+    return (
+        (x2 - 5.1 / (4 * np.pi**2) * x1**2 + 5 / np.pi * x1 - 6) ** 2
+        + 10 * (1 - 1 / (8 * np.pi)) * np.cos(x1)
+        + 10
+    )
 
 
 def test_posterior_equals_scikit_learn_with_the_same_hyperparameters():
@@ -51,7 +55,9 @@ def test_fixed_hyperparameter_update_keeps_the_fitted_length_scales():
     gp = PredicateGP(2, seed=0)
     gp.fit(x, y, optimise=True)
     scales = gp.length_scales
-    gp.fit(np.vstack([x, rng.random((5, 2))]), np.concatenate([y, branin(rng.random((5, 2)))]), optimise=False)
+    gp.fit(
+        np.vstack([x, rng.random((5, 2))]), np.concatenate([y, branin(rng.random((5, 2)))]), optimise=False
+    )
     assert np.array_equal(gp.length_scales, scales)
 
 
@@ -74,7 +80,9 @@ def test_maximise_skips_disallowed_points():
     allowed = lambda u: np.linalg.norm(u - 0.1, axis=1) > 0.2  # noqa: E731
     best = maximise(acquisition, candidates, allowed, np.random.default_rng(0))
     assert allowed(best[None])[0]
-    assert maximise(acquisition, candidates, lambda u: np.zeros(len(u), bool), np.random.default_rng(0)) is None
+    assert (
+        maximise(acquisition, candidates, lambda u: np.zeros(len(u), bool), np.random.default_rng(0)) is None
+    )
 
 
 def _first_hit(search, seed, f, threshold, budget=60):

@@ -68,7 +68,7 @@ class BayesianSearch:
                 best = float(y[allowed_seen].min()) if allowed_seen.any() else 0.0
                 models.append((gp, best, max(gp.y_scale, 1e-12)))
 
-            def acquisition(u: np.ndarray) -> np.ndarray:
+            def acquisition(u: np.ndarray, models: list = models) -> np.ndarray:
                 scores = [expected_improvement(*gp.predict(u), best) / scale for gp, best, scale in models]
                 return np.max(scores, axis=0)
 

@@ -44,5 +44,3 @@ class HypothesisSearch:
             target(-min(robustness.values()), label="violation")
 
         search()
-
-
