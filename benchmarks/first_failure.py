@@ -91,8 +91,10 @@ def main() -> None:
     policy = load_policy(POLICY)
     actor = policy.bind(simulator.env.observation_space, simulator.env.action_space)
     volume = failing_volume(actor, simulator, args.volume_samples)
-    runs = {s: [first_failure(s, seed, args.budget, actor, simulator) for seed in range(args.seeds)]
-            for s in ("bo", "random")}
+    runs = {
+        s: [first_failure(s, seed, args.budget, actor, simulator) for seed in range(args.seeds)]
+        for s in ("bo", "random")
+    }
     out = {
         "date": date.today().isoformat(),
         "machine": f"{platform.processor() or platform.machine()}, {__import__('os').cpu_count()} cores",
@@ -105,14 +107,18 @@ def main() -> None:
     path = ROOT / "benchmarks" / "results" / "first_failure.json"
     path.write_text(json.dumps(out, indent=1) + "\n")
     print(f"failing volume {volume:.4f} ({args.volume_samples} uniform rollouts); budget {args.budget}")
-    print("| search | found (of seeds) | median rollouts to first failure | min-max | median wall s | median search overhead s |")
+    print(
+        "| search | found (of seeds) | median rollouts to first failure | min-max | median wall s | median search overhead s |"
+    )
     print("|---|---|---|---|---|---|")
     for name, rs in runs.items():
         counts = [r["rollouts"] if r["rollouts"] is not None else args.budget + 1 for r in rs]
         found = sum(r["rollouts"] is not None for r in rs)
-        print(f"| {name} | {found}/{len(rs)} | {statistics.median(counts):g} | {min(counts)}-{max(counts)} | "
-              f"{statistics.median(r['wall_s'] for r in rs):.2f} | "
-              f"{statistics.median(r['wall_s'] - r['rollout_s'] for r in rs):.2f} |")
+        print(
+            f"| {name} | {found}/{len(rs)} | {statistics.median(counts):g} | {min(counts)}-{max(counts)} | "
+            f"{statistics.median(r['wall_s'] for r in rs):.2f} | "
+            f"{statistics.median(r['wall_s'] - r['rollout_s'] for r in rs):.2f} |"
+        )
 
 
 if __name__ == "__main__":

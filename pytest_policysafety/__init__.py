@@ -19,39 +19,59 @@ from typing import TYPE_CHECKING, Any
 # Imported on first use, so that loading the pytest plugin does not import gymnasium,
 # scikit-learn or torch in sessions that run no safety spec.
 _EXPORTS = {
+    "always": "logic",
+    "and_": "logic",
     "Counterexample": "result",
     "EnvAdapter": "adapters",
     "Evaluation": "result",
+    "eventually": "logic",
+    "find_counterexamples": "falsify",
+    "Formula": "logic",
+    "implies": "logic",
+    "load_policy": "policies",
+    "not_": "logic",
+    "or_": "logic",
     "ParameterInfo": "adapters",
     "PolicyError": "errors",
-    "SafetySpec": "spec",
-    "SafetySpecFailure": "falsify",
-    "SpecError": "errors",
-    "SpecResult": "result",
-    "Trajectory": "trajectory",
-    "find_counterexamples": "falsify",
-    "load_policy": "policies",
     "register_adapter": "adapters",
     "replay": "falsify",
     "safety_spec": "spec",
+    "SafetySpec": "spec",
+    "SafetySpecFailure": "falsify",
+    "signal": "logic",
+    "Signal": "logic",
+    "SpecError": "errors",
+    "SpecResult": "result",
+    "total_reward": "logic",
+    "Trajectory": "trajectory",
 }
 
 __all__ = [
+    "always",
+    "and_",
     "Counterexample",
     "EnvAdapter",
     "Evaluation",
+    "eventually",
+    "find_counterexamples",
+    "Formula",
+    "implies",
+    "load_policy",
+    "not_",
+    "or_",
     "ParameterInfo",
     "PolicyError",
-    "SafetySpec",
-    "SafetySpecFailure",
-    "SpecError",
-    "SpecResult",
-    "Trajectory",
-    "find_counterexamples",
-    "load_policy",
     "register_adapter",
     "replay",
     "safety_spec",
+    "SafetySpec",
+    "SafetySpecFailure",
+    "signal",
+    "Signal",
+    "SpecError",
+    "SpecResult",
+    "total_reward",
+    "Trajectory",
 ]
 
 
@@ -71,6 +91,7 @@ if TYPE_CHECKING:
     from .adapters import EnvAdapter, ParameterInfo, register_adapter
     from .errors import PolicyError, SpecError
     from .falsify import SafetySpecFailure, find_counterexamples, replay
+    from .logic import Formula, Signal, always, and_, eventually, implies, not_, or_, signal, total_reward
     from .policies import load_policy
     from .result import Counterexample, Evaluation, SpecResult
     from .spec import SafetySpec, safety_spec

@@ -121,6 +121,8 @@ class Simulator:
         obs = self.reset(params, seed)
         observations = [np.asarray(obs)]
         actions, rewards = [], []
+        record = self._adapter.extras if self._adapter is not None else None
+        extras = [record(env)] if record is not None else []
         terminated = truncated = False
         for _ in range(self.horizon):
             action = actor(obs)
@@ -128,6 +130,8 @@ class Simulator:
             observations.append(np.asarray(obs))
             actions.append(action)
             rewards.append(float(reward))
+            if record is not None:
+                extras.append(record(env))
             if terminated or truncated:
                 break
         else:
@@ -142,6 +146,7 @@ class Simulator:
             terminated=bool(terminated),
             truncated=bool(truncated and not terminated),
             seed=seed,
+            extras={k: np.array([e[k] for e in extras]) for k in (extras[0] if extras and extras[0] else {})},
             channels=self._adapter.channels if self._adapter is not None else {},
         )
 

@@ -18,6 +18,7 @@ import numpy as np
 
 from .adapters import adapter_for
 from .errors import SpecError
+from .logic import Formula
 from .rollout import EnvSource, Setup
 from .space import ParameterSpace, Params
 from .trajectory import Trajectory
@@ -96,7 +97,7 @@ class SafetySpec:
     def robustness(self, trajectory: Trajectory, fixtures: Mapping[str, Any] | None = None) -> Robustness:
         """Score ``trajectory``; values are finite floats keyed by predicate name."""
         value = self.fn(trajectory=trajectory, **(fixtures or {}))
-        scores = self._normalise(value)
+        scores = self._normalise(value, trajectory)
         names = tuple(scores)
         if self.predicates is None:
             self.predicates = names
@@ -107,7 +108,7 @@ class SafetySpec:
             )
         return scores
 
-    def _normalise(self, value: Any) -> Robustness:
+    def _normalise(self, value: Any, trajectory: Trajectory) -> Robustness:
         if isinstance(value, Mapping):
             if not value:
                 raise SpecError(self.name, "returned an empty mapping; return name -> robustness")
@@ -117,8 +118,8 @@ class SafetySpec:
         scores: Robustness = {}
         for key, v in items:
             label = f"predicate {key!r}" if isinstance(value, Mapping) else "the spec"
-            if hasattr(v, "robustness") and not isinstance(v, numbers.Real):
-                v = v.robustness
+            if isinstance(v, Formula):
+                v = v.robustness(trajectory)
             if isinstance(v, np.ndarray) and v.size == 1:
                 v = v.reshape(())[()]
             if isinstance(v, bool) or not isinstance(v, numbers.Real):
@@ -140,7 +141,8 @@ class SafetySpec:
         ``observations[:t]`` the states before it. None if no prefix is violated.
         """
         for t in range(len(trajectory) + 1):
-            scores = self._normalise(self.fn(trajectory=trajectory.prefix(t), **(fixtures or {})))
+            prefix = trajectory.prefix(t)
+            scores = self._normalise(self.fn(trajectory=prefix, **(fixtures or {})), prefix)
             if min(scores.values()) < 0:
                 return t
         return None

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -21,6 +22,10 @@ class Trajectory:
         terminated: the environment ended the episode (a terminal state).
         truncated: the episode was cut at the time limit or the spec's horizon.
         seed: the ``reset`` seed; with ``params`` it determines the episode bit for bit.
+        extras: name -> (T + 1,) values the environment's adapter records beside the
+            observations (for example BipedalWalker's ``hull_x``, which is not observed).
+        channels: name -> observation index, or a function of the trajectory giving (T + 1,)
+            values; the adapter's names for ``signal``.
     """
 
     observations: np.ndarray
@@ -30,7 +35,8 @@ class Trajectory:
     terminated: bool
     truncated: bool
     seed: int = 0
-    channels: dict[str, int] = field(default_factory=dict, repr=False)
+    extras: dict[str, np.ndarray] = field(default_factory=dict, repr=False)
+    channels: dict[str, int | Callable[[Trajectory], np.ndarray]] = field(default_factory=dict, repr=False)
 
     def __len__(self) -> int:
         """Number of steps T."""
@@ -41,11 +47,16 @@ class Trajectory:
         return float(np.sum(self.rewards, dtype=float))
 
     def signal(self, channel: int | str) -> np.ndarray:
-        """Observation component over time, (T + 1,): by index, or by the adapter's channel name."""
+        """One signal over time, (T + 1,): an observation index, or a name the adapter gives
+        (an observation channel, a derived signal or a recorded extra)."""
         if isinstance(channel, str):
+            if channel in self.extras:
+                return self.extras[channel]
             if channel not in self.channels:
-                raise KeyError(f"no observation channel {channel!r}; known: {sorted(self.channels)}")
-            channel = self.channels[channel]
+                known = sorted([*self.channels, *self.extras])
+                raise KeyError(f"no signal {channel!r} in this trajectory; known: {known}")
+            source = self.channels[channel]
+            return source(self) if callable(source) else self.observations[:, source]
         return self.observations[:, channel]
 
     def prefix(self, steps: int) -> Trajectory:
@@ -63,5 +74,6 @@ class Trajectory:
             terminated=self.terminated and whole,
             truncated=self.truncated and whole,
             seed=self.seed,
+            extras={k: v[: steps + 1] for k, v in self.extras.items()},
             channels=self.channels,
         )

@@ -9,14 +9,13 @@ them (not only the first observation). Register your own with :func:`register_ad
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 import gymnasium as gym
 import numpy as np
 
-from .errors import SpecError
-from .space import ParameterSpace, Params
+from ..errors import SpecError
+from ..space import ParameterSpace, Params
 
 
 @dataclass(frozen=True)
@@ -82,42 +81,16 @@ class EnvAdapter:
     def apply(self, env: gym.Env, params: Params) -> np.ndarray | None:
         """Write the known ``params`` into ``env`` right after ``reset``.
 
+        Every parameter this adapter knows is written on every reset (its nominal value when
+        ``params`` lacks it), so nothing carries over between episodes of a reused environment.
         Returns the new initial observation when the state changed, else None.
         """
         raise NotImplementedError
 
-
-class CartPoleAdapter(EnvAdapter):
-    """CartPole-v0/v1: physical constants and the initial state ``[x, x_dot, theta, theta_dot]``.
-
-    ``total_mass`` and ``polemass_length`` are derived in ``CartPoleEnv.__init__`` only, so they
-    are recomputed here whenever a mass or the length changes.
-    """
-
-    def __init__(self) -> None:
-        positive = (0.0, math.inf)
-        super().__init__(
-            parameters={
-                "masscart": ParameterInfo(1.0, positive, "mass of the cart (kg)"),
-                "masspole": ParameterInfo(0.1, positive, "mass of the pole (kg)"),
-                "length": ParameterInfo(0.5, positive, "half the pole's length (m)"),
-                "force_mag": ParameterInfo(10.0, positive, "force of one push (N)"),
-                "gravity": ParameterInfo(9.8, positive, "gravitational acceleration (m/s^2)"),
-                "state": ParameterInfo((0.0, 0.0, 0.0, 0.0), doc="initial [x, x_dot, theta, theta_dot]"),
-            },
-            channels={"x": 0, "x_dot": 1, "theta": 2, "theta_dot": 3},
-        )
-
-    def apply(self, env: gym.Env, params: Params) -> np.ndarray | None:
-        cartpole = env.unwrapped
-        for name in ("masscart", "masspole", "length", "force_mag", "gravity"):
-            setattr(cartpole, name, float(params.get(name, self.parameters[name].nominal)))
-        cartpole.total_mass = cartpole.masspole + cartpole.masscart
-        cartpole.polemass_length = cartpole.masspole * cartpole.length
-        if "state" in params:
-            cartpole.state = np.array(params["state"], dtype=np.float64)
-            return np.array(cartpole.state, dtype=np.float32)
-        return None
+    def extras(self, env: gym.Env) -> dict[str, float]:
+        """Values recorded after reset and after every step besides the observation (for
+        ``Trajectory.extras``); none by default."""
+        return {}
 
 
 _ADAPTERS: dict[str, EnvAdapter] = {}
@@ -133,10 +106,15 @@ def adapter_for(env_id: str | None) -> EnvAdapter | None:
     return _ADAPTERS.get(env_id) if env_id else None
 
 
-def known_parameters(env_id: str | None) -> Mapping[str, ParameterInfo]:
-    adapter = adapter_for(env_id)
-    return adapter.parameters if adapter else {}
+def _register_builtins() -> None:
+    from .box2d import BipedalWalkerAdapter, LunarLanderAdapter
+    from .classic_control import CartPoleAdapter, PendulumAdapter
+
+    for env_id in ("CartPole-v0", "CartPole-v1"):
+        register_adapter(env_id, CartPoleAdapter())
+    register_adapter("Pendulum-v1", PendulumAdapter())
+    register_adapter("LunarLander-v3", LunarLanderAdapter())
+    register_adapter("BipedalWalker-v3", BipedalWalkerAdapter())
 
 
-for _id in ("CartPole-v0", "CartPole-v1"):
-    register_adapter(_id, CartPoleAdapter())
+_register_builtins()
