@@ -31,12 +31,25 @@ from .errors import PolicyError
 
 Actor = Callable[[np.ndarray], Any]
 
+
+def _elu(h: np.ndarray) -> np.ndarray:
+    negative = h < 0
+    h[negative] = np.expm1(h[negative])
+    return h
+
+
+def _leaky_relu(h: np.ndarray) -> np.ndarray:
+    h[h < 0] *= np.float32(0.01)
+    return h
+
+
+# Activations applied in place (the argument is overwritten and returned).
 _ACTIVATIONS: dict[str, Callable[[np.ndarray], np.ndarray]] = {
-    "Tanh": np.tanh,
-    "ReLU": lambda h: np.maximum(h, 0.0, dtype=h.dtype),
-    "ELU": lambda h: np.where(h > 0, h, np.expm1(h)).astype(h.dtype),
-    "LeakyReLU": lambda h: np.where(h > 0, h, h * np.float32(0.01)).astype(h.dtype),
-    "Sigmoid": lambda h: (1.0 / (1.0 + np.exp(-h))).astype(h.dtype),
+    "Tanh": lambda h: np.tanh(h, out=h),
+    "ReLU": lambda h: np.maximum(h, 0.0, out=h),
+    "ELU": _elu,
+    "LeakyReLU": _leaky_relu,
+    "Sigmoid": lambda h: np.divide(1.0, np.add(1.0, np.exp(np.negative(h, out=h), out=h), out=h), out=h),
     "Identity": lambda h: h,
 }
 
@@ -113,18 +126,32 @@ class MlpPolicy:
         return h
 
     def bind(self, observation_space: gym.Space, action_space: gym.Space) -> Actor:
-        """The deterministic actor for this environment; raises :class:`PolicyError` on a mismatch."""
+        """The deterministic actor for this environment; raises :class:`PolicyError` on a mismatch.
+
+        The actor reuses preallocated float32 buffers (it is not thread-safe) and returns a
+        fresh action each call: an ``int`` for Discrete spaces, an array for Box spaces.
+        """
         _check_spaces(self, self.obs_dim, self.out_dim, observation_space, action_space)
         act = _ACTIVATIONS[self.activation]
-        hidden, (w_out, b_out) = self.layers[:-1], self.layers[-1]
+        layers = self.layers
+        buffers = [np.empty(w.shape[0], dtype=np.float32) for w, _ in layers]
+        last = len(layers) - 1
 
-        def actor(observation: np.ndarray) -> Any:
+        def forward(observation: np.ndarray) -> np.ndarray:
             h = np.asarray(observation, dtype=np.float32).reshape(-1)
-            for w, b in hidden:
-                h = act(w @ h + b)
-            return _deterministic_action(action_space, w_out @ h + b_out)
+            for i, ((w, b), out) in enumerate(zip(layers, buffers, strict=True)):
+                np.dot(w, h, out=out)
+                out += b
+                if i < last:
+                    act(out)
+                h = out
+            return h
 
-        return actor
+        if isinstance(action_space, gym.spaces.Discrete):
+            start = int(action_space.start)
+            return lambda observation: int(forward(observation).argmax()) + start
+        low, high, shape, dtype = action_space.low, action_space.high, action_space.shape, action_space.dtype
+        return lambda observation: np.clip(forward(observation).reshape(shape), low, high).astype(dtype)
 
 
 @dataclass(eq=False)

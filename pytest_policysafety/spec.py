@@ -108,7 +108,7 @@ class SafetySpec:
             )
         return scores
 
-    def _normalise(self, value: Any, trajectory: Trajectory) -> Robustness:
+    def _normalise(self, value: Any, trajectory: Trajectory, *, finite: bool = True) -> Robustness:
         if isinstance(value, Mapping):
             if not value:
                 raise SpecError(self.name, "returned an empty mapping; return name -> robustness")
@@ -126,10 +126,10 @@ class SafetySpec:
                 raise SpecError(
                     self.name,
                     f"{label} returned {v!r} ({type(v).__name__}); return a float robustness "
-                    "(negative = violated) or a mapping name -> float",
+                    "(negative = violated), a formula, or a mapping name -> float or formula",
                 )
             f = float(v)
-            if not math.isfinite(f):
+            if math.isnan(f) or (finite and math.isinf(f)):
                 raise SpecError(self.name, f"{label} returned {f}; robustness must be finite")
             scores[str(key)] = f
         return scores
@@ -138,11 +138,14 @@ class SafetySpec:
         """The first step ``t`` at which the robustness of ``trajectory.prefix(t)`` is negative.
 
         ``observations[t]`` is then the first state at which the spec is violated and
-        ``observations[:t]`` the states before it. None if no prefix is violated.
+        ``observations[:t]`` the states before it. None if no prefix is violated. Meaningful for
+        safety properties (``always``, running maxima); a spec that needs the whole episode
+        (``eventually``, a return threshold) may be negative on early prefixes.
         """
         for t in range(len(trajectory) + 1):
             prefix = trajectory.prefix(t)
-            scores = self._normalise(self.fn(trajectory=prefix, **(fixtures or {})), prefix)
+            # a prefix may leave a window empty (infinite robustness): that is not an error here
+            scores = self._normalise(self.fn(trajectory=prefix, **(fixtures or {})), prefix, finite=False)
             if min(scores.values()) < 0:
                 return t
         return None

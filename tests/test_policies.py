@@ -102,3 +102,14 @@ def test_policy_for_another_environment_is_rejected_with_both_spaces_named(cartp
     env = gym.make("Acrobot-v1")  # 6-d observations, 3 actions
     with pytest.raises(PolicyError, match="size 4"):
         cartpole_policy.bind(env.observation_space, env.action_space)
+
+
+@pytest.mark.parametrize("name", ["Tanh", "ReLU", "ELU", "LeakyReLU", "Sigmoid"])
+def test_numpy_activations_match_torch(name):
+    import torch
+
+    from pytest_policysafety.policies import _ACTIVATIONS
+
+    x = np.linspace(-4, 4, 101, dtype=np.float32)
+    reference = getattr(torch.nn, name)()(torch.from_numpy(x)).numpy()
+    np.testing.assert_allclose(_ACTIVATIONS[name](x.copy()), reference, atol=1e-6)
