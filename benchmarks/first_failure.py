@@ -108,7 +108,8 @@ def main() -> None:
     path.write_text(json.dumps(out, indent=1) + "\n")
     print(f"failing volume {volume:.4f} ({args.volume_samples} uniform rollouts); budget {args.budget}")
     print(
-        "| search | found (of seeds) | median rollouts to first failure | min-max | median wall s | median search overhead s |"
+        "| search | found (of seeds) | median rollouts to first failure | min-max | median wall s "
+        "| median search overhead s |"
     )
     print("|---|---|---|---|---|---|")
     for name, rs in runs.items():
