@@ -12,54 +12,28 @@ from .search import SEARCH_NAMES
 _RECORDS = pytest.StashKey[list]()
 
 
+# (flag, ini key, help, choices); each option's dest is its flag without dashes, with underscores.
+_OPTIONS = [
+    ("--policy", "safety_policy", "policy file to test: Stable-Baselines3 .zip or TorchScript .pt", None),
+    ("--safety-budget", "safety_budget", "rollouts per spec, overriding every spec's budget", None),
+    ("--safety-seed", "safety_seed", "seed for every spec, overriding the specs' own", None),
+    ("--safety-search", "safety_search", f"falsifier: {', '.join(SEARCH_NAMES)} (default bo)", SEARCH_NAMES),
+    ("--safety-report", "safety_report", "write a JSON report of every spec to this path", None),
+    ("--refine-out", "refine_out", "where --refine writes the refined policy (default <name>.refined.<ext>)", None),
+    ("--refine-iterations", "refine_iterations", "refine and re-check at most this many times (default 3)", None),
+    ("--refine-steps", "refine_steps", "PPO steps for the sub-policy pi_c per iteration (default 20000)", None),
+    ("--refine-beta", "refine_beta", "weight of the spec penalty in pi_c's reward (default 10)", None),
+]
+
+
 def pytest_addoption(parser: pytest.Parser) -> None:
     group = parser.getgroup("policysafety", "safety specs for RL policies (pytest-policysafety)")
-    options = [
-        (
-            "--policy",
-            "policy",
-            "safety_policy",
-            "policy file to test: Stable-Baselines3 .zip or TorchScript .pt",
-            None,
-        ),
-        (
-            "--safety-budget",
-            "safety_budget",
-            "safety_budget",
-            "rollouts per spec, overriding every spec's budget",
-            None,
-        ),
-        (
-            "--safety-seed",
-            "safety_seed",
-            "safety_seed",
-            "seed for every spec, overriding the specs' own",
-            None,
-        ),
-        (
-            "--safety-search",
-            "safety_search",
-            "safety_search",
-            f"falsifier: {', '.join(SEARCH_NAMES)} (default bo)",
-            SEARCH_NAMES,
-        ),
-        (
-            "--safety-report",
-            "safety_report",
-            "safety_report",
-            "write a JSON report of every spec to this path",
-            None,
-        ),
-    ]
-    for flag, dest, ini, help_text, choices in options:
-        group.addoption(
-            flag,
-            dest=dest,
-            default=None,
-            choices=choices,
-            metavar=None if choices else "VALUE",
-            help=f"{help_text} (ini: {ini})",
-        )
+    group.addoption("--refine", action="store_true", default=False,
+                    help="refine a failing policy on its counterexamples and re-check it (ini: refine)")
+    parser.addini("refine", help="refine a failing policy (see --refine)", type="bool", default=False)
+    for flag, ini, help_text, choices in _OPTIONS:
+        group.addoption(flag, dest=flag.lstrip("-").replace("-", "_"), default=None, choices=choices,
+                        metavar=None if choices else "VALUE", help=f"{help_text} (ini: {ini})")
         parser.addini(ini, help=help_text, default="")
 
 
@@ -117,18 +91,43 @@ class _Reporter:
         self.config = config
         self.options = options
         self.records: list[dict[str, Any]] = []
+        self.refinement: dict[str, Any] | None = None
+
+    @pytest.hookimpl(wrapper=True)
+    def pytest_runtestloop(self, session: pytest.Session) -> Any:
+        result = yield
+        if self.options.refine and not hasattr(self.config, "workerinput") and not session.shouldfail:
+            from .refine.session import refine_session
+
+            self.refinement = refine_session(session, self.options)
+        return result
 
     def pytest_runtest_logreport(self, report: pytest.TestReport) -> None:
         record = getattr(report, "policysafety", None)
         if record is not None and report.when == "call":
             self.records.append(record)
 
-    def pytest_sessionfinish(self) -> None:
-        if hasattr(self.config, "workerinput") or not self.options.report:
+    def pytest_sessionfinish(self, session: pytest.Session) -> None:
+        if hasattr(self.config, "workerinput"):
             return
-        from .report import write_report
+        if self.refinement is not None:
+            self._refined_exit_status(session)
+        if self.options.report:
+            from .report import write_report
 
-        write_report(Path(self.options.report), self.options, self.records)
+            write_report(Path(self.options.report), self.options, self.records, self.refinement)
+
+    def _refined_exit_status(self, session: pytest.Session) -> None:
+        """Under --refine the exit status is the final policy's: 0 when the refined policy passes
+        every re-checked spec and no other test failed."""
+        if session.exitstatus not in (pytest.ExitCode.OK, pytest.ExitCode.TESTS_FAILED):
+            return
+        spec_ids = {s["nodeid"] for s in self.refinement.get("specs", [])}
+        reporter = self.config.pluginmanager.getplugin("terminalreporter")
+        failed = reporter.stats.get("failed", []) if reporter else []
+        other_failures = [r for r in failed if r.nodeid not in spec_ids]
+        passed = self.refinement["passed"] and not other_failures
+        session.exitstatus = pytest.ExitCode.OK if passed else pytest.ExitCode.TESTS_FAILED
 
     def pytest_terminal_summary(self, terminalreporter: Any) -> None:
         if not self.records or hasattr(self.config, "workerinput"):
@@ -138,5 +137,11 @@ class _Reporter:
         terminalreporter.section("policysafety")
         for line in summary_lines(self.records):
             terminalreporter.write_line(line)
+        if self.refinement is not None:
+            from .refine.session import summary_lines as refinement_lines
+
+            terminalreporter.section("policysafety refinement")
+            for line in refinement_lines(self.refinement):
+                terminalreporter.write_line(line)
         if self.options.report:
             terminalreporter.write_line(f"JSON report: {self.options.report}")

@@ -9,8 +9,10 @@ from pathlib import Path
 from typing import Any
 
 
-def write_report(path: Path, options: Any, records: Iterable[dict[str, Any]]) -> None:
-    """Write ``{"policy", "seed", "search", "specs": [...]}`` to ``path`` atomically.
+def write_report(path: Path, options: Any, records: Iterable[dict[str, Any]],
+                 refinement: dict[str, Any] | None = None) -> None:
+    """Write ``{"policy", "seed", "search", "specs": [...]}`` to ``path`` atomically, with a
+    ``refinement`` section under ``--refine``.
 
     Specs are sorted by node id, so serial and ``pytest -n`` runs write the same file.
     """
@@ -20,6 +22,8 @@ def write_report(path: Path, options: Any, records: Iterable[dict[str, Any]]) ->
         "search": options.search,
         "specs": sorted(records, key=lambda r: r["nodeid"]),
     }
+    if refinement is not None:
+        report["refinement"] = refinement
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     tmp.write_text(json.dumps(report, indent=1) + "\n")

@@ -134,6 +134,15 @@ class SafetySpec:
             scores[str(key)] = f
         return scores
 
+    def prefix_robustness(self, trajectory: Trajectory, fixtures: Mapping[str, Any] | None = None) -> float:
+        """The lowest predicate robustness of ``trajectory`` (often a prefix of an episode).
+
+        Unlike :meth:`robustness`, infinite values are allowed: a prefix may leave a window of a
+        temporal formula empty.
+        """
+        value = self.fn(trajectory=trajectory, **(fixtures or {}))
+        return min(self._normalise(value, trajectory, finite=False).values())
+
     def saddle_step(self, trajectory: Trajectory, fixtures: Mapping[str, Any] | None = None) -> int | None:
         """The first step ``t`` at which the robustness of ``trajectory.prefix(t)`` is negative.
 
@@ -143,10 +152,7 @@ class SafetySpec:
         (``eventually``, a return threshold) may be negative on early prefixes.
         """
         for t in range(len(trajectory) + 1):
-            prefix = trajectory.prefix(t)
-            # a prefix may leave a window empty (infinite robustness): that is not an error here
-            scores = self._normalise(self.fn(trajectory=prefix, **(fixtures or {})), prefix, finite=False)
-            if min(scores.values()) < 0:
+            if self.prefix_robustness(trajectory.prefix(t), fixtures) < 0:
                 return t
         return None
 

@@ -16,6 +16,8 @@ from .search import SEARCH_NAMES
 from .spec import SafetySpec
 
 RESULT_KEY = pytest.StashKey[SpecResult]()
+#: The spec and the fixture values it ran with, for ``--refine``.
+RUN_KEY = pytest.StashKey[tuple]()
 
 
 @dataclass(frozen=True)
@@ -27,19 +29,27 @@ class Options:
     seed: int | None
     search: str
     report: str | None
+    refine: bool = False
+    refine_out: str | None = None
+    refine_iterations: int = 3
+    refine_steps: int = 20_000
+    refine_beta: float = 10.0
 
 
-def _int(config: pytest.Config, name: str, option: str, minimum: int) -> int | None:
+def _number(config: pytest.Config, name: str, ini: str, minimum: float, kind: type = int) -> int | float | None:
+    """The option ``--name`` (dest ``name``) or its ini key, as a ``kind`` >= ``minimum``."""
+    option = "--" + name.replace("_", "-")
     value = config.getoption(name)
     if value is None:
-        text = config.getini(f"safety_{name.removeprefix('safety_')}")
+        text = config.getini(ini)
         value = text.strip() if isinstance(text, str) and text.strip() else None
     if value is None:
         return None
     try:
-        number = int(value)
+        number = kind(value)
     except ValueError:
-        raise pytest.UsageError(f"{option} takes a whole number, got {value!r}") from None
+        what = "a whole number" if kind is int else "a number"
+        raise pytest.UsageError(f"{option} takes {what}, got {value!r}") from None
     if number < minimum:
         raise pytest.UsageError(f"{option} must be at least {minimum}, got {number}")
     return number
@@ -61,12 +71,20 @@ def read_options(config: pytest.Config) -> Options:
     search = config.getoption("safety_search") or config.getini("safety_search") or "bo"
     if search not in SEARCH_NAMES:
         raise pytest.UsageError(f"--safety-search must be one of {list(SEARCH_NAMES)}, got {search!r}")
+    iterations = _number(config, "refine_iterations", "refine_iterations", 1)
+    steps = _number(config, "refine_steps", "refine_steps", 1)
+    beta = _number(config, "refine_beta", "refine_beta", 0.0, float)
     return Options(
         policy=_path(config, "policy", "safety_policy"),
-        budget=_int(config, "safety_budget", "--safety-budget", 1),
-        seed=_int(config, "safety_seed", "--safety-seed", 0),
+        budget=_number(config, "safety_budget", "safety_budget", 1),
+        seed=_number(config, "safety_seed", "safety_seed", 0),
         search=search,
         report=_path(config, "safety_report", "safety_report"),
+        refine=bool(config.getoption("refine") or config.getini("refine")),
+        refine_out=_path(config, "refine_out", "refine_out"),
+        refine_iterations=3 if iterations is None else iterations,
+        refine_steps=20_000 if steps is None else steps,
+        refine_beta=10.0 if beta is None else beta,
     )
 
 
@@ -80,6 +98,7 @@ def run_spec_test(spec: SafetySpec, policy: Policy, request: Any, fixtures: Mapp
         spec, policy, budget=budget, seed=seed, search=options.search, fixtures=fixtures
     )
     request.node.stash[RESULT_KEY] = result
+    request.node.stash[RUN_KEY] = (spec, dict(fixtures), budget, seed)
     if result.passed:
         return
     invocation_dir = request.config.invocation_params.dir

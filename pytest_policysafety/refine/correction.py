@@ -1,0 +1,88 @@
+"""The correction step: pi_old moves towards pi_c by the PPO clipped objective (equation 5).
+
+With ``r(theta) = pi_theta(a | s) / pi_c(a | s)`` for states ``s`` of pi_c's corrected trajectories
+and actions ``a ~ pi_c(. | s)``, and the advantage fixed to 1, the objective is::
+
+    L_clip(theta) = E[min(r, clip(r, 1 - eps, 1 + eps))]
+
+Its gradient raises pi_theta(a | s) towards pi_c's action and vanishes once ``r > 1 + eps``: each
+sample can pull pi_theta only so far. theta starts at pi_old. Proximity to pi_old is kept by a
+retention term on pi_old's own states ``S_old``, weighted by ``lambda``::
+
+    maximise  L_clip(theta) - lambda * E_{s in S_old}[ KL(pi_old(. | s) || pi_theta(. | s)) ]
+
+(for Gaussian policies with pi_old's fixed std ``sigma`` the KL is
+``sum_j (mu_old_j - mu_theta_j)^2 / (2 sigma_j^2)``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from .network import PolicyNetwork
+
+
+def clipped_objective(log_prob: torch.Tensor, log_prob_reference: torch.Tensor, clip: float) -> torch.Tensor:
+    """``mean(min(r, clip(r, 1 - clip, 1 + clip)))`` with ``r = exp(log_prob - log_prob_reference)``
+    and advantage 1: log_prob (N,), log_prob_reference (N,) -> scalar."""
+    ratio = torch.exp(log_prob - log_prob_reference)
+    return torch.minimum(ratio, torch.clamp(ratio, 1.0 - clip, 1.0 + clip)).mean()
+
+
+def retention_kl(network: PolicyNetwork, states: torch.Tensor, reference: torch.Tensor) -> torch.Tensor:
+    """Mean KL(pi_old || pi_theta) over ``states`` (M, obs_dim); ``reference``: pi_old's outputs."""
+    out = network(states)
+    if network.discrete:
+        old = torch.log_softmax(reference, dim=-1)
+        return (old.exp() * (old - torch.log_softmax(out, dim=-1))).sum(-1).mean()
+    variance = torch.exp(2.0 * network.log_std)
+    return ((out - reference) ** 2 / (2.0 * variance)).sum(-1).mean()
+
+
+@dataclass(frozen=True)
+class CorrectionData:
+    """States (N, obs_dim), actions of pi_c (N,) or (N, act_dim) and their log pi_c (N,)."""
+
+    states: np.ndarray
+    actions: np.ndarray
+    log_prob: np.ndarray
+
+
+def correct(
+    network: PolicyNetwork,
+    data: CorrectionData,
+    retention_states: np.ndarray,
+    *,
+    clip: float = 0.2,
+    learning_rate: float = 1e-3,
+    epochs: int = 30,
+    batch_size: int = 256,
+    retention: float = 1.0,
+    seed: int = 0,
+) -> dict[str, float]:
+    """Update ``network`` (starting at pi_old) in place; returns the final objective values."""
+    generator = torch.Generator().manual_seed(seed)
+    states = torch.as_tensor(data.states, dtype=torch.float32)
+    actions = torch.as_tensor(data.actions)
+    reference_log_prob = torch.as_tensor(data.log_prob, dtype=torch.float32)
+    kept = torch.as_tensor(retention_states, dtype=torch.float32)
+    with torch.no_grad():
+        kept_reference = network(kept)
+    optimiser = torch.optim.Adam(network.parameters(), lr=learning_rate)
+    n = states.shape[0]
+    objective = kl = torch.tensor(0.0)
+    for _ in range(epochs):
+        order = torch.randperm(n, generator=generator)
+        for i in range(0, n, batch_size):
+            batch = order[i : i + batch_size]
+            objective = clipped_objective(network.log_prob(states[batch], actions[batch]),
+                                          reference_log_prob[batch], clip)
+            kl = retention_kl(network, kept, kept_reference) if retention else torch.tensor(0.0)
+            loss = -objective + retention * kl
+            optimiser.zero_grad()
+            loss.backward()
+            optimiser.step()
+    return {"clip_objective": float(objective.detach()), "retention_kl": float(kl.detach())}

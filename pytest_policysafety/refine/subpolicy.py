@@ -1,0 +1,178 @@
+"""The sub-policy pi_c: trained with PPO from the states before each failure's saddle point.
+
+Its environment (:class:`StartsBeforeSaddle`) resets into a recorded failure: it picks a failure,
+replays it to a step in the window of ``window`` steps before the saddle step, and hands control
+to the learner there. Rewards are shaped by the spec (Algorithm 2: ``R + beta * phi``)::
+
+    r'_t = r_t + beta * (min(0, rho_t) - min(0, rho_{t-1})) / s
+
+with ``rho_t`` the spec's lowest robustness over the episode so far and ``s`` the start's
+robustness scale (the median violation of the spec's failures), so the shaping over an episode
+adds up to ``beta * min(0, rho) / s``: the paper's ``beta * phi_val`` in units of a typical
+violation when the episode violates the spec, nothing when it satisfies it. It is paid at the steps where the violation deepens, not
+every step, so ending an episode early never avoids it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from ..rollout import Simulator
+from ..spec import SafetySpec
+from ..trajectory import Trajectory
+from .replay import replay_to
+
+
+@dataclass(frozen=True)
+class Start:
+    """A failure to start from: its spec, the recorded trajectory and its saddle step."""
+
+    spec: SafetySpec
+    trajectory: Trajectory
+    saddle_step: int
+    fixtures: Mapping[str, Any] | None = None
+    scale: float = 1.0  # robustness unit of the shaping: a violation of -scale costs beta
+
+    def steps(self, window: int) -> range:
+        """Steps whose states precede the saddle point, at most ``window`` of them."""
+        return range(max(0, self.saddle_step - window), max(self.saddle_step, 1))
+
+
+class _Episode:
+    """Observations, actions and rewards of one episode, in preallocated arrays."""
+
+    def __init__(self, start: Start, steps: int, horizon: int, action_space: gym.Space) -> None:
+        record = start.trajectory
+        self.observations = np.empty((horizon + 1, *record.observations.shape[1:]), record.observations.dtype)
+        self.actions = np.empty((horizon, *(action_space.shape or ())), dtype=record.actions.dtype)
+        self.rewards = np.empty(horizon)
+        self.extras = {k: np.empty(horizon + 1) for k in record.extras}
+        self.observations[: steps + 1] = record.observations[: steps + 1]
+        self.actions[:steps] = record.actions[:steps]
+        self.rewards[:steps] = record.rewards[:steps]
+        for k, values in self.extras.items():
+            values[: steps + 1] = record.extras[k][: steps + 1]
+        self.t = steps
+        self.record = record
+
+    def append(self, obs: np.ndarray, action: Any, reward: float, extras: Mapping[str, float]) -> None:
+        self.actions[self.t] = action
+        self.rewards[self.t] = reward
+        self.t += 1
+        self.observations[self.t] = obs
+        for k, values in self.extras.items():
+            values[self.t] = extras[k]
+
+    def trajectory(self, terminated: bool = False, truncated: bool = False) -> Trajectory:
+        t = self.t
+        return Trajectory(self.observations[: t + 1], self.actions[:t], self.rewards[:t], self.record.params,
+                          terminated, truncated, self.record.seed,
+                          extras={k: v[: t + 1] for k, v in self.extras.items()}, channels=self.record.channels)
+
+
+class StartsBeforeSaddle(gym.Env):
+    """Episodes that begin just before a recorded failure's saddle point.
+
+    Observation and action spaces are those of the spec's environment. Each start's simulator is
+    made once; ``reset`` replays (checked bit for bit) and ``step`` shapes the reward as above.
+    """
+
+    metadata: dict[str, Any] = {"render_modes": []}
+
+    def __init__(self, starts: Sequence[Start], beta: float, window: int) -> None:
+        if not starts:
+            raise ValueError("no failures to start from")
+        self.starts = list(starts)
+        self.beta = float(beta)
+        self.window = int(window)
+        self._simulators: dict[int, Simulator] = {}
+        first = self._simulator(self.starts[0])
+        self.observation_space = first.env.observation_space
+        self.action_space = first.env.action_space
+        self._start: Start | None = None
+        self._episode: _Episode | None = None
+
+    def _simulator(self, start: Start) -> Simulator:
+        key = id(start.spec)
+        if key not in self._simulators:
+            spec = start.spec
+            self._simulators[key] = Simulator(spec.name, spec.env, spec.space, env_kwargs=spec.env_kwargs,
+                                              setup=spec.setup, horizon=spec.horizon)
+        return self._simulators[key]
+
+    def begin(self, start: Start, step: int) -> np.ndarray:
+        """Replay ``start`` to ``step`` and begin an episode there; returns the observation."""
+        simulator = self._simulator(start)
+        obs = replay_to(simulator, start.trajectory, step)
+        self._start = start
+        self._episode = _Episode(start, step, simulator.horizon, self.action_space)
+        self._penalty = min(0.0, start.spec.prefix_robustness(self._episode.trajectory(), start.fixtures)) / start.scale
+        return obs
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
+        super().reset(seed=seed)
+        start = self.starts[int(self.np_random.integers(len(self.starts)))]
+        steps = start.steps(self.window)
+        step = int(steps[int(self.np_random.integers(len(steps)))])
+        return self.begin(start, step), {}
+
+    def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict]:
+        assert self._start is not None and self._episode is not None, "reset first"
+        simulator = self._simulator(self._start)
+        obs, reward, terminated, truncated, info = simulator.env.step(action)
+        episode = self._episode
+        adapter = simulator.adapter
+        episode.append(obs, action, float(reward), adapter.extras(simulator.env) if adapter else {})
+        truncated = truncated or episode.t >= simulator.horizon
+        robustness = self._start.spec.prefix_robustness(episode.trajectory(terminated, truncated),
+                                                        self._start.fixtures)
+        penalty = min(0.0, robustness) / self._start.scale
+        shaped = float(reward) + self.beta * (penalty - self._penalty)
+        self._penalty = penalty
+        return obs, shaped, bool(terminated), bool(truncated), info
+
+    def episode(self) -> Trajectory:
+        """The current episode from step 0, replayed prefix included."""
+        assert self._episode is not None
+        return self._episode.trajectory()
+
+
+def train_subpolicy(env: StartsBeforeSaddle, steps: int, seed: int, *, init: Any = None) -> Any:
+    """Train pi_c with Stable-Baselines3 PPO on ``env`` for ``steps`` environment steps.
+
+    ``init``: a ``PolicyNetwork`` of pi_old whose weights (hidden layers, head, log std) start
+    pi_c's actor, or None for a fresh network of the same default shape. Returns the SB3 model.
+    """
+    import torch
+    from stable_baselines3 import PPO
+
+    torch.set_num_threads(1)
+    kwargs: dict[str, Any] = {}
+    if init is not None:
+        hidden = [m.out_features for m in init.body if isinstance(m, torch.nn.Linear)][:-1]
+        activation = next((type(m) for m in init.body if not isinstance(m, torch.nn.Linear)), torch.nn.Tanh)
+        kwargs["policy_kwargs"] = {"net_arch": {"pi": hidden, "vf": [64, 64]}, "activation_fn": activation}
+    model = PPO("MlpPolicy", env, seed=seed, device="cpu", verbose=0, n_steps=512, batch_size=64,
+                n_epochs=10, **kwargs)
+    if init is not None:
+        _copy_actor(init, model.policy)
+    model.learn(total_timesteps=steps)
+    return model
+
+
+def _copy_actor(network: Any, policy: Any) -> None:
+    import torch
+
+    source = [m for m in network.body if isinstance(m, torch.nn.Linear)]
+    target = [m for m in policy.mlp_extractor.policy_net if isinstance(m, torch.nn.Linear)] + [policy.action_net]
+    with torch.no_grad():
+        for s, t in zip(source, target, strict=True):
+            t.weight.copy_(s.weight)
+            t.bias.copy_(s.bias)
+        if hasattr(policy, "log_std") and network.log_std.numel():
+            policy.log_std.copy_(network.log_std)
