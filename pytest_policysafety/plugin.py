@@ -19,21 +19,46 @@ _OPTIONS = [
     ("--safety-seed", "safety_seed", "seed for every spec, overriding the specs' own", None),
     ("--safety-search", "safety_search", f"falsifier: {', '.join(SEARCH_NAMES)} (default bo)", SEARCH_NAMES),
     ("--safety-report", "safety_report", "write a JSON report of every spec to this path", None),
-    ("--refine-out", "refine_out", "where --refine writes the refined policy (default <name>.refined.<ext>)", None),
-    ("--refine-iterations", "refine_iterations", "refine and re-check at most this many times (default 3)", None),
-    ("--refine-steps", "refine_steps", "PPO steps for the sub-policy pi_c per iteration (default 20000)", None),
+    (
+        "--refine-out",
+        "refine_out",
+        "where --refine writes the refined policy (default <name>.refined.<ext>)",
+        None,
+    ),
+    (
+        "--refine-iterations",
+        "refine_iterations",
+        "refine and re-check at most this many times (default 3)",
+        None,
+    ),
+    (
+        "--refine-steps",
+        "refine_steps",
+        "PPO steps for the sub-policy pi_c per iteration (default 20000)",
+        None,
+    ),
     ("--refine-beta", "refine_beta", "weight of the spec penalty in pi_c's reward (default 10)", None),
 ]
 
 
 def pytest_addoption(parser: pytest.Parser) -> None:
     group = parser.getgroup("policysafety", "safety specs for RL policies (pytest-policysafety)")
-    group.addoption("--refine", action="store_true", default=False,
-                    help="refine a failing policy on its counterexamples and re-check it (ini: refine)")
+    group.addoption(
+        "--refine",
+        action="store_true",
+        default=False,
+        help="refine a failing policy on its counterexamples and re-check it (ini: refine)",
+    )
     parser.addini("refine", help="refine a failing policy (see --refine)", type="bool", default=False)
     for flag, ini, help_text, choices in _OPTIONS:
-        group.addoption(flag, dest=flag.lstrip("-").replace("-", "_"), default=None, choices=choices,
-                        metavar=None if choices else "VALUE", help=f"{help_text} (ini: {ini})")
+        group.addoption(
+            flag,
+            dest=flag.lstrip("-").replace("-", "_"),
+            default=None,
+            choices=choices,
+            metavar=None if choices else "VALUE",
+            help=f"{help_text} (ini: {ini})",
+        )
         parser.addini(ini, help=help_text, default="")
 
 

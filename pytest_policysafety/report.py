@@ -9,8 +9,9 @@ from pathlib import Path
 from typing import Any
 
 
-def write_report(path: Path, options: Any, records: Iterable[dict[str, Any]],
-                 refinement: dict[str, Any] | None = None) -> None:
+def write_report(
+    path: Path, options: Any, records: Iterable[dict[str, Any]], refinement: dict[str, Any] | None = None
+) -> None:
     """Write ``{"policy", "seed", "search", "specs": [...]}`` to ``path`` atomically, with a
     ``refinement`` section under ``--refine``.
 

@@ -36,7 +36,9 @@ class Options:
     refine_beta: float = 10.0
 
 
-def _number(config: pytest.Config, name: str, ini: str, minimum: float, kind: type = int) -> int | float | None:
+def _number(
+    config: pytest.Config, name: str, ini: str, minimum: float, kind: type = int
+) -> int | float | None:
     """The option ``--name`` (dest ``name``) or its ini key, as a ``kind`` >= ``minimum``."""
     option = "--" + name.replace("_", "-")
     value = config.getoption(name)

@@ -86,13 +86,17 @@ def _starts(groups: Sequence[SpecFailures]) -> list[Start]:
     return starts
 
 
-def _corrected_data(env: StartsBeforeSaddle, model: Any, settings: RefineSettings) -> tuple[CorrectionData, int]:
+def _corrected_data(
+    env: StartsBeforeSaddle, model: Any, settings: RefineSettings
+) -> tuple[CorrectionData, int]:
     """pi_c's rollouts from evenly spaced pre-saddle states; keeps those that satisfy the spec."""
     torch.manual_seed(settings.seed)
     states, actions, log_probs, kept = [], [], [], 0
     for start in env.starts:
         steps = start.steps(env.window)
-        picks = np.unique(np.linspace(steps.start, steps.stop - 1, settings.starts_per_failure).round().astype(int))
+        picks = np.unique(
+            np.linspace(steps.start, steps.stop - 1, settings.starts_per_failure).round().astype(int)
+        )
         for step in picks:
             obs = env.begin(start, int(step))
             visited = []
@@ -119,8 +123,9 @@ def _corrected_data(env: StartsBeforeSaddle, model: Any, settings: RefineSetting
 
 
 def _simulator(spec: SafetySpec) -> Simulator:
-    return Simulator(spec.name, spec.env, spec.space, env_kwargs=spec.env_kwargs, setup=spec.setup,
-                     horizon=spec.horizon)
+    return Simulator(
+        spec.name, spec.env, spec.space, env_kwargs=spec.env_kwargs, setup=spec.setup, horizon=spec.horizon
+    )
 
 
 def _nominal_params(spec: SafetySpec, simulator: Simulator) -> dict[str, Any]:
@@ -131,7 +136,9 @@ def _nominal_params(spec: SafetySpec, simulator: Simulator) -> dict[str, Any]:
     return {k: v for k, v in nominal.items() if k not in known}
 
 
-def nominal_states_and_reward(spec: SafetySpec, policy: Policy, rollouts: int, seed: int) -> tuple[np.ndarray, float]:
+def nominal_states_and_reward(
+    spec: SafetySpec, policy: Policy, rollouts: int, seed: int
+) -> tuple[np.ndarray, float]:
     """States visited (N, obs_dim) and mean return of ``rollouts`` nominal episodes of ``policy``."""
     simulator = _simulator(spec)
     actor = policy.bind(simulator.env.observation_space, simulator.env.action_space)
@@ -142,7 +149,9 @@ def nominal_states_and_reward(spec: SafetySpec, policy: Policy, rollouts: int, s
     return states, float(np.mean([t.total_reward for t in trajectories]))
 
 
-def refine_policy(policy: Policy, groups: Sequence[SpecFailures], settings: RefineSettings = RefineSettings()) -> Refinement:
+def refine_policy(
+    policy: Policy, groups: Sequence[SpecFailures], settings: RefineSettings = RefineSettings()
+) -> Refinement:
     """Train pi_c on every failure of every spec in ``groups``, then correct pi_old towards it.
 
     Returns pi_new in the same format as ``policy``; ``policy`` itself is not modified.
@@ -151,32 +160,60 @@ def refine_policy(policy: Policy, groups: Sequence[SpecFailures], settings: Refi
     torch.set_num_threads(1)
     starts = _starts(groups)
     env = StartsBeforeSaddle(starts, settings.beta, settings.window)
-    init = to_network(policy, env.action_space) if settings.init == "old" and isinstance(policy, MlpPolicy) else None
+    init = (
+        to_network(policy, env.action_space)
+        if settings.init == "old" and isinstance(policy, MlpPolicy)
+        else None
+    )
     model = train_subpolicy(env, settings.subpolicy_steps, settings.seed, init=init)
     data, kept = _corrected_data(env, model, settings)
     network = to_network(policy, env.action_space)
     stats: dict[str, float] = {}
     if kept:
-        retention_states = np.concatenate([
-            nominal_states_and_reward(g.spec, policy, settings.nominal_rollouts, settings.seed)[0] for g in groups])
-        stats = correct(network, data, retention_states, clip=settings.clip, learning_rate=settings.learning_rate,
-                        epochs=settings.epochs, retention=settings.retention, seed=settings.seed)
-    return Refinement(export(network, policy), len(starts), kept, int(data.states.shape[0]),
-                      settings.subpolicy_steps, time.perf_counter() - started, stats)
+        retention_states = np.concatenate(
+            [
+                nominal_states_and_reward(g.spec, policy, settings.nominal_rollouts, settings.seed)[0]
+                for g in groups
+            ]
+        )
+        stats = correct(
+            network,
+            data,
+            retention_states,
+            clip=settings.clip,
+            learning_rate=settings.learning_rate,
+            epochs=settings.epochs,
+            retention=settings.retention,
+            seed=settings.seed,
+        )
+    return Refinement(
+        export(network, policy),
+        len(starts),
+        kept,
+        int(data.states.shape[0]),
+        settings.subpolicy_steps,
+        time.perf_counter() - started,
+        stats,
+    )
 
 
-def paired_distance(spec: SafetySpec, old: Policy, new: Policy, failures: Sequence[Counterexample], rollouts: int,
-                    seed: int) -> float:
+def paired_distance(
+    spec: SafetySpec, old: Policy, new: Policy, failures: Sequence[Counterexample], rollouts: int, seed: int
+) -> float:
     """D_v(pi_old || pi_new) on ``rollouts`` uniform parameter draws plus every failure's own
     parameters and seed, each run by both policies."""
     simulator = _simulator(spec)
     spaces = (simulator.env.observation_space, simulator.env.action_space)
     old_actor, new_actor = old.bind(*spaces), new.bind(*spaces)
     rng = np.random.default_rng([seed, 0xD5])
-    cases = [(spec.space.to_params(spec.space.from_unit(rng.random(spec.space.dim))), spec.seed)
-             for _ in range(rollouts)]
+    cases = [
+        (spec.space.to_params(spec.space.from_unit(rng.random(spec.space.dim))), spec.seed)
+        for _ in range(rollouts)
+    ]
     cases += [(c.params, c.trajectory.seed) for c in failures]
-    pairs = [(simulator.rollout(old_actor, p, s).observations, simulator.rollout(new_actor, p, s).observations)
-             for p, s in cases]
+    pairs = [
+        (simulator.rollout(old_actor, p, s).observations, simulator.rollout(new_actor, p, s).observations)
+        for p, s in cases
+    ]
     simulator.close()
     return variation_distance(pairs)

@@ -78,8 +78,9 @@ def correct(
         order = torch.randperm(n, generator=generator)
         for i in range(0, n, batch_size):
             batch = order[i : i + batch_size]
-            objective = clipped_objective(network.log_prob(states[batch], actions[batch]),
-                                          reference_log_prob[batch], clip)
+            objective = clipped_objective(
+                network.log_prob(states[batch], actions[batch]), reference_log_prob[batch], clip
+            )
             kl = retention_kl(network, kept, kept_reference) if retention else torch.tensor(0.0)
             loss = -objective + retention * kl
             optimiser.zero_grad()

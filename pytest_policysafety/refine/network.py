@@ -16,8 +16,12 @@ from torch import nn
 from ..policies import MlpPolicy, Policy, TorchScriptPolicy
 
 _TORCH_ACTIVATIONS = {
-    "Tanh": nn.Tanh, "ReLU": nn.ReLU, "ELU": nn.ELU, "LeakyReLU": nn.LeakyReLU,
-    "Sigmoid": nn.Sigmoid, "Identity": nn.Identity,
+    "Tanh": nn.Tanh,
+    "ReLU": nn.ReLU,
+    "ELU": nn.ELU,
+    "LeakyReLU": nn.LeakyReLU,
+    "Sigmoid": nn.Sigmoid,
+    "Identity": nn.Identity,
 }
 #: log std of the Gaussian used for a continuous TorchScript policy without a ``log_std``.
 DEFAULT_LOG_STD = 0.0
@@ -69,16 +73,25 @@ def to_network(policy: Policy, action_space: gym.Space) -> PolicyNetwork:
             layers.append(linear)
             if i < len(policy.layers) - 1:
                 layers.append(_TORCH_ACTIVATIONS[policy.activation]())
-        log_std = None if discrete else torch.from_numpy(
-            policy.log_std if policy.log_std is not None
-            else np.full(policy.out_dim, DEFAULT_LOG_STD, dtype=np.float32))
+        log_std = (
+            None
+            if discrete
+            else torch.from_numpy(
+                policy.log_std
+                if policy.log_std is not None
+                else np.full(policy.out_dim, DEFAULT_LOG_STD, dtype=np.float32)
+            )
+        )
         return PolicyNetwork(nn.Sequential(*layers), discrete, log_std)
     module = torch.jit.load(io.BytesIO(_torchscript_bytes(policy)), map_location="cpu")
     log_std = None
     if not discrete:
         named = dict(module.named_parameters())
-        log_std = named["log_std"].detach().clone() if "log_std" in named else torch.full(
-            (int(np.prod(action_space.shape)),), DEFAULT_LOG_STD)
+        log_std = (
+            named["log_std"].detach().clone()
+            if "log_std" in named
+            else torch.full((int(np.prod(action_space.shape)),), DEFAULT_LOG_STD)
+        )
     return PolicyNetwork(module, discrete, log_std)
 
 
@@ -104,8 +117,13 @@ def export(network: PolicyNetwork, original: Policy) -> Policy:
     """The refined policy as the same kind of object as ``original`` (not yet saved)."""
     if isinstance(original, MlpPolicy):
         linears = [m for m in network.body if isinstance(m, nn.Linear)]
-        layers = [(m.weight.detach().numpy().astype(np.float32).copy(),
-                   m.bias.detach().numpy().astype(np.float32).copy()) for m in linears]
+        layers = [
+            (
+                m.weight.detach().numpy().astype(np.float32).copy(),
+                m.bias.detach().numpy().astype(np.float32).copy(),
+            )
+            for m in linears
+        ]
         return MlpPolicy(original.path, original.format, layers, original.activation, original.log_std)
     return TorchScriptPolicy(original.path, network.body)
 
@@ -127,8 +145,11 @@ def save(policy: Policy, original_path: str | Path, out: str | Path) -> Path:
     with zipfile.ZipFile(original_path) as archive:
         members = {info: archive.read(info.filename) for info in archive.infolist()}
         state = torch.load(io.BytesIO(archive.read("policy.pth")), map_location="cpu", weights_only=True)
-    hidden = sorted(int(k.split(".")[2]) for k in state if k.startswith("mlp_extractor.policy_net.")
-                    and k.endswith(".weight"))
+    hidden = sorted(
+        int(k.split(".")[2])
+        for k in state
+        if k.startswith("mlp_extractor.policy_net.") and k.endswith(".weight")
+    )
     names = [f"mlp_extractor.policy_net.{i}" for i in hidden] + ["action_net"]
     for name, (w, b) in zip(names, policy.layers, strict=True):
         state[f"{name}.weight"] = torch.from_numpy(w.copy())

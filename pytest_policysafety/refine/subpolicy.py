@@ -70,9 +70,17 @@ class _Episode:
 
     def trajectory(self, terminated: bool = False, truncated: bool = False) -> Trajectory:
         t = self.t
-        return Trajectory(self.observations[: t + 1], self.actions[:t], self.rewards[:t], self.record.params,
-                          terminated, truncated, self.record.seed,
-                          extras={k: v[: t + 1] for k, v in self.extras.items()}, channels=self.record.channels)
+        return Trajectory(
+            self.observations[: t + 1],
+            self.actions[:t],
+            self.rewards[:t],
+            self.record.params,
+            terminated,
+            truncated,
+            self.record.seed,
+            extras={k: v[: t + 1] for k, v in self.extras.items()},
+            channels=self.record.channels,
+        )
 
 
 class StartsBeforeSaddle(gym.Env):
@@ -101,8 +109,14 @@ class StartsBeforeSaddle(gym.Env):
         key = id(start.spec)
         if key not in self._simulators:
             spec = start.spec
-            self._simulators[key] = Simulator(spec.name, spec.env, spec.space, env_kwargs=spec.env_kwargs,
-                                              setup=spec.setup, horizon=spec.horizon)
+            self._simulators[key] = Simulator(
+                spec.name,
+                spec.env,
+                spec.space,
+                env_kwargs=spec.env_kwargs,
+                setup=spec.setup,
+                horizon=spec.horizon,
+            )
         return self._simulators[key]
 
     def begin(self, start: Start, step: int) -> np.ndarray:
@@ -111,7 +125,9 @@ class StartsBeforeSaddle(gym.Env):
         obs = replay_to(simulator, start.trajectory, step)
         self._start = start
         self._episode = _Episode(start, step, simulator.horizon, self.action_space)
-        self._penalty = min(0.0, start.spec.prefix_robustness(self._episode.trajectory(), start.fixtures)) / start.scale
+        self._penalty = (
+            min(0.0, start.spec.prefix_robustness(self._episode.trajectory(), start.fixtures)) / start.scale
+        )
         return obs
 
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
@@ -129,8 +145,9 @@ class StartsBeforeSaddle(gym.Env):
         adapter = simulator.adapter
         episode.append(obs, action, float(reward), adapter.extras(simulator.env) if adapter else {})
         truncated = truncated or episode.t >= simulator.horizon
-        robustness = self._start.spec.prefix_robustness(episode.trajectory(terminated, truncated),
-                                                        self._start.fixtures)
+        robustness = self._start.spec.prefix_robustness(
+            episode.trajectory(terminated, truncated), self._start.fixtures
+        )
         penalty = min(0.0, robustness) / self._start.scale
         shaped = float(reward) + self.beta * (penalty - self._penalty)
         self._penalty = penalty
@@ -157,8 +174,17 @@ def train_subpolicy(env: StartsBeforeSaddle, steps: int, seed: int, *, init: Any
         hidden = [m.out_features for m in init.body if isinstance(m, torch.nn.Linear)][:-1]
         activation = next((type(m) for m in init.body if not isinstance(m, torch.nn.Linear)), torch.nn.Tanh)
         kwargs["policy_kwargs"] = {"net_arch": {"pi": hidden, "vf": [64, 64]}, "activation_fn": activation}
-    model = PPO("MlpPolicy", env, seed=seed, device="cpu", verbose=0, n_steps=512, batch_size=64,
-                n_epochs=10, **kwargs)
+    model = PPO(
+        "MlpPolicy",
+        env,
+        seed=seed,
+        device="cpu",
+        verbose=0,
+        n_steps=512,
+        batch_size=64,
+        n_epochs=10,
+        **kwargs,
+    )
     if init is not None:
         _copy_actor(init, model.policy)
     model.learn(total_timesteps=steps)
@@ -169,7 +195,9 @@ def _copy_actor(network: Any, policy: Any) -> None:
     import torch
 
     source = [m for m in network.body if isinstance(m, torch.nn.Linear)]
-    target = [m for m in policy.mlp_extractor.policy_net if isinstance(m, torch.nn.Linear)] + [policy.action_net]
+    target = [m for m in policy.mlp_extractor.policy_net if isinstance(m, torch.nn.Linear)] + [
+        policy.action_net
+    ]
     with torch.no_grad():
         for s, t in zip(source, target, strict=True):
             t.weight.copy_(s.weight)

@@ -1,0 +1,161 @@
+"""Refinement parts on CartPole and one real end-to-end refinement through pytest --refine."""
+
+import hashlib
+import json
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from pytest_policysafety import find_counterexamples, load_policy, safety_spec
+from pytest_policysafety.refine.correction import clipped_objective
+from pytest_policysafety.refine.distance import trajectory_distance, variation_distance
+from pytest_policysafety.refine.network import export, save, to_network
+from pytest_policysafety.refine.replay import ReplayMismatch, replay_to
+from pytest_policysafety.rollout import Simulator
+
+HEAVY = {
+    "masspole": (0.05, 0.25),
+    "length": (0.4, 0.75),
+    "force_mag": (7.0, 12.0),
+    "state": [(-0.05, 0.05)] * 4,
+}
+
+
+@safety_spec(env="CartPole-v1", bounds=HEAVY, budget=30, shrink_budget=5)
+def upright(trajectory):
+    return 0.2 - np.abs(trajectory.signal("theta")).max()
+
+
+@pytest.fixture(scope="module")
+def failures(cartpole_policy):
+    result = find_counterexamples(upright.safety_spec, cartpole_policy, seed=0)
+    assert result.counterexamples and all(c.saddle_step for c in result.counterexamples)
+    return result.counterexamples
+
+
+def simulator():
+    spec = upright.safety_spec
+    return Simulator(spec.name, spec.env, spec.space)
+
+
+def test_replay_reaches_the_recorded_state_bit_for_bit(failures):
+    failure = failures[0]
+    sim = simulator()
+    steps = failure.saddle_step - 1
+    obs = replay_to(sim, failure.trajectory, steps)
+    assert np.array_equal(obs, failure.trajectory.observations[steps])
+    # the environment really is in that state: one more recorded action gives the next observation
+    assert np.array_equal(
+        sim.env.step(failure.trajectory.actions[steps])[0], failure.trajectory.observations[steps + 1]
+    )
+
+
+def test_replay_of_a_tampered_record_is_refused(failures):
+    trajectory = failures[0].trajectory
+    tampered = trajectory.observations.copy()
+    tampered[3, 0] += 1e-3
+    from dataclasses import replace
+
+    with pytest.raises(ReplayMismatch, match="step 3"):
+        replay_to(simulator(), replace(trajectory, observations=tampered), 5)
+
+
+def test_clipped_objective_pulls_towards_the_reference_action_and_stops_at_the_clip():
+    logits = torch.zeros(1, 2, requires_grad=True)  # pi_theta(a=1 | s) = 0.5
+    reference = torch.log(torch.tensor([0.4]))  # pi_c(a=1 | s) = 0.4: r = 1.25 > 1 + 0.2
+    log_prob = torch.distributions.Categorical(logits=logits).log_prob(torch.tensor([1]))
+    clipped_objective(log_prob, reference, clip=0.2).backward()
+    assert torch.all(logits.grad == 0)  # past the clip: no gradient
+
+    logits = torch.zeros(1, 2, requires_grad=True)
+    reference = torch.log(torch.tensor([0.9]))  # r = 0.56: inside, pull towards a = 1
+    log_prob = torch.distributions.Categorical(logits=logits).log_prob(torch.tensor([1]))
+    (-clipped_objective(log_prob, reference, clip=0.2)).backward()
+    assert logits.grad[0, 1] < 0 < logits.grad[0, 0]  # gradient descent raises the logit of a = 1
+
+
+def test_variation_distance_is_equation_6():
+    a = np.zeros((3, 2))
+    b = np.array([[0.0, 0.0], [3.0, 4.0]])  # shorter: its last state is repeated
+    assert trajectory_distance(a, b) == pytest.approx(np.sqrt(25 + 25))
+    assert variation_distance([(a, a), (a, b)]) == pytest.approx(np.sqrt(50) / 2)
+
+
+def test_network_roundtrip_keeps_actions_and_saving_never_touches_the_input(
+    cartpole_policy, cartpole_policy_path, tmp_path
+):
+    env = gym.make("CartPole-v1")
+    network = to_network(cartpole_policy, env.action_space)
+    observations = np.random.default_rng(0).uniform(-1, 1, size=(200, 4)).astype(np.float32)
+    np.testing.assert_allclose(network.act(observations), cartpole_policy.forward(observations), atol=1e-5)
+    with torch.no_grad():
+        network.body[-1].bias += torch.tensor([100.0, -100.0])  # now always pushes left
+    digest = hashlib.sha256(cartpole_policy_path.read_bytes()).hexdigest()
+    out = save(export(network, cartpole_policy), cartpole_policy_path, tmp_path / "refined.zip")
+    assert hashlib.sha256(cartpole_policy_path.read_bytes()).hexdigest() == digest
+    np.testing.assert_allclose(load_policy(out).forward(observations), network.act(observations), atol=1e-5)
+    reloaded = load_policy(out).bind(env.observation_space, env.action_space)
+    assert {reloaded(o) for o in observations} == {0}
+    from stable_baselines3 import PPO
+
+    assert PPO.load(out, device="cpu").predict(observations[0], deterministic=True)[0] == 0
+    with pytest.raises(ValueError, match="overwrite"):
+        save(export(network, cartpole_policy), cartpole_policy_path, cartpole_policy_path)
+
+
+@pytest.mark.filterwarnings("ignore:`torch.jit:DeprecationWarning")
+def test_torchscript_policy_is_saved_back_as_torchscript(cartpole_policy, tmp_path):
+    env = gym.make("CartPole-v1")
+    module = to_network(cartpole_policy, env.action_space).body
+    path = tmp_path / "policy.pt"
+    torch.jit.trace(module, torch.zeros(1, 4)).save(str(path))
+    scripted = load_policy(path)
+    network = to_network(scripted, env.action_space)
+    out = save(export(network, scripted), path, tmp_path / "policy.refined.pt")
+    again = load_policy(out)
+    assert again.format == "torchscript"
+    observations = np.random.default_rng(1).uniform(-1, 1, size=(50, 4)).astype(np.float32)
+    np.testing.assert_allclose(again.forward(observations), scripted.forward(observations), atol=1e-6)
+
+
+REFINE_SPEC = """
+import numpy as np
+from pytest_policysafety import safety_spec
+
+@safety_spec(env="CartPole-v1", bounds={"masspole": (0.05, 0.25), "length": (0.4, 0.75),
+             "force_mag": (7.0, 12.0), "state": [(-0.05, 0.05)] * 4}, budget=40, shrink_budget=5)
+def test_heavy_pole(trajectory):
+    return 0.2 - np.abs(trajectory.signal("theta")).max()
+"""
+
+
+def test_refine_removes_a_real_failure_and_the_refined_policy_passes_on_its_own(
+    pytester, cartpole_policy_path
+):
+    policy = pytester.path / "cartpole.zip"
+    policy.write_bytes(cartpole_policy_path.read_bytes())
+    digest = hashlib.sha256(policy.read_bytes()).hexdigest()
+    pytester.makepyfile(test_lander=REFINE_SPEC)
+    result = pytester.runpytest(
+        f"--policy={policy}", "--refine", "--refine-steps=8000", "--safety-report=r.json"
+    )
+    result.stdout.fnmatch_lines(
+        [
+            "*policysafety refinement*",
+            "*the refined policy passes every spec*",
+            "*test_heavy_pole*-> 0*",
+            "*refined policy (iteration 1 of 1) written to*cartpole.refined.zip",
+        ]
+    )
+    assert result.ret == pytest.ExitCode.OK  # the final policy's result
+    assert hashlib.sha256(policy.read_bytes()).hexdigest() == digest
+    section = json.loads((pytester.path / "r.json").read_text())["refinement"]
+    spec = section["specs"][0]
+    assert spec["before"]["failing_evaluations"] > 0 and spec["after"]["failing_evaluations"] == 0
+    assert spec["after"]["seed"] != spec["before"]["seed"]  # re-checked with a fresh falsifier seed
+    assert spec["after"]["nominal_reward"] >= 0.95 * spec["before"]["nominal_reward"]
+    # the refined policy loads back with --policy and passes on its own, with yet another seed
+    again = pytester.runpytest(f"--policy={section['output']}", "--safety-seed=77")
+    again.assert_outcomes(passed=1)
