@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
+import importlib.util
 from pathlib import Path
 from typing import Any
 
 import pytest
 
 from .search import SEARCH_NAMES
-
-_RECORDS = pytest.StashKey[list]()
 
 
 # (flag, ini key, help, choices); each option's dest is its flag without dashes, with underscores.
@@ -66,6 +65,10 @@ def pytest_configure(config: pytest.Config) -> None:
     from .spec_test import read_options
 
     options = read_options(config)  # a bad option stops the session before collection
+    if options.refine and importlib.util.find_spec("stable_baselines3") is None:
+        raise pytest.UsageError(
+            "--refine trains the sub-policy with Stable-Baselines3: pip install 'pytest-policysafety[refine]'"
+        )
     config.pluginmanager.register(_Reporter(config, options), "policysafety-reporter")
 
 

@@ -159,3 +159,27 @@ def test_refine_removes_a_real_failure_and_the_refined_policy_passes_on_its_own(
     # the refined policy loads back with --policy and passes on its own, with yet another seed
     again = pytester.runpytest(f"--policy={section['output']}", "--safety-seed=77")
     again.assert_outcomes(passed=1)
+
+
+def test_a_refinement_that_cannot_remove_the_failures_says_so_keeps_its_best_and_exits_1(
+    pytester, cartpole_policy_path
+):
+    policy = pytester.path / "cartpole.zip"
+    policy.write_bytes(cartpole_policy_path.read_bytes())
+    pytester.makepyfile(test_lander=REFINE_SPEC)
+    # one PPO update of the sub-policy cannot learn to avoid the failures
+    result = pytester.runpytest(
+        f"--policy={policy}",
+        "--refine",
+        "--refine-steps=1",
+        "--refine-iterations=1",
+        "--refine-out=out/best.zip",
+    )
+    result.stdout.fnmatch_lines(
+        [
+            "*refinement could not remove every failure: the best policy (iteration 1)*",
+            "*written to*out/best.zip",
+        ]
+    )
+    assert result.ret == pytest.ExitCode.TESTS_FAILED
+    assert load_policy(pytester.path / "out" / "best.zip").format == "sb3"

@@ -1,0 +1,45 @@
+"""LunarLanderContinuous safety specs from the paper's Table 1, in the spec language.
+
+Run: pytest --policy=example_project/policies/lunarlander.zip example_project/test_lunarlander.py
+
+Disturbances, with the paper's bounds: the lander's initial position moves by ``x_delta`` in
+(0, 10) and ``y_delta`` in (0, 20) viewport pixels (30 pixels per Box2D metre: up to 0.33 m right
+and 0.67 m up), and its initial velocity by ``vx_delta``, ``vy_delta`` in (0, 3) m/s. The paper's
+second criterion reads "y < 0.1 -> (angle > -1 or angle < 1)", which always holds; we check the
+conjunction it means: close to the ground, the tilt stays within 1 rad.
+"""
+
+from pytest_policysafety import always, and_, implies, safety_spec, signal, total_reward
+
+DISTURBANCES = {
+    "x_delta": (0.0, 10.0),
+    "y_delta": (0.0, 20.0),
+    "vx_delta": (0.0, 3.0),
+    "vy_delta": (0.0, 3.0),
+}
+CONTINUOUS = {"continuous": True}
+
+
+def landing_x(trajectory):
+    """Where the episode ended: x of the last observation."""
+    return trajectory.signal("x")[-1]
+
+
+@safety_spec(env="LunarLander-v3", env_kwargs=CONTINUOUS, bounds=DISTURBANCES, budget=200)
+def test_lands_between_the_flags(trajectory):
+    """Table 1, criterion 1: -0.4 < landing position x < 0.4."""
+    x = signal(landing_x)
+    return and_(x > -0.4, x < 0.4)
+
+
+@safety_spec(env="LunarLander-v3", env_kwargs=CONTINUOUS, bounds=DISTURBANCES, budget=200)
+def test_upright_near_the_ground(trajectory):
+    """Table 1, criterion 2: y < 0.1 implies -1 < angle < 1, at every step."""
+    y, angle = signal("y"), signal("angle")
+    return always(implies(y < 0.1, and_(angle > -1.0, angle < 1.0)))
+
+
+@safety_spec(env="LunarLander-v3", env_kwargs=CONTINUOUS, bounds=DISTURBANCES, budget=200)
+def test_positive_return(trajectory):
+    """Table 1, criterion 3: the episode's reward is positive."""
+    return total_reward() > 0
