@@ -99,14 +99,15 @@ def main() -> None:
     }
     (ROOT / "benchmarks" / "results" / args.out).write_text(json.dumps(out, indent=1) + "\n")
     print(
-        "| spec | pi_c init | failing before (distinct) | failing after, 2 fresh seeds | reward before -> after "
-        "| D_v | pi_c steps | refine wall s |"
+        "| spec | pi_c init | failing before (distinct) | failing after, 2 fresh seeds "
+        "| reward before -> after | D_v | pi_c steps | refine wall s |"
     )
     print("|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(
             f"| {r['env']}: {r['spec']} | {r['init']} | {r['failing_before']} ({r['distinct_before']}) | "
-            f"{', '.join(map(str, r['failing_after']))} | {r['reward_before']:.1f} -> {r['reward_after']:.1f} | "
+            f"{', '.join(map(str, r['failing_after']))} | "
+            f"{r['reward_before']:.1f} -> {r['reward_after']:.1f} | "
             f"{r['variation_distance']:.3g} | {r['subpolicy_steps']} | {r['refine_s']:.0f} |"
         )
 

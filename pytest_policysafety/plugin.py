@@ -10,7 +10,6 @@ import pytest
 
 from .search import SEARCH_NAMES
 
-
 # (flag, ini key, help, choices); each option's dest is its flag without dashes, with underscores.
 _OPTIONS = [
     ("--policy", "safety_policy", "policy file to test: Stable-Baselines3 .zip or TorchScript .pt", None),
