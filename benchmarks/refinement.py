@@ -1,10 +1,10 @@
 """Refinement evidence: failures before and after, reward, variation distance, cost.
 
-For each example spec that the shipped policy fails: falsify (BO, the spec's budget), refine with
-``--init`` (pi_c from pi_old's weights, or fresh), then re-check the refined policy with two
-fresh falsifier seeds (not only the old counterexamples).
+For each example spec that the shipped policy fails: falsify (BO, the spec's budget), refine as
+``pytest --refine`` does (up to ``--iterations`` rounds of refine and re-check, pi_c from pi_old's
+weights or fresh), then check the best policy again with two more fresh falsifier seeds.
 
-    python benchmarks/refinement.py cartpole pendulum --init old fresh --steps 20000
+    python benchmarks/refinement.py cartpole pendulum --init old fresh --steps 20000 --iterations 3
 
 Writes ``benchmarks/results/refinement.json`` and prints a Markdown table.
 """
@@ -12,51 +12,42 @@ Writes ``benchmarks/results/refinement.json`` and prints a Markdown table.
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
-import time
 from datetime import date
-from pathlib import Path
+
+from examples import ROOT, example_module, example_policy_path
 
 from pytest_policysafety import find_counterexamples, load_policy
 from pytest_policysafety.refine.algorithm import (
     RefineSettings,
-    SpecFailures,
+    SpecRun,
     nominal_states_and_reward,
     paired_distance,
-    refine_policy,
+    refine_until_safe,
 )
 
-ROOT = Path(__file__).resolve().parent.parent
 SPECS = {
     "cartpole": "test_pole_upright_with_heavier_pole",
     "pendulum": "test_swing_up_costs_at_most_300",
     "lunarlander": "test_lands_between_the_flags",
     "bipedalwalker": "test_hull_angle_stays_in_range",
 }
-RECHECK_SEEDS = (1000, 2000)
+RECHECK_SEEDS = (5000, 6000)  # fresh seeds, none used by the refinement's own re-checks
 
 
 def load_spec(env: str):
-    path = ROOT / "example_project" / f"test_{env}.py"
-    module_spec = importlib.util.spec_from_file_location(f"example_{env}", path)
-    module = importlib.util.module_from_spec(module_spec)
-    module_spec.loader.exec_module(module)
-    return getattr(module, SPECS[env]).safety_spec
+    return getattr(example_module(env), SPECS[env]).safety_spec
 
 
-def run(env: str, init: str, steps: int, beta: float) -> dict:
+def run(env: str, init: str, steps: int, beta: float, iterations: int) -> dict:
     spec = load_spec(env)
-    policy = load_policy(ROOT / "example_project" / "policies" / f"{env}.zip")
+    policy = load_policy(example_policy_path(env))
     before = find_counterexamples(spec, policy)
-    started = time.perf_counter()
-    refined = refine_policy(
-        policy,
-        [SpecFailures(spec, before.failures)],
-        RefineSettings(subpolicy_steps=steps, init=init, beta=beta, seed=1),
+    settings = RefineSettings(subpolicy_steps=steps, init=init, beta=beta)
+    outcome = refine_until_safe(
+        policy, [SpecRun(env, spec, before, None, spec.budget, spec.seed)], settings, iterations
     )
-    refine_s = time.perf_counter() - started
-    after = [find_counterexamples(spec, refined.policy, seed=s) for s in RECHECK_SEEDS]
+    final = [find_counterexamples(spec, outcome.policy, seed=s) for s in RECHECK_SEEDS]
     return {
         "env": env,
         "spec": spec.name,
@@ -64,16 +55,18 @@ def run(env: str, init: str, steps: int, beta: float) -> dict:
         "subpolicy_steps": steps,
         "beta": beta,
         "budget": spec.budget,
+        "iterations_run": len(outcome.iterations),
+        "best_iteration": outcome.best_iteration,
         "failing_before": len(before.failures),
         "distinct_before": len(before.counterexamples),
-        "failing_after": [len(a.failures) for a in after],
-        "distinct_after": [len(a.counterexamples) for a in after],
+        "failing_per_iteration": [r["failing_evaluations"] for r in outcome.iterations],
+        "failing_after": [len(a.failures) for a in final],
+        "distinct_after": [len(a.counterexamples) for a in final],
         "reward_before": nominal_states_and_reward(spec, policy, 20, 0)[1],
-        "reward_after": nominal_states_and_reward(spec, refined.policy, 20, 0)[1],
-        "variation_distance": paired_distance(spec, policy, refined.policy, before.failures, 100, 0),
-        "corrected_trajectories": refined.corrected_trajectories,
-        "corrected_states": refined.corrected_states,
-        "refine_s": refine_s,
+        "reward_after": nominal_states_and_reward(spec, outcome.policy, 20, 0)[1],
+        "variation_distance": paired_distance(spec, policy, outcome.policy, before.failures, 100, 0),
+        "corrected_states": [r["corrected_states"] for r in outcome.iterations],
+        "refine_s": outcome.wall_s,
     }
 
 
@@ -83,29 +76,32 @@ def main() -> None:
     parser.add_argument("--init", nargs="+", default=["old"], choices=["old", "fresh"])
     parser.add_argument("--steps", type=int, default=20_000)
     parser.add_argument("--beta", type=float, default=10.0)
+    parser.add_argument("--iterations", type=int, default=3)
     parser.add_argument("--out", default="refinement.json")
     args = parser.parse_args()
     rows = []
     for env in args.envs:
         for init in args.init:
-            rows.append(run(env, init, args.steps, args.beta))
+            rows.append(run(env, init, args.steps, args.beta, args.iterations))
             print(json.dumps(rows[-1]), flush=True)
     out = {
         "date": date.today().isoformat(),
         "command": f"python benchmarks/refinement.py {' '.join(args.envs)} --init {' '.join(args.init)} "
-        f"--steps {args.steps} --beta {args.beta:g}",
+        f"--steps {args.steps} --beta {args.beta:g} --iterations {args.iterations}",
         "recheck_seeds": RECHECK_SEEDS,
         "results": rows,
     }
     (ROOT / "benchmarks" / "results" / args.out).write_text(json.dumps(out, indent=1) + "\n")
     print(
-        "| spec | pi_c init | failing before (distinct) | failing after, 2 fresh seeds "
-        "| reward before -> after | D_v | pi_c steps | refine wall s |"
+        "| spec | pi_c init | failing before (distinct) | re-check failing per iteration "
+        "| best policy failing, 2 more fresh seeds | reward before -> after | D_v | pi_c steps per iteration "
+        "| refine wall s |"
     )
-    print("|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(
             f"| {r['env']}: {r['spec']} | {r['init']} | {r['failing_before']} ({r['distinct_before']}) | "
+            f"{', '.join(map(str, r['failing_per_iteration']))} | "
             f"{', '.join(map(str, r['failing_after']))} | "
             f"{r['reward_before']:.1f} -> {r['reward_after']:.1f} | "
             f"{r['variation_distance']:.3g} | {r['subpolicy_steps']} | {r['refine_s']:.0f} |"

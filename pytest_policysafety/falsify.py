@@ -62,9 +62,7 @@ def find_counterexamples(
     budget = spec.budget if budget is None else int(budget)
     seed = spec.seed if seed is None else int(seed)
     space = spec.space
-    simulator = Simulator(
-        spec.name, spec.env, space, env_kwargs=spec.env_kwargs, setup=spec.setup, horizon=spec.horizon
-    )
+    simulator = spec.simulator()
     actor = _bind(spec, policy, simulator)
     result = SpecResult(spec.name, search, seed, budget, simulator.horizon, spec.distinct_radius)
     regions = FailureRegions(space.dim, spec.distinct_radius)
@@ -164,9 +162,7 @@ def replay(
     x = spec.space.to_vector(params)
     if not spec.space.contains(x):
         raise SpecError(spec.name, f"params {dict(params)} lie outside the bounds")
-    simulator = Simulator(
-        spec.name, spec.env, spec.space, env_kwargs=spec.env_kwargs, setup=spec.setup, horizon=spec.horizon
-    )
+    simulator = spec.simulator()
     try:
         trajectory = simulator.rollout(
             _bind(spec, policy, simulator), spec.space.to_params(x), spec.seed if seed is None else int(seed)

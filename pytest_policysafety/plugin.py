@@ -36,6 +36,9 @@ _OPTIONS = [
         None,
     ),
     ("--refine-beta", "refine_beta", "weight of the spec penalty in pi_c's reward (default 10)", None),
+    ("--refine-clip", "refine_clip", "clip epsilon of the correction's PPO objective (default 0.2)", None),
+    ("--refine-lr", "refine_lr", "learning rate of the correction (default 0.001)", None),
+    ("--refine-epochs", "refine_epochs", "epochs of the correction (default 30)", None),
 ]
 
 
@@ -61,21 +64,23 @@ def pytest_addoption(parser: pytest.Parser) -> None:
 
 
 def pytest_configure(config: pytest.Config) -> None:
-    from .spec_test import read_options
+    from .options import read_options
 
     options = read_options(config)  # a bad option stops the session before collection
     if options.refine and importlib.util.find_spec("stable_baselines3") is None:
         raise pytest.UsageError(
             "--refine trains the sub-policy with Stable-Baselines3: pip install 'pytest-policysafety[refine]'"
         )
+    if options.refine and (config.getoption("numprocesses", None) or hasattr(config, "workerinput")):
+        raise pytest.UsageError("--refine runs in one process (it needs every failure trajectory): drop -n")
     config.pluginmanager.register(_Reporter(config, options), "policysafety-reporter")
 
 
 @pytest.fixture(scope="session")
 def safety_policy(pytestconfig: pytest.Config) -> Any:
     """The policy under test, loaded once per session from ``--policy``."""
+    from .options import read_options
     from .policies import load_policy
-    from .spec_test import read_options
 
     path = read_options(pytestconfig).policy
     if path is None:
@@ -91,7 +96,9 @@ def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo) -> Any:
 
         result = item.stash.get(RESULT_KEY, None)
         if result is not None:
-            record = {"nodeid": item.nodeid, **result.to_json()}
+            from .result import passed_summary
+
+            record = {"nodeid": item.nodeid, **result.to_json(), "summary": passed_summary(result)}
             report.policysafety = record  # travels to the xdist controller with the report
             for key in ("evaluations", "failing_evaluations", "distinct_counterexamples"):
                 report.user_properties.append((f"policysafety_{key}", record[key]))
@@ -102,13 +109,7 @@ def pytest_report_teststatus(report: pytest.TestReport, config: pytest.Config) -
     record = getattr(report, "policysafety", None)
     if record is None or report.when != "call" or not report.passed:
         return None
-    lowest = min(
-        ((k, v) for e in record["history"] for k, v in e["robustness"].items()),
-        key=lambda p: p[1],
-        default=None,
-    )
-    low = f", lowest robustness {lowest[1]:.4g} ({lowest[0]})" if lowest else ""
-    return "passed", ".", f"PASSED ({record['evaluations']} rollouts{low})"
+    return "passed", ".", f"PASSED ({record['summary']})"
 
 
 class _Reporter:
@@ -123,10 +124,20 @@ class _Reporter:
     @pytest.hookimpl(wrapper=True)
     def pytest_runtestloop(self, session: pytest.Session) -> Any:
         result = yield
-        if self.options.refine and not hasattr(self.config, "workerinput") and not session.shouldfail:
+        if self.options.refine:
             from .refine.session import refine_session
 
-            self.refinement = refine_session(session, self.options)
+            if session.shouldfail or session.shouldstop:
+                self.refinement = {
+                    "passed": False,
+                    "iterations": [],
+                    "message": ("refinement skipped: the session stopped early (-x or --maxfail)"),
+                }
+            else:
+                from .refine.algorithm import global_state_kept
+
+                with global_state_kept():
+                    self.refinement = refine_session(session, self.options)
         return result
 
     def pytest_runtest_logreport(self, report: pytest.TestReport) -> None:
@@ -138,23 +149,15 @@ class _Reporter:
         if hasattr(self.config, "workerinput"):
             return
         if self.refinement is not None:
-            self._refined_exit_status(session)
+            from .refine.session import exit_status
+
+            reporter = self.config.pluginmanager.getplugin("terminalreporter")
+            failed = reporter.stats.get("failed", []) if reporter else []
+            session.exitstatus = exit_status(self.refinement, session.exitstatus, [r.nodeid for r in failed])
         if self.options.report:
             from .report import write_report
 
             write_report(Path(self.options.report), self.options, self.records, self.refinement)
-
-    def _refined_exit_status(self, session: pytest.Session) -> None:
-        """Under --refine the exit status is the final policy's: 0 when the refined policy passes
-        every re-checked spec and no other test failed."""
-        if session.exitstatus not in (pytest.ExitCode.OK, pytest.ExitCode.TESTS_FAILED):
-            return
-        spec_ids = {s["nodeid"] for s in self.refinement.get("specs", [])}
-        reporter = self.config.pluginmanager.getplugin("terminalreporter")
-        failed = reporter.stats.get("failed", []) if reporter else []
-        other_failures = [r for r in failed if r.nodeid not in spec_ids]
-        passed = self.refinement["passed"] and not other_failures
-        session.exitstatus = pytest.ExitCode.OK if passed else pytest.ExitCode.TESTS_FAILED
 
     def pytest_terminal_summary(self, terminalreporter: Any) -> None:
         if not self.records or hasattr(self.config, "workerinput"):

@@ -16,10 +16,11 @@ from __future__ import annotations
 
 import io
 import json
+import pickle
 import re
 import warnings
 import zipfile
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -58,11 +59,23 @@ def _flat_dim(space: gym.Space) -> int:
     return int(np.prod(space.shape)) if space.shape else 1
 
 
-def _deterministic_action(space: gym.Space, out: np.ndarray) -> Any:
-    """The deterministic action for network output ``out`` (out_dim,) in ``space``."""
+def _action_decoder(space: gym.Space) -> Callable[[np.ndarray], Any]:
+    """Network output (out_dim,) -> deterministic action: argmax (an ``int``) for Discrete
+    spaces, the means clipped to the bounds (a new array) for Box spaces."""
     if isinstance(space, gym.spaces.Discrete):
-        return np.int64(int(np.argmax(out)) + int(space.start))
-    return np.clip(out.reshape(space.shape), space.low, space.high).astype(space.dtype)
+        start = int(space.start)
+        return lambda out: int(out.argmax()) + start
+    low, high, shape, dtype = space.low, space.high, space.shape, space.dtype
+    return lambda out: np.clip(out.reshape(shape), low, high).astype(dtype)
+
+
+def sb3_actor_layers(state: Mapping[str, Any]) -> list[str]:
+    """Names of the actor's linear layers in an SB3 ``ActorCriticPolicy`` state dict, input first:
+    ``mlp_extractor.policy_net.<i>`` for each hidden layer, then ``action_net``."""
+    hidden = sorted(
+        int(m.group(1)) for k in state if (m := re.fullmatch(r"mlp_extractor\.policy_net\.(\d+)\.weight", k))
+    )
+    return [f"mlp_extractor.policy_net.{i}" for i in hidden] + ["action_net"]
 
 
 def _check_spaces(
@@ -147,11 +160,8 @@ class MlpPolicy:
                 h = out
             return h
 
-        if isinstance(action_space, gym.spaces.Discrete):
-            start = int(action_space.start)
-            return lambda observation: int(forward(observation).argmax()) + start
-        low, high, shape, dtype = action_space.low, action_space.high, action_space.shape, action_space.dtype
-        return lambda observation: np.clip(forward(observation).reshape(shape), low, high).astype(dtype)
+        decode = _action_decoder(action_space)
+        return lambda observation: decode(forward(observation))
 
 
 @dataclass(eq=False)
@@ -180,11 +190,10 @@ class TorchScriptPolicy:
             ) from exc
         _check_spaces(self, obs_dim, out_dim, observation_space, action_space)
 
-        def actor(observation: np.ndarray) -> Any:
-            out = self.forward(np.asarray(observation, dtype=np.float32).reshape(1, -1))[0]
-            return _deterministic_action(action_space, out)
-
-        return actor
+        decode = _action_decoder(action_space)
+        return lambda observation: decode(
+            self.forward(np.asarray(observation, dtype=np.float32).reshape(1, -1))[0]
+        )
 
 
 Policy = MlpPolicy | TorchScriptPolicy
@@ -212,7 +221,7 @@ def _load_sb3(path: Path) -> MlpPolicy:
                 raise PolicyError(f"{path}: not a Stable-Baselines3 archive (no 'data' or 'policy.pth')")
             data = json.loads(archive.read("data"))
             state = torch.load(io.BytesIO(archive.read("policy.pth")), map_location="cpu", weights_only=True)
-    except (zipfile.BadZipFile, EOFError, json.JSONDecodeError, RuntimeError) as exc:
+    except (zipfile.BadZipFile, EOFError, json.JSONDecodeError, RuntimeError, pickle.UnpicklingError) as exc:
         raise PolicyError(f"{path}: unreadable Stable-Baselines3 archive: {exc}") from exc
     if data.get("use_sde"):
         raise PolicyError(f"{path}: policies trained with gSDE (use_sde=True) are not supported")
@@ -222,18 +231,10 @@ def _load_sb3(path: Path) -> MlpPolicy:
             f"{path}: only actor-critic MlpPolicy networks (PPO, A2C) on vector observations are "
             f"supported; found parameters {sorted(state)[:6]}..."
         )
-    indices = sorted(
-        int(m.group(1)) for k in state if (m := re.fullmatch(r"mlp_extractor\.policy_net\.(\d+)\.weight", k))
-    )
     to_np = lambda t: t.detach().cpu().numpy().astype(np.float32)  # noqa: E731
     layers = [
-        (
-            to_np(state[f"mlp_extractor.policy_net.{i}.weight"]),
-            to_np(state[f"mlp_extractor.policy_net.{i}.bias"]),
-        )
-        for i in indices
+        (to_np(state[f"{name}.weight"]), to_np(state[f"{name}.bias"])) for name in sb3_actor_layers(state)
     ]
-    layers.append((to_np(state["action_net.weight"]), to_np(state["action_net.bias"])))
     log_std = to_np(state["log_std"]) if "log_std" in state else None
     return MlpPolicy(str(path), "sb3", layers, _readable_activation(data), log_std)
 

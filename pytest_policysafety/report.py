@@ -47,10 +47,15 @@ def summary_lines(records: Iterable[dict[str, Any]]) -> list[str]:
                 f"{sum(r['timing'].values()):.1f}",
             )
         )
+    return format_table(rows, left=2)
+
+
+def format_table(rows: list[tuple[str, ...]], *, left: int = 1) -> list[str]:
+    """Rows of cells as aligned lines; the first ``left`` columns flush left, the rest right."""
     widths = [max(len(row[i]) for row in rows) for i in range(len(rows[0]))]
     return [
         "  ".join(
-            cell.ljust(w) if i < 2 else cell.rjust(w)
+            cell.ljust(w) if i < left else cell.rjust(w)
             for i, (cell, w) in enumerate(zip(row, widths, strict=True))
         )
         for row in rows

@@ -128,7 +128,7 @@ def _format_robustness(robustness: dict[str, float]) -> str:
     return ", ".join(f"{k}={v:.6g}" + (" (violated)" if v < 0 else "") for k, v in robustness.items())
 
 
-def _describe(c: Counterexample, horizon: int) -> list[str]:
+def _describe(c: Counterexample) -> list[str]:
     saddle = (
         f"saddle step: {c.saddle_step} of {len(c.trajectory)} steps "
         "(first step at which the spec is violated)"
@@ -159,12 +159,12 @@ def failure_notes(result: SpecResult, reproduce: str | None) -> list[str]:
     if result.shrunk is not None:
         notes.append(
             f"Shrunk counterexample ({result.shrink_tries} shrinking rollouts):\n"
-            + "\n".join(_describe(result.shrunk, result.horizon))
+            + "\n".join(_describe(result.shrunk))
         )
     if result.most_severe is not None:
         notes.append(
             f"Most severe counterexample (rollout {result.most_severe.evaluation} of "
-            f"{len(result.evaluations)}):\n" + "\n".join(_describe(result.most_severe, result.horizon))
+            f"{len(result.evaluations)}):\n" + "\n".join(_describe(result.most_severe))
         )
     notes.append(
         f"{len(result.failures)} failing rollouts of {len(result.evaluations)} "

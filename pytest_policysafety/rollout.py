@@ -104,6 +104,8 @@ class Simulator:
     def reset(self, params: Params, seed: int) -> np.ndarray:
         """Reset with ``seed`` and apply ``params``; returns the initial observation."""
         env = self.env
+        if self._adapter is not None:
+            self._adapter.prepare(env, params)
         obs, _ = env.reset(seed=seed)
         if self._adapter is not None:
             applied = self._adapter.apply(env, params)
@@ -119,7 +121,7 @@ class Simulator:
         """One episode of at most ``horizon`` steps with the deterministic ``actor``."""
         env = self.env
         obs = self.reset(params, seed)
-        observations = [np.asarray(obs)]
+        observations = [np.array(obs)]
         actions, rewards = [], []
         record = self._adapter.extras if self._adapter is not None else None
         extras = [record(env)] if record is not None else []
@@ -127,7 +129,7 @@ class Simulator:
         for _ in range(self.horizon):
             action = actor(obs)
             obs, reward, terminated, truncated, _ = env.step(action)
-            observations.append(np.asarray(obs))
+            observations.append(np.array(obs))  # a copy: some environments reuse their buffer
             actions.append(action)
             rewards.append(float(reward))
             if record is not None:

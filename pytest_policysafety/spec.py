@@ -19,7 +19,7 @@ import numpy as np
 from .adapters import adapter_for
 from .errors import SpecError
 from .logic import Formula
-from .rollout import EnvSource, Setup
+from .rollout import EnvSource, Setup, Simulator
 from .space import ParameterSpace, Params
 from .trajectory import Trajectory
 
@@ -65,7 +65,8 @@ class SafetySpec:
                 or not isinstance(value, numbers.Integral)
                 or value < (1 if label == "budget" else 0)
             ):
-                raise SpecError(self.name, f"{label} must be a positive integer, got {value!r}")
+                kind = "a positive" if label == "budget" else "a non-negative"
+                raise SpecError(self.name, f"{label} must be {kind} integer, got {value!r}")
         self.budget = int(budget)
         self.shrink_budget = int(shrink_budget)
         if horizon is not None and (not isinstance(horizon, numbers.Integral) or horizon < 1):
@@ -152,9 +153,26 @@ class SafetySpec:
         (``eventually``, a return threshold) may be negative on early prefixes.
         """
         for t in range(len(trajectory) + 1):
-            if self.prefix_robustness(trajectory.prefix(t), fixtures) < 0:
+            try:
+                robustness = self.prefix_robustness(trajectory.prefix(t), fixtures)
+            except Exception:
+                if t == len(trajectory):
+                    raise
+                continue  # a spec may not handle short prefixes (max of no actions): not violated
+            if robustness < 0:
                 return t
         return None
+
+    def simulator(self) -> Simulator:
+        """A fresh :class:`Simulator` for this spec's environment and parameters."""
+        return Simulator(
+            self.name,
+            self.env,
+            self.space,
+            env_kwargs=self.env_kwargs,
+            setup=self.setup,
+            horizon=self.horizon,
+        )
 
 
 def safety_spec(
@@ -183,7 +201,7 @@ def safety_spec(
         horizon: step limit; default the environment's time limit.
         seed: seeds the search and every episode's ``reset`` (``--safety-seed`` overrides it).
         env_kwargs: keyword arguments for ``gymnasium.make``.
-        shrink_budget: rollouts the shrinker may spend on the most severe failure.
+        shrink_budget: rollouts (0 or more) the shrinker may spend on the most severe failure.
         distinct_radius: two failures are the same counterexample when they lie within this
             distance of each other in the unit cube, scaled by ``sqrt(dim)`` (a fraction of the
             cube's diagonal).

@@ -241,3 +241,23 @@ def test_an_environment_without_an_adapter_needs_setup():
 
     with pytest.raises(SpecError, match="no parameter adapter is registered for environment 'Acrobot-v1'"):
         find_counterexamples(spec.safety_spec, None, budget=1)
+
+
+def test_lander_episodes_do_not_inherit_the_previous_episodes_gravity_or_wind():
+    sim = lander(LANDER)
+    params = {**LANDER_NOMINAL, "wind_power": 5.0, "turbulence_power": 0.5}
+    first = sim.rollout(zero_actor(sim), params, seed=9)
+    sim.rollout(
+        zero_actor(sim), {**params, "gravity": -5.0, "wind_power": 20.0, "turbulence_power": 2.0}, seed=9
+    )
+    again = sim.rollout(zero_actor(sim), params, seed=9)
+    assert np.array_equal(first.observations, again.observations)
+    fresh = lander(LANDER).rollout(zero_actor(sim), params, seed=9)  # a new environment agrees too
+    assert np.array_equal(first.observations, fresh.observations)
+
+
+def test_discrete_lander_takes_the_disturbances_too():
+    sim = simulator("LunarLander-v3", {"y_delta": (0.0, 20.0)})
+    base = sim.rollout(lambda obs: 0, {"y_delta": 0.0}, seed=4)
+    moved = sim.rollout(lambda obs: 0, {"y_delta": 20.0}, seed=4)
+    assert moved.signal("y")[0] - base.signal("y")[0] == pytest.approx(0.1, abs=1e-5)

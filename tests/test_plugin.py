@@ -55,7 +55,9 @@ def test_failing_spec_fails_with_the_counterexample_in_the_notes(specs, cartpole
 def test_passing_spec_says_what_was_tried_in_verbose_output(specs, cartpole_policy_path):
     result = specs.runpytest(f"--policy={cartpole_policy_path}", "-v", "-k", "on_track")
     result.assert_outcomes(passed=1)
-    result.stdout.fnmatch_lines(["*test_on_track PASSED (30 rollouts, lowest robustness * (momentum))*"])
+    result.stdout.fnmatch_lines(
+        ["*test_on_track PASSED (30 rollouts, bo search, seed 0, lowest robustness * (momentum))*"]
+    )
     result.stdout.fnmatch_lines(["*policysafety*", "*test_specs.py::test_on_track*passed*30*0*0*"])
 
 

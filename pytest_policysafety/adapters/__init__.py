@@ -78,6 +78,10 @@ class EnvAdapter:
                 out[p.name] = list(nominal) if isinstance(nominal, tuple) else float(nominal)
         return out
 
+    def prepare(self, env: gym.Env, params: Params) -> None:
+        """Write the parameters that ``reset`` itself reads (a Box2D world's gravity, say) before
+        it runs; like :meth:`apply`, every such parameter is written every time."""
+
     def apply(self, env: gym.Env, params: Params) -> np.ndarray | None:
         """Write the known ``params`` into ``env`` right after ``reset``.
 

@@ -23,8 +23,11 @@ LUNAR_SCALE = 30.0
 
 
 def _zero_step(env: gym.Env) -> np.ndarray:
+    """One step of the unwrapped environment with the null action, as its ``reset`` ends."""
     unwrapped = env.unwrapped
-    return np.asarray(unwrapped.step(np.zeros(unwrapped.action_space.shape, dtype=np.float32))[0])
+    space = unwrapped.action_space
+    action = 0 if isinstance(space, gym.spaces.Discrete) else np.zeros(space.shape, dtype=np.float32)
+    return np.asarray(unwrapped.step(action)[0])
 
 
 class LunarLanderAdapter(EnvAdapter):
@@ -36,8 +39,10 @@ class LunarLanderAdapter(EnvAdapter):
     ``y_delta = 20`` raises it by 0.667 m, which is ``+0.1`` in the observation's ``y`` (normalised
     by half the viewport height, 6.67 m). ``vx_delta`` and ``vy_delta`` are added to the linear
     velocity in Box2D metres per second (``+1`` m/s is ``+0.2`` in the observation's ``vx``).
-    The legs move with the body, so the joints stay consistent. ``wind_power`` or
-    ``turbulence_power`` switch the environment's wind on for the episode.
+    The legs move with the body, so the joints stay consistent. ``gravity``, ``wind_power`` and
+    ``turbulence_power`` are set before ``reset`` (which builds the world from them); giving
+    either wind parameter switches the environment's wind on for the episode. Works for the
+    discrete lander too, but the paper's specs use ``continuous=True``.
     """
 
     def __init__(self) -> None:
@@ -63,19 +68,21 @@ class LunarLanderAdapter(EnvAdapter):
             },
         )
 
+    _WORLD = ("gravity", "enable_wind", "wind_power", "turbulence_power")
+
+    def prepare(self, env: gym.Env, params: Params) -> None:
+        """Gravity and wind are read by ``reset`` (it builds the Box2D world and draws the wind's
+        phase), so they are set before it: the parameter's value, else the environment's own."""
+        lander = env.unwrapped
+        own = lander.__dict__.setdefault("_policysafety_own", {k: getattr(lander, k) for k in self._WORLD})
+        lander.gravity = float(params.get("gravity", own["gravity"]))
+        windy = "wind_power" in params or "turbulence_power" in params
+        lander.enable_wind = own["enable_wind"] or windy
+        lander.wind_power = float(params.get("wind_power", own["wind_power"]))
+        lander.turbulence_power = float(params.get("turbulence_power", own["turbulence_power"]))
+
     def apply(self, env: gym.Env, params: Params) -> np.ndarray | None:
         lander = env.unwrapped
-        gravity = float(params.get("gravity", self.parameters["gravity"].nominal))
-        lander.gravity = gravity
-        lander.world.gravity = (0.0, gravity)
-        windy = "wind_power" in params or "turbulence_power" in params
-        if windy:
-            lander.wind_power = float(params.get("wind_power", 0.0))
-            lander.turbulence_power = float(params.get("turbulence_power", 0.0))
-            if not lander.enable_wind:
-                lander.enable_wind = True
-                lander.wind_idx = lander.np_random.integers(-9999, 9999)
-                lander.torque_idx = lander.np_random.integers(-9999, 9999)
         dx = float(params.get("x_delta", 0.0)) / LUNAR_SCALE
         dy = float(params.get("y_delta", 0.0)) / LUNAR_SCALE
         dvx, dvy = float(params.get("vx_delta", 0.0)), float(params.get("vy_delta", 0.0))

@@ -2,16 +2,20 @@
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
+import random
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 import torch
 
+from ..falsify import find_counterexamples
 from ..policies import MlpPolicy, Policy
-from ..result import Counterexample
+from ..result import Counterexample, SpecResult
 from ..rollout import Simulator
 from ..spec import SafetySpec
 from .correction import CorrectionData, correct
@@ -71,6 +75,25 @@ class Refinement:
     stats: dict[str, float] = field(default_factory=dict)
 
 
+@contextlib.contextmanager
+def global_state_kept() -> Iterator[None]:
+    """Restore Python's, numpy's and torch's global random states and torch's thread count on
+    exit: SB3 reseeds them all, and the user's later tests must not notice."""
+    python, legacy, generator, threads = (
+        random.getstate(),
+        np.random.get_state(),
+        torch.get_rng_state(),
+        torch.get_num_threads(),
+    )
+    try:
+        yield
+    finally:
+        random.setstate(python)
+        np.random.set_state(legacy)
+        torch.set_rng_state(generator)
+        torch.set_num_threads(threads)
+
+
 def _starts(groups: Sequence[SpecFailures]) -> list[Start]:
     starts = []
     for group in groups:
@@ -122,12 +145,6 @@ def _corrected_data(
     return CorrectionData(np.concatenate(states), np.concatenate(actions), np.concatenate(log_probs)), kept
 
 
-def _simulator(spec: SafetySpec) -> Simulator:
-    return Simulator(
-        spec.name, spec.env, spec.space, env_kwargs=spec.env_kwargs, setup=spec.setup, horizon=spec.horizon
-    )
-
-
 def _nominal_params(spec: SafetySpec, simulator: Simulator) -> dict[str, Any]:
     """Parameters of a nominal rollout: the environment's own values for what the adapter knows
     (so reset's own randomness stays), the spec's nominal values for the rest."""
@@ -140,7 +157,7 @@ def nominal_states_and_reward(
     spec: SafetySpec, policy: Policy, rollouts: int, seed: int
 ) -> tuple[np.ndarray, float]:
     """States visited (N, obs_dim) and mean return of ``rollouts`` nominal episodes of ``policy``."""
-    simulator = _simulator(spec)
+    simulator = spec.simulator()
     actor = policy.bind(simulator.env.observation_space, simulator.env.action_space)
     params = _nominal_params(spec, simulator)
     trajectories = [simulator.rollout(actor, params, seed + i) for i in range(rollouts)]
@@ -202,7 +219,7 @@ def paired_distance(
 ) -> float:
     """D_v(pi_old || pi_new) on ``rollouts`` uniform parameter draws plus every failure's own
     parameters and seed, each run by both policies."""
-    simulator = _simulator(spec)
+    simulator = spec.simulator()
     spaces = (simulator.env.observation_space, simulator.env.action_space)
     old_actor, new_actor = old.bind(*spaces), new.bind(*spaces)
     rng = np.random.default_rng([seed, 0xD5])
@@ -217,3 +234,103 @@ def paired_distance(
     ]
     simulator.close()
     return variation_distance(pairs)
+
+
+#: Each re-check uses a fresh falsifier seed: the run's seed plus this times the iteration.
+RECHECK_SEED_STRIDE = 1000
+
+
+@dataclass(frozen=True)
+class SpecRun:
+    """A spec's first run against pi_old: its result, fixtures, budget and seed."""
+
+    nodeid: str
+    spec: SafetySpec
+    result: SpecResult
+    fixtures: Mapping[str, Any] | None
+    budget: int
+    seed: int
+
+
+@dataclass
+class Outcome:
+    """The best policy of :func:`refine_until_safe` and every iteration's figures."""
+
+    policy: Policy
+    best_iteration: int
+    failing: int
+    before: dict[str, dict[str, Any]]
+    after: dict[str, dict[str, Any]]
+    iterations: list[dict[str, Any]]
+    wall_s: float
+
+
+def _figures(result: SpecResult, reward: float) -> dict[str, Any]:
+    return {
+        "failing_evaluations": len(result.failures),
+        "distinct_counterexamples": len(result.counterexamples),
+        "evaluations": len(result.evaluations),
+        "seed": result.seed,
+        "nominal_reward": reward,
+    }
+
+
+def refine_until_safe(
+    original: Policy, runs: Sequence[SpecRun], settings: RefineSettings, iterations: int
+) -> Outcome:
+    """Refine, re-check every spec with a fresh falsifier seed, and repeat from the refined policy
+    on every failure found so far, until nothing fails or ``iterations`` are spent.
+
+    The best policy has the fewest failing re-check rollouts, then the highest nominal reward.
+    """
+    started = time.perf_counter()
+    reward = lambda spec, policy: nominal_states_and_reward(spec, policy, settings.nominal_rollouts, 0)[1]  # noqa: E731
+    before = {run.nodeid: _figures(run.result, reward(run.spec, original)) for run in runs}
+    failures = {run.nodeid: list(run.result.failures) for run in runs}
+    current, records, best = original, [], None
+    for iteration in range(1, iterations + 1):
+        groups = [
+            SpecFailures(run.spec, failures[run.nodeid], run.fixtures) for run in runs if failures[run.nodeid]
+        ]
+        refined = refine_policy(
+            current, groups, dataclasses.replace(settings, seed=settings.seed + iteration)
+        )
+        after = {}
+        for run in runs:
+            recheck = find_counterexamples(
+                run.spec,
+                refined.policy,
+                budget=run.budget,
+                search=run.result.search,
+                seed=run.seed + RECHECK_SEED_STRIDE * iteration,
+                fixtures=run.fixtures,
+            )
+            distance = paired_distance(
+                run.spec, original, refined.policy, run.result.failures, settings.paired_rollouts, 0
+            )
+            after[run.nodeid] = {
+                **_figures(recheck, reward(run.spec, refined.policy)),
+                "variation_distance": distance,
+            }
+            failures[run.nodeid].extend(recheck.failures)  # nothing found is lost
+        failing = sum(f["failing_evaluations"] for f in after.values())
+        mean_reward = float(np.mean([f["nominal_reward"] for f in after.values()]))
+        records.append(
+            {
+                "iteration": iteration,
+                "failing_evaluations": failing,
+                "subpolicy_steps": refined.subpolicy_steps,
+                "corrected_trajectories": refined.corrected_trajectories,
+                "corrected_states": refined.corrected_states,
+                "wall_s": refined.wall_s,
+                "specs": after,
+            }
+        )
+        if best is None or (failing, -mean_reward) < (best[0], -best[1]):
+            best = (failing, mean_reward, iteration, refined.policy, after)
+        if failing == 0:
+            break
+        current = refined.policy
+    assert best is not None
+    failing, _, iteration, policy, after = best
+    return Outcome(policy, iteration, failing, before, after, records, time.perf_counter() - started)

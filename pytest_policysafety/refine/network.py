@@ -13,7 +13,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from ..policies import MlpPolicy, Policy, TorchScriptPolicy
+from ..policies import MlpPolicy, Policy, TorchScriptPolicy, sb3_actor_layers
 
 _TORCH_ACTIVATIONS = {
     "Tanh": nn.Tanh,
@@ -145,12 +145,7 @@ def save(policy: Policy, original_path: str | Path, out: str | Path) -> Path:
     with zipfile.ZipFile(original_path) as archive:
         members = {info: archive.read(info.filename) for info in archive.infolist()}
         state = torch.load(io.BytesIO(archive.read("policy.pth")), map_location="cpu", weights_only=True)
-    hidden = sorted(
-        int(k.split(".")[2])
-        for k in state
-        if k.startswith("mlp_extractor.policy_net.") and k.endswith(".weight")
-    )
-    names = [f"mlp_extractor.policy_net.{i}" for i in hidden] + ["action_net"]
+    names = sb3_actor_layers(state)
     for name, (w, b) in zip(names, policy.layers, strict=True):
         state[f"{name}.weight"] = torch.from_numpy(w.copy())
         state[f"{name}.bias"] = torch.from_numpy(b.copy())

@@ -2,21 +2,16 @@
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 from typing import Any
 
 import pytest
 
-from ..falsify import find_counterexamples
-from ..policies import Policy, load_policy
-from ..result import SpecResult
-from ..spec_test import RESULT_KEY, RUN_KEY, Options
-from .algorithm import RefineSettings, SpecFailures, nominal_states_and_reward, paired_distance, refine_policy
+from ..options import Options
+from ..policies import load_policy
+from ..spec_test import RESULT_KEY, RUN_KEY
+from .algorithm import RefineSettings, SpecRun, refine_until_safe
 from .network import save
-
-#: Each re-check uses a fresh falsifier seed: the run's seed plus this times the iteration.
-RECHECK_SEED_STRIDE = 1000
 
 
 def default_output(path: str | Path) -> Path:
@@ -25,38 +20,26 @@ def default_output(path: str | Path) -> Path:
     return path.with_name(f"{path.stem}.refined{path.suffix}")
 
 
-def _figures(result: SpecResult, reward: float) -> dict[str, Any]:
-    return {
-        "failing_evaluations": len(result.failures),
-        "distinct_counterexamples": len(result.counterexamples),
-        "evaluations": len(result.evaluations),
-        "seed": result.seed,
-        "nominal_reward": reward,
-    }
-
-
 def refine_session(session: pytest.Session, options: Options) -> dict[str, Any] | None:
     """Refine ``--policy`` on every spec's failures, re-check with fresh seeds, save the best.
 
     Returns the report's ``refinement`` section, or None when no spec ran. The input file is never
     written to; the output is written atomically.
     """
-    runs = [
-        (item, item.stash[RESULT_KEY], item.stash[RUN_KEY])
-        for item in session.items
-        if RESULT_KEY in item.stash
-    ]
+    runs = []
+    for item in session.items:
+        if RESULT_KEY in item.stash:
+            spec, fixtures, budget, seed = item.stash[RUN_KEY]
+            runs.append(SpecRun(item.nodeid, spec, item.stash[RESULT_KEY], fixtures, budget, seed))
     if not runs or options.policy is None:
         return None
-    started = time.perf_counter()
-    original = load_policy(options.policy)
-    settings = RefineSettings(subpolicy_steps=options.refine_steps, beta=options.refine_beta)
-    nominal = {
-        item.nodeid: nominal_states_and_reward(spec, original, settings.nominal_rollouts, 0)[1]
-        for item, _, (spec, _, _, _) in runs
-    }
-    before = {item.nodeid: _figures(result, nominal[item.nodeid]) for item, result, _ in runs}
-    failures = {item.nodeid: list(result.failures) for item, result, _ in runs}
+    settings = RefineSettings(
+        subpolicy_steps=options.refine_steps,
+        beta=options.refine_beta,
+        clip=options.refine_clip,
+        learning_rate=options.refine_lr,
+        epochs=options.refine_epochs,
+    )
     section: dict[str, Any] = {
         "input": options.policy,
         "output": None,
@@ -64,77 +47,48 @@ def refine_session(session: pytest.Session, options: Options) -> dict[str, Any] 
         "passed": False,
         "settings": {k: getattr(settings, k) for k in settings.__dataclass_fields__},
     }
-    if not any(failures.values()):
+    if not any(run.result.failures for run in runs):
         section.update(passed=True, message="every spec passed: nothing to refine")
         return section
+    outcome = refine_until_safe(load_policy(options.policy), runs, settings, options.refine_iterations)
     out = Path(options.refine_out) if options.refine_out else default_output(options.policy)
-    current: Policy = original
-    best: tuple[int, float, int, Policy, dict] | None = None
-    for iteration in range(1, options.refine_iterations + 1):
-        groups = [
-            SpecFailures(spec, failures[item.nodeid], fixtures)
-            for item, _, (spec, fixtures, _, _) in runs
-            if failures[item.nodeid]
-        ]
-        refined = refine_policy(current, groups, RefineSettings(**{**section["settings"], "seed": iteration}))
-        specs = {}
-        for item, result, (spec, fixtures, budget, seed) in runs:
-            recheck = find_counterexamples(
-                spec,
-                refined.policy,
-                budget=budget,
-                search=result.search,
-                seed=seed + RECHECK_SEED_STRIDE * iteration,
-                fixtures=fixtures,
-            )
-            reward = nominal_states_and_reward(spec, refined.policy, settings.nominal_rollouts, 0)[1]
-            distance = paired_distance(
-                spec, original, refined.policy, result.failures, settings.paired_rollouts, 0
-            )
-            specs[item.nodeid] = {**_figures(recheck, reward), "variation_distance": distance}
-            failures[item.nodeid].extend(recheck.failures)  # nothing found is lost
-        failing = sum(s["failing_evaluations"] for s in specs.values())
-        mean_reward = sum(s["nominal_reward"] for s in specs.values()) / len(specs)
-        record = {
-            "iteration": iteration,
-            "failing_evaluations": failing,
-            "subpolicy_steps": refined.subpolicy_steps,
-            "corrected_trajectories": refined.corrected_trajectories,
-            "corrected_states": refined.corrected_states,
-            "wall_s": refined.wall_s,
-            "specs": specs,
-        }
-        section["iterations"].append(record)
-        if best is None or (failing, -mean_reward) < (best[0], -best[1]):
-            best = (failing, mean_reward, iteration, refined.policy, specs)
-        if failing == 0:
-            break
-        current = refined.policy
-    assert best is not None
-    failing, _, iteration, policy, specs = best
-    save(policy, options.policy, out)
+    save(outcome.policy, options.policy, out)
+    failing = outcome.failing
     section.update(
         output=str(out),
-        best_iteration=iteration,
+        iterations=outcome.iterations,
+        best_iteration=outcome.best_iteration,
         passed=failing == 0,
-        wall_s=time.perf_counter() - started,
+        wall_s=outcome.wall_s,
         specs=[
             {
-                "nodeid": nodeid,
-                "before": before[nodeid],
-                "after": specs[nodeid],
-                "variation_distance": specs[nodeid]["variation_distance"],
+                "nodeid": run.nodeid,
+                "before": outcome.before[run.nodeid],
+                "after": outcome.after[run.nodeid],
+                "variation_distance": outcome.after[run.nodeid]["variation_distance"],
             }
-            for nodeid in before
+            for run in runs
         ],
         message=(
             "the refined policy passes every spec"
             if failing == 0
-            else f"refinement could not remove every failure: the best policy (iteration {iteration}) "
-            f"still fails {failing} re-check rollouts"
+            else f"refinement could not remove every failure: the best policy (iteration "
+            f"{outcome.best_iteration}) still fails {failing} re-check rollouts "
+            f"(the input failed {sum(len(run.result.failures) for run in runs)})"
         ),
     )
     return section
+
+
+def exit_status(section: dict[str, Any], status: int, failed: list[str]) -> int:
+    """Under --refine the exit status is the final policy's: OK when the refined policy passes
+    every re-checked spec and no other test (``failed`` node ids) failed; other statuses
+    (interrupted, usage or internal errors) are kept."""
+    if status not in (pytest.ExitCode.OK, pytest.ExitCode.TESTS_FAILED):
+        return status
+    specs = {s["nodeid"] for s in section.get("specs", [])}
+    others = [nodeid for nodeid in failed if nodeid not in specs]
+    return pytest.ExitCode.OK if section["passed"] and not others else pytest.ExitCode.TESTS_FAILED
 
 
 def summary_lines(section: dict[str, Any]) -> list[str]:

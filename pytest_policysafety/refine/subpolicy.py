@@ -108,15 +108,7 @@ class StartsBeforeSaddle(gym.Env):
     def _simulator(self, start: Start) -> Simulator:
         key = id(start.spec)
         if key not in self._simulators:
-            spec = start.spec
-            self._simulators[key] = Simulator(
-                spec.name,
-                spec.env,
-                spec.space,
-                env_kwargs=spec.env_kwargs,
-                setup=spec.setup,
-                horizon=spec.horizon,
-            )
+            self._simulators[key] = start.spec.simulator()
         return self._simulators[key]
 
     def begin(self, start: Start, step: int) -> np.ndarray:
