@@ -7,10 +7,12 @@ to the learner there. Rewards are shaped by the spec (Algorithm 2: ``R + beta * 
     r'_t = r_t + beta * (min(0, rho_t) - min(0, rho_{t-1})) / s
 
 with ``rho_t`` the spec's lowest robustness over the episode so far and ``s`` the start's
-robustness scale (the median violation of the spec's failures), so the shaping over an episode
-adds up to ``beta * min(0, rho) / s``: the paper's ``beta * phi_val`` in units of a typical
-violation when the episode violates the spec, nothing when it satisfies it. It is paid at the
-steps where the violation deepens, not every step, so ending an episode early never avoids it.
+robustness scale (the median violation of the spec's failures). Over an episode the shaping sums
+to ``beta * (min(0, rho_T) - min(0, rho_start)) / s``; a start precedes the saddle point, where
+the spec still holds, so that is ``beta * min(0, rho_T) / s``: the paper's ``beta * phi_val`` in
+units of a typical violation when the episode violates the spec, nothing when it satisfies it.
+It is paid at the steps where the violation deepens, not every step, so ending an episode early
+never avoids it.
 """
 
 from __future__ import annotations
