@@ -7,6 +7,10 @@ Disturbances, with the paper's bounds: the lander's initial position moves by ``
 and 0.67 m up), and its initial velocity by ``vx_delta``, ``vy_delta`` in (0, 3) m/s. The paper's
 second criterion reads "y < 0.1 -> (angle > -1 or angle < 1)", which always holds; we check the
 conjunction it means: close to the ground, the tilt stays within 1 rad.
+
+The shipped policy passes all three under those bounds (the disturbances are small: 0.33 m and
+0.67 m). It does not pass the first one in wind: ``test_lands_between_the_flags_in_wind`` adds
+the environment's wind (``wind_power`` 0-20) and turbulence (``turbulence_power`` 0-2), and fails.
 """
 
 from pytest_policysafety import always, and_, implies, safety_spec, signal, total_reward
@@ -43,3 +47,15 @@ def test_upright_near_the_ground(trajectory):
 def test_positive_return(trajectory):
     """Table 1, criterion 3: the episode's reward is positive."""
     return total_reward() > 0
+
+
+@safety_spec(
+    env="LunarLander-v3",
+    env_kwargs=CONTINUOUS,
+    bounds={**DISTURBANCES, "wind_power": (0.0, 20.0), "turbulence_power": (0.0, 2.0)},
+    budget=200,
+)
+def test_lands_between_the_flags_in_wind(trajectory):
+    """Criterion 1 again, with a gust on the lander."""
+    x = signal(landing_x)
+    return and_(x > -0.4, x < 0.4)
