@@ -15,10 +15,10 @@ Posterior of the latent function at test points ``X*`` given data ``(X, y')``, w
     var(X*)  = sd^2 * (s^2 - || L^-1 k(X, X*) ||^2)
 
 The hyperparameters ``(s, l, n)`` maximise the log marginal likelihood (scikit-learn's
-optimiser, warm-started from the previous fit). Between refits they stay fixed and a new
-observation costs one Cholesky factorisation. Prediction is computed here in numpy, without
-scikit-learn's per-call input validation, because the acquisition optimiser calls it thousands
-of times per iteration.
+objective and gradient, L-BFGS-B warm-started from the previous fit, at most 25 iterations).
+Between refits they stay fixed and a new observation costs one Cholesky factorisation.
+Prediction is computed here in numpy, without scikit-learn's per-call input validation, because
+the acquisition optimiser calls it thousands of times per iteration.
 """
 
 from __future__ import annotations
@@ -27,6 +27,7 @@ import warnings
 
 import numpy as np
 from scipy.linalg import cho_solve, cholesky, solve_triangular
+from scipy.optimize import minimize
 from sklearn.exceptions import ConvergenceWarning
 from sklearn.gaussian_process import GaussianProcessRegressor
 from sklearn.gaussian_process.kernels import ConstantKernel, Kernel, Matern, WhiteKernel
@@ -40,6 +41,24 @@ def default_kernel(dim: int) -> Kernel:
     return ConstantKernel(1.0, (1e-2, 1e2)) * Matern(
         length_scale=np.full(dim, 0.3), length_scale_bounds=(1e-2, 1e2), nu=2.5
     ) + WhiteKernel(1e-4, (1e-8, 1e-1))
+
+
+#: Iterations of L-BFGS-B per hyperparameter refit. Refits start from the previous optimum, so a
+#: few iterations suffice; uncapped, a refit at n = 200 took up to 2 s.
+REFIT_ITERATIONS = 25
+
+
+def _warm_optimiser(objective, initial_theta: np.ndarray, bounds: np.ndarray) -> tuple[np.ndarray, float]:
+    """scikit-learn's optimiser protocol: minimise the negative log marginal likelihood."""
+    result = minimize(
+        objective,
+        initial_theta,
+        method="L-BFGS-B",
+        jac=True,
+        bounds=bounds,
+        options={"maxiter": REFIT_ITERATIONS},
+    )
+    return result.x, float(result.fun)
 
 
 def matern52(a: np.ndarray, b: np.ndarray, length_scales: np.ndarray) -> np.ndarray:
@@ -92,7 +111,9 @@ class PredicateGP:
         self._sd = sd if sd > 1e-12 else 1.0
         z = (y - self._mean) / self._sd
         if optimise:
-            model = GaussianProcessRegressor(kernel=self.kernel, normalize_y=False, random_state=self.seed)
+            model = GaussianProcessRegressor(
+                kernel=self.kernel, normalize_y=False, optimizer=_warm_optimiser, random_state=self.seed
+            )
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", ConvergenceWarning)
                 model.fit(x, z)
