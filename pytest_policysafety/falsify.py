@@ -50,12 +50,15 @@ def find_counterexamples(
     seed: int | None = None,
     search: str = "bo",
     fixtures: Mapping[str, Any] | None = None,
+    episode_seed: int | None = None,
 ) -> SpecResult:
     """Search ``spec``'s bounds for rollouts of ``policy`` that violate it.
 
     Guarantees: exactly ``budget`` search rollouts for ``bo`` and ``random`` (at most that for
     ``hypothesis``), every one recorded in ``result.evaluations``; the same arguments give the
-    same result. ``budget`` and ``seed`` default to the spec's own.
+    same result. ``budget`` and ``seed`` default to the spec's own. ``episode_seed`` (default:
+    ``seed``) seeds every rollout's ``reset``: the world the search runs in (terrain, wind phase);
+    give it to search the same world with a different search seed.
     """
     if search not in SEARCHES:
         raise SpecError(spec.name, f"unknown search {search!r}; choose one of {sorted(SEARCHES)}")
@@ -66,7 +69,7 @@ def find_counterexamples(
     actor = _bind(spec, policy, simulator)
     result = SpecResult(spec.name, search, seed, budget, simulator.horizon, spec.distinct_radius)
     regions = FailureRegions(space.dim, spec.distinct_radius)
-    episode_seed = seed
+    episode_seed = seed if episode_seed is None else int(episode_seed)
 
     def run(x: np.ndarray) -> tuple[Trajectory, dict[str, float], float]:
         started = time.perf_counter()
