@@ -2,7 +2,9 @@
 
 For each example spec that the shipped policy fails: falsify (BO, the spec's budget), refine as
 ``pytest --refine`` does (up to ``--iterations`` rounds of refine and re-check, pi_c from pi_old's
-weights or fresh), then check the best policy again with two more fresh falsifier seeds.
+weights or fresh), then check the best policy again with two more fresh search seeds. Every
+re-check searches the same world (reset seed) as the first run, so for environments whose reset
+draws terrain or wind the comparison is like for like.
 
     python benchmarks/refinement.py cartpole pendulum --init old fresh --steps 20000 --iterations 3
 
@@ -47,7 +49,9 @@ def run(env: str, init: str, steps: int, beta: float, iterations: int) -> dict:
     outcome = refine_until_safe(
         policy, [SpecRun(env, spec, before, None, spec.budget, spec.seed)], settings, iterations
     )
-    final = [find_counterexamples(spec, outcome.policy, seed=s) for s in RECHECK_SEEDS]
+    final = [
+        find_counterexamples(spec, outcome.policy, seed=s, episode_seed=spec.seed) for s in RECHECK_SEEDS
+    ]
     return {
         "env": env,
         "spec": spec.name,

@@ -297,6 +297,7 @@ def refine_until_safe(
         )
         after = {}
         for run in runs:
+            # a fresh search seed, in the same world (reset seed) the failures were found in
             recheck = find_counterexamples(
                 run.spec,
                 refined.policy,
@@ -304,6 +305,7 @@ def refine_until_safe(
                 search=run.result.search,
                 seed=run.seed + RECHECK_SEED_STRIDE * iteration,
                 fixtures=run.fixtures,
+                episode_seed=run.seed,
             )
             distance = paired_distance(
                 run.spec, original, refined.policy, run.result.failures, settings.paired_rollouts, 0
