@@ -70,6 +70,7 @@ def find_counterexamples(
     result = SpecResult(spec.name, search, seed, budget, simulator.horizon, spec.distinct_radius)
     regions = FailureRegions(space.dim, spec.distinct_radius)
     episode_seed = seed if episode_seed is None else int(episode_seed)
+    result.episode_seed = episode_seed
 
     def run(x: np.ndarray) -> tuple[Trajectory, dict[str, float], float]:
         started = time.perf_counter()

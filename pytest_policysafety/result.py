@@ -82,6 +82,7 @@ class SpecResult:
     most_severe: Counterexample | None = None
     shrunk: Counterexample | None = None
     shrink_tries: int = 0
+    episode_seed: int | None = None
     timing: dict[str, float] = field(
         default_factory=lambda: {"rollout_s": 0.0, "search_s": 0.0, "shrink_s": 0.0}
     )
@@ -105,6 +106,7 @@ class SpecResult:
             "outcome": "passed" if self.passed else "failed",
             "search": self.search,
             "seed": self.seed,
+            "episode_seed": self.seed if self.episode_seed is None else self.episode_seed,
             "budget": self.budget,
             "evaluations": len(self.evaluations),
             "first_failure_at": self.first_failure_at,
