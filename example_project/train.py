@@ -122,8 +122,10 @@ def fold_observation_normalisation(model: PPO, normaliser: VecNormalize) -> None
             first.bias.sub_(first.weight @ mean)
 
 
-def train(name: str, seed: int) -> None:
-    recipe = RECIPES[name]
+def train(name: str, seed: int, steps: int | None = None) -> None:
+    recipe = dict(RECIPES[name])
+    if steps is not None:
+        recipe["steps"] = steps
     torch.set_num_threads(1)
     env = make_vec_env(recipe["env_id"], n_envs=recipe["n_envs"], seed=seed, env_kwargs=recipe["env_kwargs"])
     if recipe.get("normalize"):
@@ -147,9 +149,10 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("names", nargs="+", choices=sorted(RECIPES))
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--steps", type=int, default=None, help="override the recipe's step count")
     args = parser.parse_args()
     for name in args.names:
-        train(name, args.seed)
+        train(name, args.seed, args.steps)
 
 
 if __name__ == "__main__":
