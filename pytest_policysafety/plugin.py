@@ -10,35 +10,35 @@ import pytest
 
 from .search import SEARCH_NAMES
 
-# (flag, ini key, help, choices); each option's dest is its flag without dashes, with underscores.
+# (flag, ini key, metavar, help); each option's dest is its flag without dashes, with underscores.
 _OPTIONS = [
-    ("--policy", "safety_policy", "policy file to test: Stable-Baselines3 .zip or TorchScript .pt", None),
-    ("--safety-budget", "safety_budget", "rollouts per spec, overriding every spec's budget", None),
-    ("--safety-seed", "safety_seed", "seed for every spec, overriding the specs' own", None),
-    ("--safety-search", "safety_search", f"falsifier: {', '.join(SEARCH_NAMES)} (default bo)", SEARCH_NAMES),
-    ("--safety-report", "safety_report", "write a JSON report of every spec to this path", None),
+    ("--policy", "safety_policy", "PATH", "policy file to test: Stable-Baselines3 .zip or TorchScript .pt"),
+    ("--safety-budget", "safety_budget", "N", "rollouts per spec, overriding every spec's budget"),
+    ("--safety-seed", "safety_seed", "N", "seed for every spec, overriding the specs' own"),
+    ("--safety-search", "safety_search", None, f"falsifier: {', '.join(SEARCH_NAMES)} (default bo)"),
+    ("--safety-report", "safety_report", "PATH", "write a JSON report of every spec to this path"),
     (
         "--refine-out",
         "refine_out",
+        "PATH",
         "where --refine writes the refined policy (default <name>.refined.<ext>)",
-        None,
     ),
     (
         "--refine-iterations",
         "refine_iterations",
+        "N",
         "refine and re-check at most this many times (default 3)",
-        None,
     ),
     (
         "--refine-steps",
         "refine_steps",
+        "N",
         "PPO steps for the sub-policy pi_c per iteration (default 20000)",
-        None,
     ),
-    ("--refine-beta", "refine_beta", "weight of the spec penalty in pi_c's reward (default 10)", None),
-    ("--refine-clip", "refine_clip", "clip epsilon of the correction's PPO objective (default 0.2)", None),
-    ("--refine-lr", "refine_lr", "learning rate of the correction (default 0.001)", None),
-    ("--refine-epochs", "refine_epochs", "epochs of the correction (default 30)", None),
+    ("--refine-beta", "refine_beta", "X", "weight of the spec penalty in pi_c's reward (default 10)"),
+    ("--refine-clip", "refine_clip", "X", "clip epsilon of the correction's PPO objective (default 0.2)"),
+    ("--refine-lr", "refine_lr", "X", "learning rate of the correction (default 0.001)"),
+    ("--refine-epochs", "refine_epochs", "N", "epochs of the correction (default 30)"),
 ]
 
 
@@ -51,14 +51,11 @@ def pytest_addoption(parser: pytest.Parser) -> None:
         help="refine a failing policy on its counterexamples and re-check it (ini: refine)",
     )
     parser.addini("refine", help="refine a failing policy (see --refine)", type="bool", default=False)
-    for flag, ini, help_text, choices in _OPTIONS:
+    for flag, ini, metavar, help_text in _OPTIONS:
+        choices = SEARCH_NAMES if flag == "--safety-search" else None
+        dest = flag.lstrip("-").replace("-", "_")
         group.addoption(
-            flag,
-            dest=flag.lstrip("-").replace("-", "_"),
-            default=None,
-            choices=choices,
-            metavar=None if choices else "VALUE",
-            help=f"{help_text} (ini: {ini})",
+            flag, dest=dest, default=None, choices=choices, metavar=metavar, help=f"{help_text} (ini: {ini})"
         )
         parser.addini(ini, help=help_text, default="")
 
