@@ -91,10 +91,10 @@ def main() -> None:
     policy = load_policy(POLICY)
     actor = policy.bind(simulator.env.observation_space, simulator.env.action_space)
     volume = failing_volume(actor, simulator, args.volume_samples)
-    runs = {
-        s: [first_failure(s, seed, args.budget, actor, simulator) for seed in range(args.seeds)]
-        for s in ("bo", "random")
-    }
+    runs: dict[str, list[dict]] = {"bo": [], "random": []}
+    for seed in range(args.seeds):  # interleaved, so both searches see the same machine load
+        for search in runs:
+            runs[search].append(first_failure(search, seed, args.budget, actor, simulator))
     out = {
         "date": date.today().isoformat(),
         "machine": f"{platform.processor() or platform.machine()}, {__import__('os').cpu_count()} cores",
