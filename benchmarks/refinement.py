@@ -32,7 +32,7 @@ SPECS = {
     "cartpole": "test_pole_upright_with_heavier_pole",
     "pendulum": "test_swing_up_costs_at_most_300",
     "lunarlander": "test_lands_between_the_flags_in_wind",
-    "bipedalwalker": "test_hull_angle_stays_in_range",
+    "bipedalwalker": "test_recovers_from_a_small_tilt",
 }
 RECHECK_SEEDS = (5000, 6000)  # fresh seeds, none used by the refinement's own re-checks
 

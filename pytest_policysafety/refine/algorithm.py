@@ -103,7 +103,7 @@ def _starts(groups: Sequence[SpecFailures]) -> list[Start]:
             saddle = c.saddle_step
             if saddle is None:
                 saddle = group.spec.saddle_step(c.trajectory, group.fixtures)
-            if saddle is None:
+            if not saddle:  # None, or violated in the initial state: no policy action can help
                 continue
             starts.append(Start(group.spec, c.trajectory, saddle, group.fixtures, max(scale, 1e-9)))
     return starts
