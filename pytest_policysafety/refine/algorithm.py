@@ -176,6 +176,8 @@ def refine_policy(
     started = time.perf_counter()
     torch.set_num_threads(1)
     starts = _starts(groups)
+    if not starts:  # every failure violates the spec in its initial state: nothing to learn
+        return Refinement(policy, 0, 0, 0, 0, time.perf_counter() - started)
     env = StartsBeforeSaddle(starts, settings.beta, settings.window)
     init = (
         to_network(policy, env.action_space)
