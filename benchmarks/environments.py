@@ -27,6 +27,7 @@ def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("envs", nargs="+")
     parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--out", default="environments.json")
     args = parser.parse_args()
     rows = []
     for env in args.envs:
@@ -64,7 +65,7 @@ def main() -> None:
         "command": f"python benchmarks/environments.py {' '.join(args.envs)} --seeds {args.seeds}",
         "results": rows,
     }
-    (ROOT / "benchmarks" / "results" / "environments.json").write_text(json.dumps(out, indent=1) + "\n")
+    (ROOT / "benchmarks" / "results" / args.out).write_text(json.dumps(out, indent=1) + "\n")
     print(
         "| spec | budget | BO failing (median) | BO distinct (median) | random failing | random distinct "
         "| BO wall s (median) |"
