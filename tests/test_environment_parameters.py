@@ -261,3 +261,27 @@ def test_discrete_lander_takes_the_disturbances_too():
     base = sim.rollout(lambda obs: 0, {"y_delta": 0.0}, seed=4)
     moved = sim.rollout(lambda obs: 0, {"y_delta": 20.0}, seed=4)
     assert moved.signal("y")[0] - base.signal("y")[0] == pytest.approx(0.1, abs=1e-5)
+
+
+def test_walker_episodes_do_not_depend_on_the_episodes_before_them(cartpole_policy):
+    from pytest_policysafety import load_policy
+
+    path = (
+        __import__("pathlib").Path(__file__).parent.parent
+        / "example_project"
+        / "policies"
+        / "bipedalwalker.zip"
+    )
+    if not path.exists():
+        pytest.skip("bipedalwalker.zip not trained")
+    sim = simulator("BipedalWalker-v3", WALKER)
+    actor = load_policy(path).bind(sim.env.observation_space, sim.env.action_space)
+    params = {"hull_angle": -0.22, "hull_vx": -0.12, "hull_vy": -0.73}
+    first = sim.rollout(actor, params, seed=0)
+    for other in (
+        {"hull_angle": 0.3, "hull_vx": 0.5, "hull_vy": 0.2},
+        {"hull_angle": -0.1, "hull_vx": 0.0, "hull_vy": 0.9},
+    ):
+        sim.rollout(actor, other, seed=0)
+    again = sim.rollout(actor, params, seed=0)
+    assert np.array_equal(first.observations, again.observations)

@@ -115,6 +115,18 @@ class BipedalWalkerAdapter(EnvAdapter):
             channels={"hull_angle": 0, "hull_angular_velocity": 1, "vx": 2, "vy": 3},
         )
 
+    def prepare(self, env: gym.Env, params: Params) -> None:
+        """A new Box2D world for every episode. BipedalWalker's ``reset`` reuses the world it made in
+        ``__init__``, whose contact and island bookkeeping carry over and change the floating
+        point of later episodes (seen: a replay differing at 1e-7 after 45 steps), so a rollout
+        would depend on the episodes before it."""
+        import Box2D
+
+        walker = env.unwrapped
+        if getattr(walker, "terrain", None):
+            walker._destroy()
+        walker.world = Box2D.b2World()
+
     def apply(self, env: gym.Env, params: Params) -> np.ndarray | None:
         self.move_bodies(env.unwrapped, params)
         return _zero_step(env)
