@@ -67,10 +67,11 @@ def find_counterexamples(
     space = spec.space
     simulator = spec.simulator()
     actor = _bind(spec, policy, simulator)
-    result = SpecResult(spec.name, search, seed, budget, simulator.horizon, spec.distinct_radius)
-    regions = FailureRegions(space.dim, spec.distinct_radius)
     episode_seed = seed if episode_seed is None else int(episode_seed)
-    result.episode_seed = episode_seed
+    result = SpecResult(
+        spec.name, search, seed, budget, simulator.horizon, spec.distinct_radius, episode_seed=episode_seed
+    )
+    regions = FailureRegions(space.dim, spec.distinct_radius)
 
     def run(x: np.ndarray) -> tuple[Trajectory, dict[str, float], float]:
         started = time.perf_counter()

@@ -239,17 +239,23 @@ def _load_sb3(path: Path) -> MlpPolicy:
     return MlpPolicy(str(path), "sb3", layers, _readable_activation(data), log_std)
 
 
-def _load_torchscript(path: Path) -> TorchScriptPolicy:
+def jit_load(source: str | io.BytesIO) -> Any:
+    """``torch.jit.load`` on the CPU, without its deprecation warning: TorchScript is one of the
+    contract's policy formats, and loading it runs no pickled Python code."""
     import torch
 
     with warnings.catch_warnings():
         warnings.filterwarnings(
             "ignore", message=".*torch.jit.load.*is deprecated", category=DeprecationWarning
         )
-        try:
-            module = torch.jit.load(str(path), map_location="cpu")
-        except RuntimeError as exc:
-            raise PolicyError(f"{path}: not a loadable TorchScript module: {exc}") from exc
+        return torch.jit.load(source, map_location="cpu")
+
+
+def _load_torchscript(path: Path) -> TorchScriptPolicy:
+    try:
+        module = jit_load(str(path))
+    except RuntimeError as exc:
+        raise PolicyError(f"{path}: not a loadable TorchScript module: {exc}") from exc
     module.eval()
     return TorchScriptPolicy(str(path), module)
 

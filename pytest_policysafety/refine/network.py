@@ -13,7 +13,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from ..policies import MlpPolicy, Policy, TorchScriptPolicy, sb3_actor_layers
+from ..policies import MlpPolicy, Policy, TorchScriptPolicy, jit_load, sb3_actor_layers
 
 _TORCH_ACTIVATIONS = {
     "Tanh": nn.Tanh,
@@ -83,7 +83,7 @@ def to_network(policy: Policy, action_space: gym.Space) -> PolicyNetwork:
             )
         )
         return PolicyNetwork(nn.Sequential(*layers), discrete, log_std)
-    module = torch.jit.load(io.BytesIO(_torchscript_bytes(policy)), map_location="cpu")
+    module = jit_load(io.BytesIO(_torchscript_bytes(policy)))
     log_std = None
     if not discrete:
         named = dict(module.named_parameters())
@@ -138,9 +138,7 @@ def save(policy: Policy, original_path: str | Path, out: str | Path) -> Path:
     if out.resolve() == original_path.resolve():
         raise ValueError(f"refusing to overwrite the input policy {original_path}")
     if isinstance(policy, TorchScriptPolicy):
-        buffer = io.BytesIO()
-        torch.jit.save(policy.module, buffer)
-        _write_atomically(out, buffer.getvalue())
+        _write_atomically(out, _torchscript_bytes(policy))
         return out
     with zipfile.ZipFile(original_path) as archive:
         members = {info: archive.read(info.filename) for info in archive.infolist()}
