@@ -186,7 +186,7 @@ def refine_policy(
     )
     model = train_subpolicy(env, settings.subpolicy_steps, settings.seed, init=init)
     data, kept = _corrected_data(env, model, settings)
-    network = to_network(policy, env.action_space)
+    network = init if init is not None else to_network(policy, env.action_space)  # pi_c only read init
     stats: dict[str, float] = {}
     if kept:
         retention_states = np.concatenate(

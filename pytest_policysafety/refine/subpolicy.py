@@ -119,10 +119,14 @@ class StartsBeforeSaddle(gym.Env):
         obs = replay_to(simulator, start.trajectory, step)
         self._start = start
         self._episode = _Episode(start, step, simulator.horizon, self.action_space)
-        self._penalty = (
-            min(0.0, start.spec.prefix_robustness(self._episode.trajectory(), start.fixtures)) / start.scale
-        )
+        self._penalty = self._violation(self._episode.trajectory())
         return obs
+
+    def _violation(self, trajectory: Trajectory) -> float:
+        """``min(0, rho) / s`` of the current start's spec on ``trajectory``."""
+        start = self._start
+        assert start is not None
+        return min(0.0, start.spec.prefix_robustness(trajectory, start.fixtures)) / start.scale
 
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
         super().reset(seed=seed)
@@ -139,10 +143,7 @@ class StartsBeforeSaddle(gym.Env):
         adapter = simulator.adapter
         episode.append(obs, action, float(reward), adapter.extras(simulator.env) if adapter else {})
         truncated = truncated or episode.t >= simulator.horizon
-        robustness = self._start.spec.prefix_robustness(
-            episode.trajectory(terminated, truncated), self._start.fixtures
-        )
-        penalty = min(0.0, robustness) / self._start.scale
+        penalty = self._violation(episode.trajectory(terminated, truncated))
         shaped = float(reward) + self.beta * (penalty - self._penalty)
         self._penalty = penalty
         return obs, shaped, bool(terminated), bool(truncated), info
