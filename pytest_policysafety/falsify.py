@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import numpy as np
@@ -51,6 +51,7 @@ def find_counterexamples(
     search: str = "bo",
     fixtures: Mapping[str, Any] | None = None,
     episode_seed: int | None = None,
+    progress: Callable[[int, int, float], None] | None = None,
 ) -> SpecResult:
     """Search ``spec``'s bounds for rollouts of ``policy`` that violate it.
 
@@ -58,7 +59,8 @@ def find_counterexamples(
     ``hypothesis``), every one recorded in ``result.evaluations``; the same arguments give the
     same result. ``budget`` and ``seed`` default to the spec's own. ``episode_seed`` (default:
     ``seed``) seeds every rollout's ``reset``: the world the search runs in (terrain, wind phase);
-    give it to search the same world with a different search seed.
+    give it to search the same world with a different search seed. ``progress(done, budget,
+    lowest)`` is called after every search rollout with the lowest robustness seen so far.
     """
     if search not in SEARCHES:
         raise SpecError(spec.name, f"unknown search {search!r}; choose one of {sorted(SEARCHES)}")
@@ -81,6 +83,7 @@ def find_counterexamples(
 
     search_started = time.perf_counter()
     spent = {"rollout_s": 0.0}
+    lowest = {"value": float("inf")}
 
     def evaluate(u: np.ndarray) -> dict[str, float]:
         x = space.from_unit(u)
@@ -98,6 +101,9 @@ def find_counterexamples(
             result.failures.append(failure)
             if new:
                 result.counterexamples.append(failure)
+        if progress is not None:
+            lowest["value"] = min(lowest["value"], evaluation.lowest)
+            progress(len(result.evaluations), budget, lowest["value"])
         return robustness
 
     SEARCHES[search]().run(evaluate, regions, budget, seed)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -20,6 +21,15 @@ class Options:
     search: str
     report: str | None
     refine: bool = False
+    #: Counterexample store directory; None when off (``--safety-store none``).
+    store: str | None = None
+    artifacts: str | None = None
+    render: bool = False
+    policy_trust: bool = False
+    #: Rollout worker processes; 1 runs rollouts in the test's own process.
+    workers: int = 1
+    certify: float | None = None
+    confidence: float = 0.95
     refine_out: str | None = None
     refine_iterations: int = 3
     refine_steps: int = 20_000
@@ -61,6 +71,36 @@ def _path(config: pytest.Config, name: str, ini: str) -> str | None:
     return None
 
 
+def _flag(config: pytest.Config, name: str) -> bool:
+    return bool(config.getoption(name) or config.getini(name))
+
+
+def _store(config: pytest.Config) -> str | None:
+    given = config.getoption("safety_store") or config.getini("safety_store") or ""
+    if given.strip().lower() == "none":
+        return None
+    return _path(config, "safety_store", "safety_store") or str(config.rootpath / ".policysafety")
+
+
+def _fraction(config: pytest.Config, name: str, default: float | None) -> float | None:
+    value = _number(config, name, name, 0.0, float)
+    if value is None:
+        return default
+    if not 0.0 < value < 1.0:
+        option = "--" + name.replace("_", "-")
+        raise pytest.UsageError(f"{option} must lie strictly between 0 and 1, got {value}")
+    return value
+
+
+def _workers(config: pytest.Config) -> int:
+    given = _number(config, "safety_workers", "safety_workers", 1)
+    if given is not None:
+        return int(given)
+    if hasattr(config, "workerinput"):  # an xdist worker: xdist already spreads the specs over cores
+        return 1
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
 def read_options(config: pytest.Config) -> Options:
     """Validated options; raises ``pytest.UsageError`` on a bad value."""
     search = config.getoption("safety_search") or config.getini("safety_search") or "bo"
@@ -77,7 +117,14 @@ def read_options(config: pytest.Config) -> Options:
         seed=_number(config, "safety_seed", "safety_seed", 0),
         search=search,
         report=_path(config, "safety_report", "safety_report"),
-        refine=bool(config.getoption("refine") or config.getini("refine")),
+        refine=_flag(config, "refine"),
+        store=_store(config),
+        artifacts=_path(config, "safety_artifacts", "safety_artifacts"),
+        render=_flag(config, "safety_render"),
+        policy_trust=_flag(config, "policy_trust"),
+        workers=_workers(config),
+        certify=_fraction(config, "safety_certify", None),
+        confidence=_fraction(config, "safety_confidence", 0.95),
         refine_out=_path(config, "refine_out", "refine_out"),
         refine_iterations=given("refine_iterations", 1, 3),
         refine_steps=given("refine_steps", 1, 20_000),

@@ -18,6 +18,31 @@ _OPTIONS = [
     ("--safety-search", "safety_search", None, f"falsifier: {', '.join(SEARCH_NAMES)} (default bo)"),
     ("--safety-report", "safety_report", "PATH", "write a JSON report of every spec to this path"),
     (
+        "--safety-store",
+        "safety_store",
+        "PATH",
+        "counterexamples replayed before each search (default <rootdir>/.policysafety; 'none': off)",
+    ),
+    (
+        "--safety-artifacts",
+        "safety_artifacts",
+        "DIR",
+        "write each failing spec's trajectory, plots and failure map to this directory",
+    ),
+    (
+        "--safety-workers",
+        "safety_workers",
+        "N",
+        "worker processes for rollouts (default: the number of cores; 1: in-process)",
+    ),
+    (
+        "--safety-certify",
+        "safety_certify",
+        "RATE",
+        "after a clean search, certify the failure rate is below RATE with uniform rollouts",
+    ),
+    ("--safety-confidence", "safety_confidence", "C", "confidence of --safety-certify (default 0.95)"),
+    (
         "--refine-out",
         "refine_out",
         "PATH",
@@ -42,6 +67,17 @@ _OPTIONS = [
 ]
 
 
+# (flag, ini key, help) of the on/off options.
+_FLAGS = [
+    (
+        "--policy-trust",
+        "policy_trust",
+        "load Stable-Baselines3 files with SB3's own loader, which unpickles (runs code from the file)",
+    ),
+    ("--safety-render", "safety_render", "with --safety-artifacts, also write a GIF of each counterexample"),
+]
+
+
 def pytest_addoption(parser: pytest.Parser) -> None:
     group = parser.getgroup("policysafety", "safety specs for RL policies (pytest-policysafety)")
     group.addoption(
@@ -51,6 +87,9 @@ def pytest_addoption(parser: pytest.Parser) -> None:
         help="refine a failing policy on its counterexamples and re-check it (ini: refine)",
     )
     parser.addini("refine", help="refine a failing policy (see --refine)", type="bool", default=False)
+    for flag, ini, help_text in _FLAGS:
+        group.addoption(flag, action="store_true", default=False, help=f"{help_text} (ini: {ini})")
+        parser.addini(ini, help=help_text, type="bool", default=False)
     for flag, ini, metavar, help_text in _OPTIONS:
         choices = SEARCH_NAMES if flag == "--safety-search" else None
         dest = flag.lstrip("-").replace("-", "_")
