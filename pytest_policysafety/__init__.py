@@ -38,6 +38,7 @@ _EXPORTS = {
     "safety_spec": "spec",
     "SafetySpec": "spec",
     "SafetySpecFailure": "falsify",
+    "SearchInterrupted": "falsify",
     "signal": "logic",
     "Signal": "logic",
     "SpecError": "errors",
@@ -66,6 +67,7 @@ __all__ = [
     "safety_spec",
     "SafetySpec",
     "SafetySpecFailure",
+    "SearchInterrupted",
     "signal",
     "Signal",
     "SpecError",
@@ -90,7 +92,7 @@ def __dir__() -> list[str]:
 if TYPE_CHECKING:
     from .adapters import EnvAdapter, ParameterInfo, register_adapter
     from .errors import PolicyError, SpecError
-    from .falsify import SafetySpecFailure, find_counterexamples, replay
+    from .falsify import SafetySpecFailure, SearchInterrupted, find_counterexamples, replay
     from .logic import Formula, Signal, always, and_, eventually, implies, not_, or_, signal, total_reward
     from .policies import load_policy
     from .result import Counterexample, Evaluation, SpecResult

@@ -3,15 +3,15 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
+from concurrent.futures import Executor
 from typing import Any
 
 import numpy as np
 
-from .errors import PolicyError, SpecError
+from .errors import SpecError
 from .policies import Policy
 from .result import Counterexample, Evaluation, SpecResult
-from .rollout import Actor, Simulator
 from .search import SEARCH_NAMES
 from .search.bo import BayesianSearch, RandomSearch
 from .search.hypothesis_search import HypothesisSearch
@@ -19,6 +19,7 @@ from .search.regions import FailureRegions
 from .shrink import shrink
 from .spec import SafetySpec
 from .trajectory import Trajectory
+from .workers import RolloutJob, Rollouts
 
 SEARCHES = {s.name: s for s in (BayesianSearch, RandomSearch, HypothesisSearch)}
 assert tuple(SEARCHES) == SEARCH_NAMES
@@ -34,12 +35,23 @@ class SafetySpecFailure(AssertionError):
         self.result = result
 
 
-def _bind(spec: SafetySpec, policy: Policy, simulator: Simulator) -> Actor:
-    env = simulator.env
-    try:
-        return policy.bind(env.observation_space, env.action_space)
-    except PolicyError as exc:
-        raise SpecError(spec.name, str(exc)) from exc
+class SearchInterrupted(KeyboardInterrupt):
+    """Ctrl-C during a search: ``result`` holds every rollout and failure found before it.
+
+    A ``KeyboardInterrupt``, so pytest still stops the session; the plugin first keeps the
+    partial result (JSON report, counterexample store).
+    """
+
+    __module__ = "pytest_policysafety"
+
+    def __init__(self, result: SpecResult) -> None:
+        super().__init__(f"search of {result.spec!r} interrupted after {len(result.evaluations)} rollouts")
+        self.result = result
+
+
+def job_for(spec: SafetySpec, policy: Policy) -> RolloutJob:
+    """The picklable description of ``spec``'s rollouts of ``policy``, for any worker."""
+    return RolloutJob(spec.name, spec.env, spec.space, spec.env_kwargs, spec.setup, spec.horizon, policy)
 
 
 def find_counterexamples(
@@ -52,64 +64,104 @@ def find_counterexamples(
     fixtures: Mapping[str, Any] | None = None,
     episode_seed: int | None = None,
     progress: Callable[[int, int, float], None] | None = None,
+    workers: int = 1,
+    executor: Executor | None = None,
+    batch: int = 4,
 ) -> SpecResult:
     """Search ``spec``'s bounds for rollouts of ``policy`` that violate it.
 
     Guarantees: exactly ``budget`` search rollouts for ``bo`` and ``random`` (at most that for
     ``hypothesis``), every one recorded in ``result.evaluations``; the same arguments give the
-    same result. ``budget`` and ``seed`` default to the spec's own. ``episode_seed`` (default:
-    ``seed``) seeds every rollout's ``reset``: the world the search runs in (terrain, wind phase);
-    give it to search the same world with a different search seed. ``progress(done, budget,
-    lowest)`` is called after every search rollout with the lowest robustness seen so far.
+    same result, whatever ``workers`` and ``executor``. ``budget`` and ``seed`` default to the
+    spec's own. ``episode_seed`` (default: ``seed``) seeds every rollout's ``reset``: the world the
+    search runs in (terrain, wind phase); give it to search the same world with a different
+    search seed. ``progress(done, budget, lowest)`` is called after every search rollout with the
+    lowest robustness seen so far. Rollouts run in ``workers`` processes (1: this one), or on
+    ``executor``; BO proposes ``batch`` points at a time (part of the search: it changes the
+    points, the workers do not).
     """
     if search not in SEARCHES:
         raise SpecError(spec.name, f"unknown search {search!r}; choose one of {sorted(SEARCHES)}")
     budget = spec.budget if budget is None else int(budget)
     seed = spec.seed if seed is None else int(seed)
-    space = spec.space
-    simulator = spec.simulator()
-    actor = _bind(spec, policy, simulator)
     episode_seed = seed if episode_seed is None else int(episode_seed)
-    result = SpecResult(
-        spec.name, search, seed, budget, simulator.horizon, spec.distinct_radius, episode_seed=episode_seed
-    )
-    regions = FailureRegions(space.dim, spec.distinct_radius)
+    with Rollouts(job_for(spec, policy), episode_seed, workers=workers, executor=executor) as rollouts:
+        simulator, _ = rollouts.local()  # makes the environment and binds the policy, or fails here
+        result = SpecResult(
+            spec.name,
+            search,
+            seed,
+            budget,
+            simulator.horizon,
+            spec.distinct_radius,
+            episode_seed=episode_seed,
+        )
+        _search(spec, rollouts, result, search, batch, fixtures, progress)
+        result.faults = rollouts.faults
+    return result
 
-    def run(x: np.ndarray) -> tuple[Trajectory, dict[str, float], float]:
-        started = time.perf_counter()
-        trajectory = simulator.rollout(actor, space.to_params(x), episode_seed)
-        rollout_s = time.perf_counter() - started
-        return trajectory, spec.robustness(trajectory, fixtures), rollout_s
+
+def _search(
+    spec: SafetySpec,
+    rollouts: Rollouts,
+    result: SpecResult,
+    search: str,
+    batch: int,
+    fixtures: Mapping[str, Any] | None,
+    progress: Callable[[int, int, float], None] | None,
+) -> None:
+    """Run the search into ``result``, then find saddle steps and shrink the most severe failure."""
+    space = spec.space
+    regions = FailureRegions(space.dim, spec.distinct_radius)
+    budget = result.budget
+
+    def run(xs: list[np.ndarray]) -> Iterator[tuple[Trajectory, dict[str, float]]]:
+        for trajectory in rollouts.map(xs):
+            yield trajectory, spec.robustness(trajectory, fixtures)
 
     search_started = time.perf_counter()
-    spent = {"rollout_s": 0.0}
-    lowest = {"value": float("inf")}
+    lowest = float("inf")
 
-    def evaluate(u: np.ndarray) -> dict[str, float]:
-        x = space.from_unit(u)
-        trajectory, robustness, rollout_s = run(x)
-        spent["rollout_s"] += rollout_s
-        evaluation = Evaluation(
-            len(result.evaluations) + 1, trajectory.params, robustness, time.perf_counter() - search_started
-        )
-        result.evaluations.append(evaluation)
-        if evaluation.failed:
-            region, new = regions.add(space.to_unit(x))
-            failure = Counterexample(
-                trajectory.params, robustness, None, trajectory, region, evaluation.index
+    def evaluate(us: np.ndarray) -> list[dict[str, float]]:
+        nonlocal lowest
+        xs = [space.from_unit(u) for u in us]
+        started = time.perf_counter()
+        trajectories = list(rollouts.map(xs))
+        result.timing["rollout_s"] = result.timing.get("rollout_s", 0.0) + time.perf_counter() - started
+        out = []
+        for x, trajectory in zip(xs, trajectories, strict=True):
+            robustness = spec.robustness(trajectory, fixtures)
+            evaluation = Evaluation(
+                len(result.evaluations) + 1,
+                trajectory.params,
+                robustness,
+                time.perf_counter() - search_started,
             )
-            result.failures.append(failure)
-            if new:
-                result.counterexamples.append(failure)
-        if progress is not None:
-            lowest["value"] = min(lowest["value"], evaluation.lowest)
-            progress(len(result.evaluations), budget, lowest["value"])
-        return robustness
+            result.evaluations.append(evaluation)
+            if evaluation.failed:
+                region, new = regions.add(space.to_unit(x))
+                failure = Counterexample(
+                    trajectory.params, robustness, None, trajectory, region, evaluation.index
+                )
+                result.failures.append(failure)
+                if new:
+                    result.counterexamples.append(failure)
+            out.append(robustness)
+            if progress is not None:
+                lowest = min(lowest, evaluation.lowest)
+                progress(len(result.evaluations), budget, lowest)
+        return out
 
-    SEARCHES[search]().run(evaluate, regions, budget, seed)
-    total = time.perf_counter() - search_started
-    result.timing["rollout_s"] = spent["rollout_s"]
-    result.timing["search_s"] = max(0.0, total - spent["rollout_s"])
+    searcher = SEARCHES[search](batch=batch) if search != "hypothesis" else SEARCHES[search]()
+    try:
+        searcher.run(evaluate, regions, budget, result.seed)
+    except KeyboardInterrupt:
+        result.interrupted = True
+        raise SearchInterrupted(result) from None
+    finally:
+        total = time.perf_counter() - search_started
+        result.timing.setdefault("rollout_s", 0.0)
+        result.timing["search_s"] = max(0.0, total - result.timing["rollout_s"])
 
     if result.failures:
         with_saddle = lambda c: Counterexample(  # noqa: E731
@@ -124,10 +176,8 @@ def find_counterexamples(
         severe = min(result.failures, key=lambda c: min(c.robustness.values()))
         result.most_severe = with_saddle(severe)
         result.shrunk, result.shrink_tries, result.timing["shrink_s"] = _shrink(
-            spec, result.most_severe, run, fixtures
+            spec, result.most_severe, lambda x: next(run([x])), fixtures
         )
-    simulator.close()
-    return result
 
 
 def _shrink(spec, severe: Counterexample, run, fixtures) -> tuple[Counterexample, int, float]:
@@ -137,7 +187,7 @@ def _shrink(spec, severe: Counterexample, run, fixtures) -> tuple[Counterexample
     trajectories: dict[bytes, Trajectory] = {}
 
     def still_fails(x: np.ndarray) -> tuple[bool, dict[str, float]]:
-        trajectory, robustness, _ = run(x)
+        trajectory, robustness = run(x)
         trajectories[x.tobytes()] = trajectory
         return robustness[predicate] < 0, robustness
 
@@ -173,11 +223,6 @@ def replay(
     x = spec.space.to_vector(params)
     if not spec.space.contains(x):
         raise SpecError(spec.name, f"params {dict(params)} lie outside the bounds")
-    simulator = spec.simulator()
-    try:
-        trajectory = simulator.rollout(
-            _bind(spec, policy, simulator), spec.space.to_params(x), spec.seed if seed is None else int(seed)
-        )
-    finally:
-        simulator.close()
+    with Rollouts(job_for(spec, policy), spec.seed if seed is None else int(seed)) as rollouts:
+        trajectory = next(rollouts.map([x]))
     return trajectory, spec.robustness(trajectory, fixtures)

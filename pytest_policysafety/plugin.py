@@ -124,6 +124,13 @@ def safety_policy(pytestconfig: pytest.Config) -> Any:
     return load_policy(path)
 
 
+@pytest.fixture(scope="session")
+def safety_executor() -> Any:
+    """Where rollouts run: None uses ``--safety-workers`` processes. Override it in a conftest.py
+    to return any ``concurrent.futures.Executor`` (a Dask ``Client.get_executor()``, say)."""
+    return None
+
+
 @pytest.hookimpl(wrapper=True)
 def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo) -> Any:
     report = yield
@@ -132,9 +139,9 @@ def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo) -> Any:
 
         result = item.stash.get(RESULT_KEY, None)
         if result is not None:
-            from .result import passed_summary
+            from .result import spec_record
 
-            record = {"nodeid": item.nodeid, **result.to_json(), "summary": passed_summary(result)}
+            record = spec_record(item.nodeid, result)
             report.policysafety = record  # travels to the xdist controller with the report
             for key in ("evaluations", "failing_evaluations", "distinct_counterexamples"):
                 report.user_properties.append((f"policysafety_{key}", record[key]))
@@ -175,6 +182,10 @@ class _Reporter:
                 with global_state_kept():
                     self.refinement = refine_session(session, self.options)
         return result
+
+    def add(self, record: dict[str, Any]) -> None:
+        """Keep the record of a spec whose test never got a report (interrupted by Ctrl-C)."""
+        self.records.append(record)
 
     def pytest_runtest_logreport(self, report: pytest.TestReport) -> None:
         record = getattr(report, "policysafety", None)

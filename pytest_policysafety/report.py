@@ -39,7 +39,7 @@ def summary_lines(records: Iterable[dict[str, Any]]) -> list[str]:
         rows.append(
             (
                 r["nodeid"],
-                r["outcome"],
+                "interrupted" if r.get("interrupted") else r["outcome"],
                 str(r["evaluations"]),
                 str(r["failing_evaluations"]),
                 str(r["distinct_counterexamples"]),

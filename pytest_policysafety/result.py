@@ -83,6 +83,10 @@ class SpecResult:
     shrunk: Counterexample | None = None
     shrink_tries: int = 0
     episode_seed: int | None = None
+    #: Rollouts whose worker process died (each retried once): params, seed, error, retried.
+    faults: list[dict[str, Any]] = field(default_factory=list)
+    #: True when Ctrl-C stopped the search: what is here is what was found before it.
+    interrupted: bool = False
     timing: dict[str, float] = field(
         default_factory=lambda: {"rollout_s": 0.0, "search_s": 0.0, "shrink_s": 0.0}
     )
@@ -117,8 +121,15 @@ class SpecResult:
             "most_severe": self.most_severe.to_json() if self.most_severe else None,
             "shrunk": ({**self.shrunk.to_json(), "tries": self.shrink_tries} if self.shrunk else None),
             "history": [e.to_json() for e in self.evaluations],
+            "worker_faults": self.faults,
+            "interrupted": self.interrupted,
             "timing": {k: round(v, 6) for k, v in self.timing.items()},
         }
+
+
+def spec_record(nodeid: str, result: SpecResult) -> dict[str, Any]:
+    """The JSON record of one spec's test, as the report and the terminal summary use it."""
+    return {"nodeid": nodeid, **result.to_json(), "summary": passed_summary(result)}
 
 
 def format_params(params: Params) -> str:
@@ -174,9 +185,19 @@ def failure_notes(result: SpecResult, reproduce: str | None) -> list[str]:
         f"(failures closer than {result.distinct_radius:g} x the unit cube's diagonal count once); "
         f"first failure at rollout {result.first_failure_at}"
     )
+    notes.extend(fault_notes(result))
     if reproduce:
         notes.append(f"Reproduce: {reproduce}")
     return notes
+
+
+def fault_notes(result: SpecResult) -> list[str]:
+    """One line per rollout whose worker process died; empty when none did."""
+    return [
+        f"A worker process died during the rollout of params {format_params(f['params'])} "
+        f"(seed {f['seed']}: {f['error']}); retried once: {f.get('retried', 'no')}"
+        for f in result.faults
+    ]
 
 
 def passed_summary(result: SpecResult) -> str:

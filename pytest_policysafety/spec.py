@@ -27,6 +27,8 @@ Robustness = dict[str, float]
 
 #: The pytest fixture the plugin provides with the loaded policy (``--policy``).
 POLICY_FIXTURE = "safety_policy"
+#: A ``concurrent.futures.Executor`` for rollouts, or None for ``--safety-workers`` processes.
+EXECUTOR_FIXTURE = "safety_executor"
 
 
 class SafetySpec:
@@ -229,7 +231,7 @@ def safety_spec(
         )
         fixture_names = [n for n in signature.parameters if n != "trajectory"]
         wrapper_params = [signature.parameters[n] for n in fixture_names]
-        extra = [n for n in ("request", POLICY_FIXTURE) if n not in fixture_names]
+        extra = [n for n in ("request", POLICY_FIXTURE, EXECUTOR_FIXTURE) if n not in fixture_names]
         wrapper_params += [inspect.Parameter(n, inspect.Parameter.KEYWORD_ONLY) for n in extra]
 
         @functools.wraps(fn)
@@ -238,7 +240,7 @@ def safety_spec(
 
             __tracebackhide__ = True
             fixtures = {n: kwargs[n] for n in fixture_names}
-            run_spec_test(spec, kwargs[POLICY_FIXTURE], kwargs["request"], fixtures)
+            run_spec_test(spec, kwargs[POLICY_FIXTURE], kwargs["request"], fixtures, kwargs[EXECUTOR_FIXTURE])
 
         test.__signature__ = inspect.Signature(wrapper_params)  # type: ignore[attr-defined]
         del test.__wrapped__  # pytest must see the wrapper's signature, not fn's

@@ -3,15 +3,16 @@
 from __future__ import annotations
 
 from collections.abc import Mapping
+from concurrent.futures import Executor
 from pathlib import Path
 from typing import Any
 
 import pytest
 
-from .falsify import SafetySpecFailure, find_counterexamples
+from .falsify import SafetySpecFailure, SearchInterrupted, find_counterexamples
 from .options import read_options
 from .policies import Policy
-from .result import SpecResult, failure_message, failure_notes
+from .result import SpecResult, failure_message, failure_notes, spec_record
 from .spec import SafetySpec
 
 RESULT_KEY = pytest.StashKey[SpecResult]()
@@ -19,15 +20,34 @@ RESULT_KEY = pytest.StashKey[SpecResult]()
 RUN_KEY = pytest.StashKey[tuple]()
 
 
-def run_spec_test(spec: SafetySpec, policy: Policy, request: Any, fixtures: Mapping[str, Any]) -> None:
+def run_spec_test(
+    spec: SafetySpec,
+    policy: Policy,
+    request: Any,
+    fixtures: Mapping[str, Any],
+    executor: Executor | None = None,
+) -> None:
     """The body of a ``@safety_spec`` test: search, keep the result on the item, fail with notes."""
     __tracebackhide__ = True
     options = read_options(request.config)
     budget = options.budget if options.budget is not None else spec.budget
     seed = options.seed if options.seed is not None else spec.seed
-    result = find_counterexamples(
-        spec, policy, budget=budget, seed=seed, search=options.search, fixtures=fixtures
-    )
+    try:
+        result = find_counterexamples(
+            spec,
+            policy,
+            budget=budget,
+            seed=seed,
+            search=options.search,
+            fixtures=fixtures,
+            workers=options.workers,
+            executor=executor,
+        )
+    except SearchInterrupted as interrupt:  # keep what was found, then let pytest stop
+        reporter = request.config.pluginmanager.getplugin("policysafety-reporter")
+        if reporter is not None:
+            reporter.add(spec_record(request.node.nodeid, interrupt.result))
+        raise
     request.node.stash[RESULT_KEY] = result
     request.node.stash[RUN_KEY] = (spec, dict(fixtures), budget, seed)
     if result.passed:

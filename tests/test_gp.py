@@ -88,9 +88,9 @@ def test_maximise_skips_disallowed_points():
 def _first_hit(search, seed, f, threshold, budget=60):
     seen = []
 
-    def evaluate(u):
-        seen.append(float(f(u)))
-        return {"f": seen[-1] - threshold}
+    def evaluate(us):
+        seen.extend(float(f(u)) for u in us)
+        return [{"f": v - threshold} for v in seen[-len(us) :]]
 
     search.run(evaluate, FailureRegions(2, 0.05), budget, seed)
     assert len(seen) == budget  # the budget is honoured exactly
@@ -110,11 +110,14 @@ def test_region_removal_makes_later_failures_distinct():
     regions = FailureRegions(2, 0.1)
     found = []
 
-    def evaluate(u):
-        value = float(branin(u)) - 2.0  # three separate basins fail
-        if value < 0:
-            found.append(regions.add(u))
-        return {"f": value}
+    def evaluate(us):
+        out = []
+        for u in us:
+            value = float(branin(u)) - 2.0  # three separate basins fail
+            if value < 0:
+                found.append(regions.add(u))
+            out.append({"f": value})
+        return out
 
     BayesianSearch().run(evaluate, regions, 80, seed=0)
     new = [is_new for _, is_new in found]

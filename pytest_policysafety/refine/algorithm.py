@@ -36,6 +36,7 @@ class RefineSettings:
     samples: actions drawn from pi_c per corrected state.
     starts_per_failure: corrected rollouts per failure, from evenly spaced pre-saddle states.
     paired_rollouts, nominal_rollouts: rollouts for the variation distance and the reward.
+    workers: processes for the re-checks' rollouts (results do not depend on it).
     """
 
     beta: float = 10.0
@@ -51,6 +52,7 @@ class RefineSettings:
     paired_rollouts: int = 20
     nominal_rollouts: int = 10
     seed: int = 0
+    workers: int = 1
 
 
 @dataclass(frozen=True)
@@ -308,6 +310,7 @@ def refine_until_safe(
                 seed=run.seed + RECHECK_SEED_STRIDE * iteration,
                 fixtures=run.fixtures,
                 episode_seed=run.seed,
+                workers=settings.workers,
             )
             distance = paired_distance(
                 run.spec, original, refined.policy, run.result.failures, settings.paired_rollouts, 0

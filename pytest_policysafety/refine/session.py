@@ -39,6 +39,7 @@ def refine_session(session: pytest.Session, options: Options) -> dict[str, Any] 
         clip=options.refine_clip,
         learning_rate=options.refine_lr,
         epochs=options.refine_epochs,
+        workers=options.workers,
     )
     section: dict[str, Any] = {
         "input": options.policy,

@@ -24,7 +24,8 @@ from .acquisition import expected_improvement, maximise
 from .gp import PredicateGP
 from .regions import FailureRegions
 
-Evaluate = Callable[[np.ndarray], dict[str, float]]
+Evaluate = Callable[[np.ndarray], list[dict[str, float]]]
+"""Evaluates a batch of points of the unit cube (q, dim); returns their robustness, in order."""
 
 
 def sobol_points(dim: int, n: int, rng: np.random.Generator) -> np.ndarray:
@@ -34,24 +35,42 @@ def sobol_points(dim: int, n: int, rng: np.random.Generator) -> np.ndarray:
     return engine.random_base2(m)[:n]
 
 
+def _scaled_ei(models: list[tuple[PredicateGP, float]]) -> Callable[[np.ndarray], np.ndarray]:
+    """``u`` (m, dim) -> (m,): the largest of the predicates' EI, each over its output scale."""
+
+    def acquisition(u: np.ndarray) -> np.ndarray:
+        scores = [expected_improvement(*gp.predict(u), best) / max(gp.y_scale, 1e-12) for gp, best in models]
+        return np.max(scores, axis=0)
+
+    return acquisition
+
+
 class BayesianSearch:
-    """Propose-evaluate loop; ``refit_every``: iterations between hyperparameter refits."""
+    """Propose-evaluate loop in batches of ``batch`` points.
+
+    ``refit_every``: evaluations between hyperparameter refits. The points of a batch are picked
+    one after another by the Kriging believer: after each pick, every predicate's GP is
+    conditioned (hyperparameters fixed) on its own posterior mean there, as if that had been
+    observed, so the next pick goes elsewhere. The batch size, not the number of workers that
+    evaluate it, fixes the points: the same seed gives the same search whatever runs it.
+    """
 
     name = "bo"
 
-    def __init__(self, candidates: int = 1024, refit_every: int = 10) -> None:
+    def __init__(self, candidates: int = 1024, refit_every: int = 10, batch: int = 4) -> None:
+        if batch < 1:
+            raise ValueError(f"batch must be at least 1, got {batch}")
         self.candidates = candidates
         self.refit_every = refit_every
+        self.batch = batch
 
     def run(self, evaluate: Evaluate, regions: FailureRegions, budget: int, seed: int) -> None:
-        """Call ``evaluate`` exactly ``budget`` times on points of the unit cube."""
+        """Evaluate exactly ``budget`` points of the unit cube, in batches of at most ``batch``."""
         dim = regions.dim
         rng = np.random.default_rng([seed, 0xB0])
-        xs: list[np.ndarray] = []
-        ys: list[dict[str, float]] = []
-        for u in sobol_points(dim, min(budget, max(8, 2 * dim)), rng):
-            ys.append(evaluate(u))
-            xs.append(u)
+        design = sobol_points(dim, min(budget, max(8, 2 * dim)), rng)
+        xs: list[np.ndarray] = list(design)
+        ys: list[dict[str, float]] = list(evaluate(design))
         gps: dict[str, PredicateGP] = {}
         last_refit = -self.refit_every
         while len(xs) < budget:
@@ -60,31 +79,44 @@ class BayesianSearch:
             if optimise:
                 last_refit = len(xs)
             allowed_seen = regions.allowed(x)
-            models = []
-            for k in ys[0]:
-                y = np.array([r[k] for r in ys])
+            names = list(ys[0])
+            observed = {k: np.array([r[k] for r in ys]) for k in names}
+            best = {}
+            for k in names:
                 gp = gps.setdefault(k, PredicateGP(dim, seed))
-                gp.fit(x, y, optimise=optimise)
-                best = float(y[allowed_seen].min()) if allowed_seen.any() else 0.0
-                models.append((gp, best, max(gp.y_scale, 1e-12)))
-
-            def acquisition(u: np.ndarray, models: list = models) -> np.ndarray:
-                scores = [expected_improvement(*gp.predict(u), best) / scale for gp, best, scale in models]
-                return np.max(scores, axis=0)
-
-            u = maximise(acquisition, sobol_points(dim, self.candidates, rng), regions.allowed, rng)
-            if u is None:  # every candidate lies in a failure region: sample anywhere
-                u = rng.random(dim)
-            ys.append(evaluate(u))
-            xs.append(u)
+                gp.fit(x, observed[k], optimise=optimise)
+                y = observed[k]
+                best[k] = float(y[allowed_seen].min()) if allowed_seen.any() else 0.0
+            picks: list[np.ndarray] = []
+            believed: dict[str, list[float]] = {k: [] for k in names}
+            for _ in range(min(self.batch, budget - len(xs))):
+                if picks:  # Kriging believer: condition on the believed values of the picks so far
+                    fantasy_x = np.vstack([x, picks])
+                    for k in names:
+                        gps[k].fit(fantasy_x, np.append(observed[k], believed[k]), optimise=False)
+                acquisition = _scaled_ei([(gps[k], best[k]) for k in names])
+                u = maximise(acquisition, sobol_points(dim, self.candidates, rng), regions.allowed, rng)
+                if u is None:  # every candidate lies in a failure region: sample anywhere
+                    u = rng.random(dim)
+                for k in names:
+                    mean = float(gps[k].predict(u[None, :])[0][0])
+                    believed[k].append(mean)
+                    best[k] = min(best[k], mean)
+                picks.append(u)
+            ys.extend(evaluate(np.array(picks)))
+            xs.extend(picks)
 
 
 class RandomSearch:
-    """Uniform random points of the unit cube: the baseline."""
+    """Uniform random points of the unit cube, evaluated in batches: the baseline."""
 
     name = "random"
 
+    def __init__(self, batch: int = 16) -> None:
+        self.batch = batch
+
     def run(self, evaluate: Evaluate, regions: FailureRegions, budget: int, seed: int) -> None:
         rng = np.random.default_rng([seed, 0xA7])
-        for _ in range(budget):
-            evaluate(rng.random(regions.dim))
+        points = rng.random((budget, regions.dim))
+        for start in range(0, budget, self.batch):
+            evaluate(points[start : start + self.batch])

@@ -40,7 +40,7 @@ class HypothesisSearch:
             if calls >= budget:
                 return
             calls += 1
-            robustness = evaluate(np.array(u, dtype=float))
+            robustness = evaluate(np.array([u], dtype=float))[0]
             target(-min(robustness.values()), label="violation")
 
         search()

@@ -1,0 +1,243 @@
+"""Rollouts of one spec: in this process, in worker processes, or on any ``Executor``.
+
+Every rollout is a function of its parameters and reset seed alone (see
+:class:`~pytest_policysafety.rollout.Simulator`), so where it runs never changes its result:
+:meth:`Rollouts.map` returns the same trajectories, in the order asked, whatever the number of
+workers or the executor. Whole episodes are the unit of work: stepping one environment from
+another process costs more in traffic than the step itself.
+
+With ``workers > 1`` the rollouts go to a pool of worker processes, started with ``fork`` where
+the platform has it, so environments given as callables (lambdas in a test module) need no
+pickling; each worker makes the environment once and reuses it. A worker that dies mid-rollout
+(a crashing physics engine, the OOM killer) is replaced and its rollouts are retried once each;
+:attr:`Rollouts.faults` says what happened. Any ``concurrent.futures.Executor`` can stand in for
+the pool (a Dask ``Client.get_executor()``, say): then the job is pickled with every task, so the
+environment must be a gymnasium id or a callable the executor's workers can unpickle.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import signal
+import threading
+import traceback
+import uuid
+from collections import OrderedDict
+from collections.abc import Iterator, Mapping, Sequence
+from concurrent.futures import Executor, Future, ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from .errors import PolicyError, SpecError
+from .policies import Policy
+from .rollout import Actor, EnvSource, Setup, Simulator
+from .space import ParameterSpace
+from .trajectory import Trajectory
+
+
+@dataclass(frozen=True)
+class RolloutJob:
+    """What a worker needs to roll out one spec's policy; ``token`` names it in worker caches."""
+
+    spec_name: str
+    env: EnvSource
+    space: ParameterSpace
+    env_kwargs: Mapping[str, Any]
+    setup: Setup | None
+    horizon: int | None
+    policy: Policy
+    token: str = field(default_factory=lambda: uuid.uuid4().hex)
+
+    def bound(self) -> tuple[Simulator, Actor]:
+        """A fresh simulator and the policy bound to its spaces (:class:`SpecError` on a mismatch)."""
+        simulator = Simulator(
+            self.spec_name,
+            self.env,
+            self.space,
+            env_kwargs=self.env_kwargs,
+            setup=self.setup,
+            horizon=self.horizon,
+        )
+        env = simulator.env
+        try:
+            actor = self.policy.bind(env.observation_space, env.action_space)
+        except PolicyError as exc:
+            simulator.close()
+            raise SpecError(self.spec_name, str(exc)) from exc
+        return simulator, actor
+
+
+@dataclass(frozen=True)
+class _Raised:
+    """An exception a rollout raised, carried back as a value so the batch's other results survive."""
+
+    error: BaseException
+
+
+# Per worker process (and thread): the simulators of the jobs seen last, by token.
+_CACHE: OrderedDict[tuple[str, int], tuple[Simulator, Actor]] = OrderedDict()
+_CACHE_SIZE = 4
+_INSTALLED: dict[str, RolloutJob] = {}
+
+
+def _simulator(job: RolloutJob) -> tuple[Simulator, Actor]:
+    key = (job.token, threading.get_ident())
+    if key in _CACHE:
+        _CACHE.move_to_end(key)
+    else:
+        _CACHE[key] = job.bound()
+        while len(_CACHE) > _CACHE_SIZE:
+            _, (old, _) = _CACHE.popitem(last=False)
+            old.close()
+    return _CACHE[key]
+
+
+def run_rollout(job: RolloutJob, x: np.ndarray, seed: int) -> Trajectory | _Raised:
+    """One episode of ``job`` under parameter vector ``x`` (dim,) reset with ``seed``.
+
+    The task an executor runs. An exception of the rollout comes back as a value.
+    """
+    try:
+        simulator, actor = _simulator(job)
+        return simulator.rollout(actor, job.space.to_params(x), seed)
+    except Exception as exc:  # noqa: BLE001 - carried back to the caller, which re-raises it
+        exc.add_note("raised in a worker process:\n" + traceback.format_exc().rstrip())
+        return _Raised(exc)
+
+
+def _install(job: RolloutJob) -> None:
+    """Pool initialiser: keep the job (sent once, not with every task); Ctrl-C is the parent's."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    import sys
+
+    if "torch" in sys.modules:  # a forked child must not use the parent's OpenMP pool
+        sys.modules["torch"].set_num_threads(1)
+    _INSTALLED[job.token] = job
+
+
+def _run_installed(token: str, x: np.ndarray, seed: int) -> Trajectory | _Raised:
+    return run_rollout(_INSTALLED[token], x, seed)
+
+
+def _context() -> multiprocessing.context.BaseContext:
+    methods = multiprocessing.get_all_start_methods()
+    return multiprocessing.get_context("fork" if "fork" in methods else "spawn")
+
+
+class Rollouts:
+    """Rollouts of one job with one reset seed; ``workers``: processes (1: this process).
+
+    Guarantees: :meth:`map` yields one trajectory per point, in order, equal bit for bit to an
+    in-process rollout of the same point; an exception raised by a rollout is re-raised when its
+    turn comes, after the earlier points' results. Use as a context manager (the pool is shut
+    down on exit).
+    """
+
+    def __init__(
+        self, job: RolloutJob, seed: int, *, workers: int = 1, executor: Executor | None = None
+    ) -> None:
+        if workers < 1:
+            raise SpecError(job.spec_name, f"workers must be at least 1, got {workers}")
+        self.job = job
+        self.seed = int(seed)
+        self.workers = int(workers)
+        self.executor = executor
+        #: Worker deaths: one entry per rollout that was running in a worker that died.
+        self.faults: list[dict[str, Any]] = []
+        self._pool: ProcessPoolExecutor | None = None
+        self._local: tuple[Simulator, Actor] | None = None
+
+    @property
+    def parallel(self) -> bool:
+        return self.executor is not None or self.workers > 1
+
+    def local(self) -> tuple[Simulator, Actor]:
+        """This process's own simulator and actor (made on first use)."""
+        if self._local is None:
+            self._local = self.job.bound()
+        return self._local
+
+    def check(self) -> None:
+        """Make the environment and bind the policy here, so a bad spec fails before any work."""
+        self.local()
+
+    def __enter__(self) -> Rollouts:
+        return self
+
+    def __exit__(self, *exc_info: Any) -> None:
+        self.close()
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+        if self._local is not None:
+            self._local[0].close()
+            self._local = None
+
+    def _submit(self, x: np.ndarray) -> tuple[Future, Any]:
+        """Submit one rollout; returns its future and the pool (or executor) that runs it."""
+        if self.executor is not None:
+            return self.executor.submit(run_rollout, self.job, x, self.seed), self.executor
+        if self._pool is None:
+            self._pool = ProcessPoolExecutor(
+                self.workers, mp_context=_context(), initializer=_install, initargs=(self.job,)
+            )
+        return self._pool.submit(_run_installed, self.job.token, x, self.seed), self._pool
+
+    def _discard(self, pool: Any) -> None:
+        """Forget ``pool`` if it is ours and broken, so the next submit starts a fresh one."""
+        if pool is self._pool and self._pool is not None:
+            self._pool.shutdown(wait=False, cancel_futures=True)
+            self._pool = None
+
+    def _retry(self, x: np.ndarray, error: BaseException, pool: Any) -> Trajectory | _Raised:
+        """Run ``x`` once more after its worker died; raise :class:`SpecError` if it dies again."""
+        params = self.job.space.to_params(x)
+        fault = {"params": params, "seed": self.seed, "error": f"{type(error).__name__}: {error}"}
+        self.faults.append(fault)
+        if isinstance(error, BrokenProcessPool):
+            self._discard(pool)
+        future, pool = self._submit(x)
+        try:
+            outcome = future.result()
+        except Exception as again:  # noqa: BLE001 - the worker died again
+            fault["retried"] = "died again"
+            if isinstance(again, BrokenProcessPool):
+                self._discard(pool)
+            raise SpecError(
+                self.job.spec_name,
+                f"a worker process died twice running the rollout of params {params} "
+                f"(seed {self.seed}): {type(again).__name__}: {again}",
+            ) from again
+        fault["retried"] = "ok"
+        return outcome
+
+    def map(self, points: Sequence[np.ndarray]) -> Iterator[Trajectory]:
+        """Trajectories of the parameter vectors ``points`` (each (dim,)), in order."""
+        if not self.parallel:
+            simulator, actor = self.local()
+            for x in points:
+                yield simulator.rollout(actor, self.job.space.to_params(x), self.seed)
+            return
+        xs = [np.asarray(x, dtype=float) for x in points]
+        submitted = [self._submit(x) for x in xs]
+        try:
+            outcomes: list[Trajectory | _Raised | BaseException] = []
+            for future, _ in submitted:
+                try:
+                    outcomes.append(future.result())
+                except Exception as exc:  # noqa: BLE001 - the worker died, not the rollout
+                    outcomes.append(exc)
+            for x, (_, pool), outcome in zip(xs, submitted, outcomes, strict=True):
+                if isinstance(outcome, BaseException):
+                    outcome = self._retry(x, outcome, pool)
+                if isinstance(outcome, _Raised):
+                    raise outcome.error
+                yield outcome
+        finally:
+            for future, _ in submitted:
+                future.cancel()
