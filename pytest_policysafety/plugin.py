@@ -128,7 +128,7 @@ def safety_policy(pytestconfig: pytest.Config) -> Any:
 def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo) -> Any:
     report = yield
     if call.when == "call":
-        from .spec_test import RESULT_KEY
+        from .spec_test import PLOT_KEY, RESULT_KEY
 
         result = item.stash.get(RESULT_KEY, None)
         if result is not None:
@@ -136,8 +136,11 @@ def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo) -> Any:
 
             record = {"nodeid": item.nodeid, **result.to_json(), "summary": passed_summary(result)}
             report.policysafety = record  # travels to the xdist controller with the report
-            for key in ("evaluations", "failing_evaluations", "distinct_counterexamples"):
-                report.user_properties.append((f"policysafety_{key}", record[key]))
+        plot = item.stash.get(PLOT_KEY, None)
+        if plot is not None and item.config.getoption("htmlpath", None):  # pytest-html writes a report
+            from .artifacts import html_extra
+
+            report.extras = [*getattr(report, "extras", []), html_extra(plot)]
     return report
 
 
@@ -146,6 +149,21 @@ def pytest_report_teststatus(report: pytest.TestReport, config: pytest.Config) -
     if record is None or report.when != "call" or not report.passed:
         return None
     return "passed", ".", f"PASSED ({record['summary']})"
+
+
+def _junit_xml(config: pytest.Config) -> Any:
+    """pytest's JUnit XML writer when ``--junitxml`` is given, else None.
+
+    The figures go to ``<testsuite><properties>``, valid in every junit_family (per-testcase
+    properties are not valid xunit2). ``record_testsuite_property`` writes there too, but is a
+    no-op in xdist workers; records reach this process from the workers, so this adds them here,
+    through the writer that fixture uses (as Hypothesis's plugin does).
+    """
+    try:
+        from _pytest.junitxml import xml_key
+    except ImportError:  # pytest moved it: no properties rather than a broken run
+        return None
+    return config.stash.get(xml_key, None)
 
 
 class _Reporter:
@@ -180,6 +198,12 @@ class _Reporter:
         record = getattr(report, "policysafety", None)
         if record is not None and report.when == "call":
             self.records.append(record)
+            junit = _junit_xml(self.config)
+            if junit is not None:
+                from .report import junit_properties
+
+                for name, value in junit_properties(record):
+                    junit.add_global_property(name, value)
 
     def pytest_sessionfinish(self, session: pytest.Session) -> None:
         if hasattr(self.config, "workerinput"):

@@ -31,23 +31,47 @@ def write_report(
     tmp.replace(path)
 
 
+def spec_figures(record: dict[str, Any]) -> dict[str, str | int | float | None]:
+    """One spec's figures, as the summary table and the JUnit XML properties show them:
+    outcome, rollouts, failing, distinct, lowest_robustness (None without rollouts), time_s."""
+    lows = [v for e in record["history"] for v in e["robustness"].values()]
+    return {
+        "outcome": record["outcome"],
+        "rollouts": record["evaluations"],
+        "failing": record["failing_evaluations"],
+        "distinct": record["distinct_counterexamples"],
+        "lowest_robustness": min(lows) if lows else None,
+        "time_s": round(sum(record["timing"].values()), 3),
+    }
+
+
 def summary_lines(records: Iterable[dict[str, Any]]) -> list[str]:
-    """A table: spec, outcome, rollouts, failing, distinct, lowest robustness, seconds."""
-    rows = [("spec", "outcome", "rollouts", "failing", "distinct", "lowest", "time s")]
+    """A table: spec, outcome, rollouts, failing, distinct, lowest robustness, time."""
+    rows = [("spec", "outcome", "rollouts", "failing", "distinct", "lowest robustness", "time s")]
     for r in sorted(records, key=lambda r: r["nodeid"]):
-        lows = [v for e in r["history"] for v in e["robustness"].values()]
+        f = spec_figures(r)
+        lowest = f["lowest_robustness"]
         rows.append(
             (
                 r["nodeid"],
-                r["outcome"],
-                str(r["evaluations"]),
-                str(r["failing_evaluations"]),
-                str(r["distinct_counterexamples"]),
-                f"{min(lows):.4g}" if lows else "-",
-                f"{sum(r['timing'].values()):.1f}",
+                str(f["outcome"]),
+                str(f["rollouts"]),
+                str(f["failing"]),
+                str(f["distinct"]),
+                "-" if lowest is None else f"{lowest:.4g}",
+                f"{f['time_s']:.1f}",
             )
         )
     return format_table(rows, left=2)
+
+
+def junit_properties(record: dict[str, Any]) -> list[tuple[str, str]]:
+    """``(name, value)`` pairs for the JUnit XML report's ``<testsuite><properties>``, named
+    ``policysafety[<nodeid>].<figure>`` (the figures of :func:`spec_figures`)."""
+    return [
+        (f"policysafety[{record['nodeid']}].{name}", "" if value is None else str(value))
+        for name, value in spec_figures(record).items()
+    ]
 
 
 def format_table(rows: list[tuple[str, ...]], *, left: int = 1) -> list[str]:

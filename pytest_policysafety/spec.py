@@ -135,14 +135,18 @@ class SafetySpec:
             scores[str(key)] = f
         return scores
 
-    def prefix_robustness(self, trajectory: Trajectory, fixtures: Mapping[str, Any] | None = None) -> float:
-        """The lowest predicate robustness of ``trajectory`` (often a prefix of an episode).
+    def prefix_scores(self, trajectory: Trajectory, fixtures: Mapping[str, Any] | None = None) -> Robustness:
+        """Every predicate's robustness of ``trajectory`` (often a prefix of an episode).
 
         Unlike :meth:`robustness`, infinite values are allowed: a prefix may leave a window of a
         temporal formula empty.
         """
         value = self.fn(trajectory=trajectory, **(fixtures or {}))
-        return min(self._normalise(value, trajectory, finite=False).values())
+        return self._normalise(value, trajectory, finite=False)
+
+    def prefix_robustness(self, trajectory: Trajectory, fixtures: Mapping[str, Any] | None = None) -> float:
+        """The lowest of :meth:`prefix_scores`."""
+        return min(self.prefix_scores(trajectory, fixtures).values())
 
     def saddle_step(self, trajectory: Trajectory, fixtures: Mapping[str, Any] | None = None) -> int | None:
         """The first step ``t`` at which the robustness of ``trajectory.prefix(t)`` is negative.

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -11,12 +12,15 @@ import pytest
 from .falsify import SafetySpecFailure, find_counterexamples
 from .options import read_options
 from .policies import Policy
+from .progress import live_progress
 from .result import SpecResult, failure_message, failure_notes
 from .spec import SafetySpec
 
 RESULT_KEY = pytest.StashKey[SpecResult]()
 #: The spec and the fixture values it ran with, for ``--refine``.
 RUN_KEY = pytest.StashKey[tuple]()
+#: The PNG plot of a failing spec under ``--safety-artifacts``, for pytest-html.
+PLOT_KEY = pytest.StashKey[Path]()
 
 
 def run_spec_test(spec: SafetySpec, policy: Policy, request: Any, fixtures: Mapping[str, Any]) -> None:
@@ -25,11 +29,29 @@ def run_spec_test(spec: SafetySpec, policy: Policy, request: Any, fixtures: Mapp
     options = read_options(request.config)
     budget = options.budget if options.budget is not None else spec.budget
     seed = options.seed if options.seed is not None else spec.seed
-    result = find_counterexamples(
-        spec, policy, budget=budget, seed=seed, search=options.search, fixtures=fixtures
-    )
+    with live_progress(request.config, request.node.nodeid) as progress:
+        result = find_counterexamples(
+            spec,
+            policy,
+            budget=budget,
+            seed=seed,
+            search=options.search,
+            fixtures=fixtures,
+            progress=progress,
+        )
     request.node.stash[RESULT_KEY] = result
     request.node.stash[RUN_KEY] = (spec, dict(fixtures), budget, seed)
+    artifacts = None
+    if options.artifacts is not None:
+        from .artifacts import ArtifactWarning, write_spec_artifacts
+
+        artifacts = write_spec_artifacts(
+            options.artifacts, request.node.nodeid, spec, policy, result, fixtures, render=options.render
+        )
+        for problem in artifacts.problems:
+            warnings.warn(ArtifactWarning(problem), stacklevel=1)
+        if artifacts.plot is not None:
+            request.node.stash[PLOT_KEY] = artifacts.plot
     if result.passed:
         return
     invocation_dir = request.config.invocation_params.dir
@@ -45,4 +67,6 @@ def run_spec_test(spec: SafetySpec, policy: Policy, request: Any, fixtures: Mapp
     error = SafetySpecFailure(failure_message(result), result)
     for note in failure_notes(result, " ".join(parts)):
         error.add_note(note)
+    if artifacts is not None and artifacts.files:
+        error.add_note(artifacts.note())
     raise error

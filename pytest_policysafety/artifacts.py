@@ -1,0 +1,419 @@
+"""What a reviewer opens for a failing spec (``--safety-artifacts DIR``).
+
+For each failing spec, a folder ``DIR/<nodeid, made safe>/`` holds the shrunk counterexample as
+``shrunk.*`` and, in ``counterexamples/``, the most severe one (``most_severe.*``) and the first
+of each distinct failure region (``distinct_1.*`` ... in order of discovery). Per counterexample:
+
+* ``.npz``: ``observations`` (T + 1, *obs_shape), ``actions`` (T, *action_shape), ``rewards``
+  (T,), ``robustness`` (T + 1, P) with the predicate names in ``predicates`` (P,), and each
+  recorded extra as ``extra_<name>`` (T + 1,);
+* ``.csv``: one row per step ``t = 0 .. T``: the observation at ``t`` (named by the adapter),
+  the action taken in it and its reward (empty on the last row), extras and derived signals,
+  and per predicate ``robustness_<predicate>`` (``robustness`` for a spec returning one float):
+  the spec's robustness of the episode's first ``t`` steps (``trajectory.prefix(t)``; empty
+  where the spec cannot score so short a prefix). The last row is the reported robustness; the
+  first row with a negative one is the saddle step;
+* ``.json``: params, robustness, saddle step, reset seed, steps, terminated, truncated.
+
+``shrunk.png`` plots the shrunk counterexample's robustness and signals over time (needs the
+``plots`` extra); with ``--safety-render``, ``shrunk.gif`` animates its episode. ``spec.json``
+lists the folder's files; the next run of the spec removes exactly those before writing anew.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import json
+import math
+import os
+import re
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .policies import Policy
+from .result import Counterexample, SpecResult
+from .rollout import Simulator
+from .spec import SafetySpec
+from .trajectory import Trajectory
+
+PLOTS_HINT = "pip install 'pytest-policysafety[plots]'"
+#: A GIF keeps every k-th observation (and the last), k = ceil((T + 1) / MAX_GIF_FRAMES).
+MAX_GIF_FRAMES = 200
+#: Signals drawn below the robustness panel, at most.
+MAX_PLOTTED_SIGNALS = 6
+_INDEX = "spec.json"
+
+
+class ArtifactWarning(UserWarning):
+    """An artifact could not be written (a missing extra, an environment that does not render)."""
+
+
+@dataclass
+class SpecArtifacts:
+    """The files written for one spec; ``problems``: what could not be written, and why."""
+
+    folder: Path
+    files: list[Path] = field(default_factory=list)
+    plot: Path | None = None
+    problems: list[str] = field(default_factory=list)
+
+    def note(self) -> str:
+        """The exception note pointing a reader at the files."""
+        names = ", ".join(p.name for p in self.files if p.parent == self.folder)
+        if any(p.parent != self.folder for p in self.files):
+            names += ", counterexamples/ (the most severe and each distinct one)"
+        lines = [f"Artifacts in {self.folder}: {names}"]
+        lines += [f"    {problem}" for problem in self.problems]
+        return "\n".join(lines)
+
+
+def spec_folder(root: Path, nodeid: str) -> Path:
+    """``root / name``: ``name`` keeps the nodeid's letters, digits, ``.``, ``-`` and ``_``,
+    turns ``::`` into ``__`` and every other run of characters into ``_``, and is at most 120
+    characters (longer ones end in a hash of the nodeid)."""
+    name = re.sub(r"[^A-Za-z0-9._-]+", "_", nodeid.replace("::", "__")).lstrip("._") or "spec"
+    if len(name) > 120:
+        name = name[:111] + "-" + hashlib.sha1(nodeid.encode()).hexdigest()[:8]
+    return Path(root) / name
+
+
+def clear_folder(folder: Path) -> None:
+    """Remove the files an earlier run listed in ``folder/spec.json`` (nothing else)."""
+    index = folder / _INDEX
+    if not index.is_file():
+        return
+    try:
+        listed = json.loads(index.read_text()).get("files", [])
+    except (ValueError, AttributeError):
+        listed = []
+    for name in [*listed, _INDEX]:
+        path = folder / name
+        inside = not Path(name).is_absolute() and ".." not in Path(name).parts
+        if inside and path.is_file():  # never a file outside the folder
+            path.unlink()
+    for sub in (folder / "counterexamples", folder):
+        if sub.is_dir() and not any(sub.iterdir()):
+            sub.rmdir()
+
+
+def robustness_over_time(
+    spec: SafetySpec, trajectory: Trajectory, fixtures: Mapping[str, Any] | None = None
+) -> dict[str, np.ndarray]:
+    """predicate -> (T + 1,): entry ``t`` is the robustness of ``trajectory.prefix(t)``.
+
+    Entry ``T`` equals ``spec.robustness(trajectory)``; entries may be infinite (an empty window
+    of a temporal formula) and are NaN where the spec raises on that prefix (too short for it).
+    """
+    steps = len(trajectory)
+    names = list(spec.robustness(trajectory, fixtures))
+    series = {name: np.full(steps + 1, np.nan) for name in names}
+    for t in range(steps + 1):
+        try:
+            scores = spec.prefix_scores(trajectory.prefix(t), fixtures)
+        except Exception:  # as in saddle_step: a prefix the spec cannot score
+            continue
+        for name in names:
+            if name in scores:
+                series[name][t] = scores[name]
+    return series
+
+
+def robustness_column(predicate: str) -> str:
+    """The CSV column of ``predicate``: ``robustness`` for a spec returning one float."""
+    return "robustness" if predicate == "robustness" else f"robustness_{predicate}"
+
+
+def named_signals(trajectory: Trajectory) -> dict[str, np.ndarray]:
+    """name -> (T + 1,) for the adapter's named channels (observation components, derived
+    signals) and recorded extras; observation components without a name are left out."""
+    out: dict[str, np.ndarray] = {}
+    indices: set[int] = set()  # an observation component under two names is drawn once
+    for name, source in trajectory.channels.items():
+        if isinstance(source, int):
+            if source in indices:
+                continue
+            indices.add(source)
+        try:
+            values = np.asarray(trajectory.signal(name), dtype=float)
+        except Exception:  # a derived signal that does not apply to this episode
+            continue
+        if values.shape == (len(trajectory) + 1,):
+            out[name] = values
+    for name, values in trajectory.extras.items():
+        out.setdefault(name, np.asarray(values, dtype=float))
+    return out
+
+
+def _observation_columns(trajectory: Trajectory) -> list[tuple[str, np.ndarray]]:
+    observations = trajectory.observations
+    if observations.ndim != 2:  # images and other structured observations: npz only
+        return []
+    by_index = {}
+    for name, source in trajectory.channels.items():
+        if isinstance(source, int) and not isinstance(source, bool):
+            by_index.setdefault(source, name)
+    return [(by_index.get(i, f"obs_{i}"), observations[:, i]) for i in range(observations.shape[1])]
+
+
+def _cell(value: Any) -> str:
+    value = float(value)
+    return "" if math.isnan(value) else repr(value)  # repr round-trips the float exactly
+
+
+def write_csv(path: Path, trajectory: Trajectory, series: Mapping[str, np.ndarray]) -> Path:
+    """One row per step ``t = 0 .. T``; see the module docstring for the columns."""
+    steps = len(trajectory)
+    columns: list[tuple[str, np.ndarray]] = _observation_columns(trajectory)
+    taken = {name for name, _ in columns}
+    derived = {k: v for k, v in named_signals(trajectory).items() if k not in taken}
+    actions = np.asarray(trajectory.actions, dtype=float).reshape(steps, -1)
+    pad = np.full((1, actions.shape[1]), np.nan)
+    actions = np.concatenate([actions, pad])
+    if actions.shape[1] == 1:
+        columns.append(("action", actions[:, 0]))
+    else:
+        columns += [(f"action_{i}", actions[:, i]) for i in range(actions.shape[1])]
+    columns.append(("reward", np.append(np.asarray(trajectory.rewards, dtype=float), np.nan)))
+    columns += list(derived.items())
+    columns += [(robustness_column(name), values) for name, values in series.items()]
+    with path.open("w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(["step", *(name for name, _ in columns)])
+        for t in range(steps + 1):
+            writer.writerow([t, *(_cell(values[t]) for _, values in columns)])
+    return path
+
+
+def write_npz(path: Path, trajectory: Trajectory, series: Mapping[str, np.ndarray]) -> Path:
+    """Arrays as named in the module docstring; loads with ``np.load`` (no pickle)."""
+    steps = len(trajectory)
+    names = list(series)
+    np.savez_compressed(
+        path,
+        observations=trajectory.observations,
+        actions=np.asarray(trajectory.actions),
+        rewards=np.asarray(trajectory.rewards, dtype=float),
+        robustness=np.stack([series[n] for n in names], axis=1) if names else np.empty((steps + 1, 0)),
+        predicates=np.array(names, dtype=str),
+        **{f"extra_{k}": np.asarray(v) for k, v in trajectory.extras.items()},
+    )
+    return path
+
+
+def write_json(path: Path, nodeid: str, counterexample: Counterexample) -> Path:
+    """Params (by bounds name), robustness, saddle step, seed and how the episode ended."""
+    trajectory = counterexample.trajectory
+    record = {
+        "nodeid": nodeid,
+        **counterexample.to_json(),
+        "terminated": trajectory.terminated,
+        "truncated": trajectory.truncated,
+        "total_reward": trajectory.total_reward,
+    }
+    path.write_text(json.dumps(record, indent=1) + "\n")
+    return path
+
+
+def _counterexamples(result: SpecResult) -> list[tuple[str, Counterexample]]:
+    named = []
+    if result.shrunk is not None:
+        named.append(("shrunk", result.shrunk))
+    if result.most_severe is not None:
+        named.append(("most_severe", result.most_severe))
+    named += [(f"distinct_{i}", c) for i, c in enumerate(result.counterexamples, start=1)]
+    return named
+
+
+def write_spec_artifacts(
+    root: Path | str,
+    nodeid: str,
+    spec: SafetySpec,
+    policy: Policy,
+    result: SpecResult,
+    fixtures: Mapping[str, Any] | None = None,
+    *,
+    render: bool = False,
+) -> SpecArtifacts:
+    """Write ``root/<nodeid>/`` for one spec and return what was written.
+
+    Earlier files of this spec are removed first, so the folder always describes this run; a
+    passing spec leaves no folder. A failing spec gets every counterexample's ``.npz``, ``.csv``
+    and ``.json``, the shrunk one's plot (PNG) and, with ``render``, its GIF. Without the
+    ``plots`` extra the data files are still written and ``problems`` says what to install.
+    """
+    folder = spec_folder(Path(root), nodeid)
+    clear_folder(folder)
+    artifacts = SpecArtifacts(folder)
+    if not result.passed:
+        folder.mkdir(parents=True, exist_ok=True)
+        shrunk_series: dict[str, np.ndarray] = {}
+        for name, counterexample in _counterexamples(result):
+            series = robustness_over_time(spec, counterexample.trajectory, fixtures)
+            if name == "shrunk":
+                shrunk_series = series
+                stem = folder / name
+            else:
+                (folder / "counterexamples").mkdir(exist_ok=True)
+                stem = folder / "counterexamples" / name
+            artifacts.files += [
+                write_npz(stem.with_suffix(".npz"), counterexample.trajectory, series),
+                write_csv(stem.with_suffix(".csv"), counterexample.trajectory, series),
+                write_json(stem.with_suffix(".json"), nodeid, counterexample),
+            ]
+        if result.shrunk is not None:
+            _write_pictures(artifacts, spec, policy, result.shrunk, shrunk_series, render)
+    # The one place for pictures of every spec, passing or failing (the failure map): make the
+    # folder, write the file into it and append its path to artifacts.files (spec.json lists it).
+    if artifacts.files:
+        _write_index(artifacts, nodeid, result)
+    return artifacts
+
+
+def _write_pictures(
+    artifacts: SpecArtifacts,
+    spec: SafetySpec,
+    policy: Policy,
+    shrunk: Counterexample,
+    series: dict[str, np.ndarray],
+    render: bool,
+) -> None:
+    try:
+        from .plots import plot_counterexample
+    except ImportError as exc:
+        artifacts.problems.append(
+            f"no plot: {(exc.name or 'matplotlib').split('.')[0]} is not installed; {PLOTS_HINT} "
+            "(the trajectory data files are written)"
+        )
+        return
+    nominal = spec.space.to_params(spec.nominal)
+    artifacts.plot = plot_counterexample(artifacts.folder / "shrunk.png", spec.name, shrunk, series, nominal)
+    artifacts.files.append(artifacts.plot)
+    if render:
+        gif, problem = render_counterexample(artifacts.folder / "shrunk.gif", spec, policy, shrunk, series)
+        if gif is not None:
+            artifacts.files.append(gif)
+        else:
+            artifacts.problems.append(f"no GIF: {problem}")
+
+
+def _write_index(artifacts: SpecArtifacts, nodeid: str, result: SpecResult) -> None:
+    index = {
+        "nodeid": nodeid,
+        "spec": result.spec,
+        "outcome": "passed" if result.passed else "failed",
+        "seed": result.seed,
+        "episode_seed": result.episode_seed,
+        "files": [p.relative_to(artifacts.folder).as_posix() for p in artifacts.files],
+        "problems": artifacts.problems,
+    }
+    (artifacts.folder / _INDEX).write_text(json.dumps(index, indent=1) + "\n")
+
+
+def gif_steps(steps: int) -> list[int]:
+    """The observations a GIF of a ``steps``-step episode shows: every k-th and the last,
+    k = ceil((steps + 1) / MAX_GIF_FRAMES)."""
+    k = math.ceil((steps + 1) / MAX_GIF_FRAMES)
+    kept = list(range(0, steps + 1, k))
+    return kept if kept[-1] == steps else [*kept, steps]
+
+
+def render_counterexample(
+    path: Path,
+    spec: SafetySpec,
+    policy: Policy,
+    counterexample: Counterexample,
+    series: Mapping[str, np.ndarray],
+) -> tuple[Path | None, str]:
+    """Re-run ``counterexample`` with ``render_mode="rgb_array"`` and write its frames as a GIF.
+
+    Returns ``(path, "")``, or ``(None, why)`` when the environment does not render to arrays or
+    the rendered episode differs from the counterexample (then no GIF is written). Frame ``i``
+    shows observation ``gif_steps(T)[i]`` with the robustness so far in a caption, red once the
+    spec is violated.
+    """
+    from PIL import Image, ImageFont
+
+    try:
+        font = ImageFont.load_default(size=15)
+    except TypeError:  # Pillow < 10.1 has one fixed-size font
+        font = ImageFont.load_default()
+    os.environ.setdefault("SDL_VIDEODRIVER", "dummy")  # pygame without a display
+    os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")  # its banner would land in the output
+    trajectory = counterexample.trajectory
+    kwargs = dict(spec.env_kwargs)
+    if isinstance(spec.env, str):
+        kwargs["render_mode"] = "rgb_array"
+    simulator = Simulator(
+        spec.name, spec.env, spec.space, env_kwargs=kwargs, setup=spec.setup, horizon=spec.horizon
+    )
+    try:
+        env = simulator.env
+        if env.render_mode != "rgb_array":
+            return None, (
+                f"the environment renders with render_mode={env.render_mode!r}; make the env "
+                "callable pass render_mode='rgb_array' to get a GIF"
+            )
+        actor = policy.bind(env.observation_space, env.action_space)
+        kept = gif_steps(len(trajectory))
+        wanted = set(kept)
+        frames: list[Image.Image] = []
+        step = 0
+
+        def grab() -> None:
+            frame = Image.fromarray(np.asarray(env.render()))
+            frames.append(_caption(frame, step, len(trajectory), series, font))
+
+        def rendering_actor(observation: np.ndarray) -> Any:
+            nonlocal step
+            if step in wanted:
+                grab()
+            step += 1
+            return actor(observation)
+
+        replayed = simulator.rollout(rendering_actor, trajectory.params, trajectory.seed)
+        if step in wanted and len(frames) < len(kept):
+            grab()  # the state after the last step
+        fps = float(env.metadata.get("render_fps") or 30)
+    finally:
+        simulator.close()
+    if not (
+        np.array_equal(replayed.observations, trajectory.observations)
+        and np.array_equal(np.asarray(replayed.actions), np.asarray(trajectory.actions))
+    ):
+        return None, "the episode re-run with render_mode='rgb_array' differs from the counterexample"
+    k = kept[1] - kept[0] if len(kept) > 1 else 1
+    durations = [max(20, round(1000 * k / fps))] * len(frames)
+    durations[-1] = 2000  # hold the end
+    frames[0].save(path, save_all=True, append_images=frames[1:], duration=durations, loop=0)
+    return path, ""
+
+
+def _caption(frame: Any, step: int, steps: int, series: Mapping[str, np.ndarray], font: Any) -> Any:
+    """``frame`` (RGB) with a bar above it: the step and the robustness so far, red when violated;
+    returned as a palette image (a GIF frame)."""
+    from PIL import Image, ImageDraw
+
+    values = {name: float(v[step]) for name, v in series.items()}
+    violated = any(v < 0 for v in values.values())
+    scores = ", ".join(f"{v:+.4f}" if n == "robustness" else f"{n} {v:+.4f}" for n, v in values.items())
+    text = f"step {step}/{steps}   robustness so far: {scores}" + ("   VIOLATED" if violated else "")
+    bar = 26
+    out = Image.new("RGB", (frame.width, frame.height + bar), (200, 30, 30) if violated else (40, 40, 40))
+    out.paste(frame.convert("RGB"), (0, bar))
+    ImageDraw.Draw(out).text((6, 5), text, fill=(255, 255, 255), font=font)
+    # The fixed web palette: an adaptive one per frame costs ~0.1 s a frame.
+    return out.convert("P", palette=Image.Palette.WEB, dither=Image.Dither.NONE)
+
+
+def html_extra(plot: Path) -> dict[str, Any]:
+    """A pytest-html extra showing the PNG ``plot`` (embedded as base64)."""
+    import base64
+
+    from pytest_html import extras
+
+    return extras.png(base64.b64encode(plot.read_bytes()).decode("ascii"), name="robustness over time")

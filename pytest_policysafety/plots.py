@@ -1,0 +1,128 @@
+"""The plot of a counterexample (the ``plots`` extra: matplotlib). Imported only to draw it."""
+
+from __future__ import annotations
+
+import textwrap
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from matplotlib.figure import Figure  # no pyplot: the user's backend and figures stay untouched
+
+from .artifacts import MAX_PLOTTED_SIGNALS, named_signals
+from .result import Counterexample
+
+_VIOLATED = "#c62828"
+
+
+def describe_params(params: Mapping[str, Any], nominal: Mapping[str, Any] | None = None) -> str:
+    """``params`` as ``name=value`` with 4 significant digits; a value that differs from
+    ``nominal`` (same shape as ``params``) is followed by the nominal one in brackets."""
+
+    def short(value: Any, base: Any) -> str:
+        if isinstance(value, list | tuple):
+            bases = base if isinstance(base, list | tuple) else [None] * len(value)
+            return "[" + ", ".join(short(v, b) for v, b in zip(value, bases, strict=True)) + "]"
+        text = f"{value:.4g}" if isinstance(value, float) else str(value)
+        if base is not None and not np.isclose(value, base, rtol=1e-6, atol=1e-9):
+            text += f" (nominal {base:.4g})"
+        return text
+
+    nominal = nominal or {}
+    return ", ".join(f"{name}={short(value, nominal.get(name))}" for name, value in params.items())
+
+
+def _predicate_label(name: str) -> str:
+    return "the spec's robustness" if name == "robustness" else f"predicate {name}"
+
+
+def _signals(counterexample: Counterexample) -> dict[str, np.ndarray]:
+    signals = named_signals(counterexample.trajectory)
+    if not signals:  # no adapter names: the first observation components
+        observations = counterexample.trajectory.observations.reshape(len(counterexample.trajectory) + 1, -1)
+        signals = {f"obs[{i}]": observations[:, i] for i in range(observations.shape[1])}
+    return dict(list(signals.items())[:MAX_PLOTTED_SIGNALS])
+
+
+def plot_counterexample(
+    path: Path,
+    spec_name: str,
+    counterexample: Counterexample,
+    series: Mapping[str, np.ndarray],
+    nominal: Mapping[str, Any] | None = None,
+) -> Path:
+    """Write a PNG of ``counterexample``: the robustness of each predicate on the episode up to
+    step t (``series``: predicate -> (T + 1,)) against the bound 0, with the violated side shaded
+    and the saddle step marked, above the environment's named signals over the same steps.
+    ``nominal`` (params shaped like the counterexample's) marks the values that differ from it."""
+    trajectory = counterexample.trajectory
+    steps = np.arange(len(trajectory) + 1)
+    signals = _signals(counterexample)
+    saddle = counterexample.saddle_step
+    fig = Figure(figsize=(11, 4.6 + 1.2 * len(signals)), layout="constrained", dpi=100)
+    ratios = {"height_ratios": [3] + [1] * len(signals)}
+    axes = np.atleast_1d(fig.subplots(1 + len(signals), 1, sharex=True, gridspec_kw=ratios))
+    top = axes[0]
+
+    violated = ", ".join(f"{k} = {v:.4g}" for k, v in counterexample.robustness.items() if v < 0)
+    ended = "terminated" if trajectory.terminated else "truncated" if trajectory.truncated else "ended"
+    when = (
+        f"first violated at step {saddle} (the saddle step)"
+        if saddle is not None
+        else "violated only by the whole episode"
+    )
+    fig.suptitle(f"{spec_name}: violated, {violated}", fontsize=13, fontweight="bold")
+    details = (
+        f"Shrunk counterexample, reset seed {trajectory.seed}: "
+        f"{describe_params(counterexample.params, nominal)}. "
+        f"{when[0].upper()}{when[1:]}; episode {ended} after {len(trajectory)} steps."
+    )
+    top.set_title("\n".join(textwrap.wrap(details, 130)), fontsize=9.5, loc="left")
+
+    finite = np.concatenate([v[np.isfinite(v)] for v in series.values()] + [np.zeros(1)])
+    low, high = float(finite.min()), float(finite.max())
+    pad = 0.1 * (high - low or 1.0)
+    top.set_ylim(low - pad, high + pad)
+    top.axhspan(low - pad, 0.0, color=_VIOLATED, alpha=0.1, label="violated: robustness < 0")
+    top.axhline(0.0, color="black", linewidth=1.2, label="bound: robustness 0")
+    for name, values in series.items():
+        shown = np.where(np.isfinite(values), values, np.nan)
+        (line,) = top.step(
+            steps, shown, where="post", linewidth=2, label=f"{_predicate_label(name)}: final {values[-1]:.4g}"
+        )
+        if saddle is not None and values[saddle] < 0:
+            top.plot([saddle], [shown[saddle]], "o", color=line.get_color(), markersize=7)
+    if saddle is not None:
+        for ax in axes:
+            ax.axvline(saddle, color=_VIOLATED, linestyle="--", linewidth=1.4)
+        late = saddle > 0.6 * len(trajectory)  # write the label on the roomier side of the line
+        top.text(
+            saddle,
+            0.97,
+            f"saddle step {saddle} " if late else f" saddle step {saddle}",
+            transform=top.get_xaxis_transform(),
+            ha="right" if late else "left",
+            va="top",
+            color=_VIOLATED,
+            fontsize=9.5,
+            fontweight="bold",
+        )
+    top.set_ylabel("robustness of the episode\nup to step t")
+    top.grid(alpha=0.3)
+    handles, labels = top.get_legend_handles_labels()
+    order = [*range(2, len(handles)), 0, 1]  # the predicates first, then the bound and its side
+    top.legend(
+        [handles[i] for i in order], [labels[i] for i in order], loc="best", fontsize=9.5, framealpha=0.9
+    )
+
+    if signals:
+        axes[1].set_title("the episode's signals", fontsize=9.5, loc="left")
+    for ax, (name, values) in zip(axes[1:], signals.items(), strict=True):
+        ax.plot(steps, values, linewidth=1.3, color="#37474f")
+        ax.set_ylabel(name, rotation=0, ha="right", va="center")
+        ax.grid(alpha=0.3)
+    axes[-1].set_xlabel("step t")
+    axes[-1].set_xlim(0, len(trajectory) * 1.02 + 1)  # room for a saddle step at the very end
+    fig.savefig(path, format="png")
+    return path
