@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Mapping
 from concurrent.futures import Executor
 from pathlib import Path
@@ -12,12 +13,15 @@ import pytest
 from .falsify import SafetySpecFailure, SearchInterrupted, find_counterexamples
 from .options import read_options
 from .policies import Policy
+from .progress import live_progress
 from .result import SpecResult, failure_message, failure_notes, spec_record
 from .spec import SafetySpec
 
 RESULT_KEY = pytest.StashKey[SpecResult]()
 #: The spec and the fixture values it ran with, for ``--refine``.
 RUN_KEY = pytest.StashKey[tuple]()
+#: The PNG plot of a failing spec under ``--safety-artifacts``, for pytest-html.
+PLOT_KEY = pytest.StashKey[Path]()
 
 
 def run_spec_test(
@@ -33,16 +37,18 @@ def run_spec_test(
     budget = options.budget if options.budget is not None else spec.budget
     seed = options.seed if options.seed is not None else spec.seed
     try:
-        result = find_counterexamples(
-            spec,
-            policy,
-            budget=budget,
-            seed=seed,
-            search=options.search,
-            fixtures=fixtures,
-            workers=options.workers,
-            executor=executor,
-        )
+        with live_progress(request.config, request.node.nodeid) as progress:
+            result = find_counterexamples(
+                spec,
+                policy,
+                budget=budget,
+                seed=seed,
+                search=options.search,
+                fixtures=fixtures,
+                workers=options.workers,
+                executor=executor,
+                progress=progress,
+            )
     except SearchInterrupted as interrupt:  # keep what was found, then let pytest stop
         reporter = request.config.pluginmanager.getplugin("policysafety-reporter")
         if reporter is not None:
@@ -50,6 +56,17 @@ def run_spec_test(
         raise
     request.node.stash[RESULT_KEY] = result
     request.node.stash[RUN_KEY] = (spec, dict(fixtures), budget, seed)
+    artifacts = None
+    if options.artifacts is not None:
+        from .artifacts import ArtifactWarning, write_spec_artifacts
+
+        artifacts = write_spec_artifacts(
+            options.artifacts, request.node.nodeid, spec, policy, result, fixtures, render=options.render
+        )
+        for problem in artifacts.problems:
+            warnings.warn(ArtifactWarning(problem), stacklevel=1)
+        if artifacts.plot is not None:
+            request.node.stash[PLOT_KEY] = artifacts.plot
     if result.passed:
         return
     invocation_dir = request.config.invocation_params.dir
@@ -65,4 +82,6 @@ def run_spec_test(
     error = SafetySpecFailure(failure_message(result), result)
     for note in failure_notes(result, " ".join(parts)):
         error.add_note(note)
+    if artifacts is not None and artifacts.files:
+        error.add_note(artifacts.note())
     raise error
