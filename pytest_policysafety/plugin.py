@@ -133,8 +133,11 @@ def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo) -> Any:
         result = item.stash.get(RESULT_KEY, None)
         if result is not None:
             from .result import passed_summary
+            from .store import STORE_KEY, store_summary
 
-            record = {"nodeid": item.nodeid, **result.to_json(), "summary": passed_summary(result)}
+            store = item.stash.get(STORE_KEY, None)
+            summary = passed_summary(result) + store_summary(store)
+            record = {"nodeid": item.nodeid, **result.to_json(), "summary": summary, "store": store}
             report.policysafety = record  # travels to the xdist controller with the report
             for key in ("evaluations", "failing_evaluations", "distinct_counterexamples"):
                 report.user_properties.append((f"policysafety_{key}", record[key]))

@@ -13,6 +13,7 @@ from .options import read_options
 from .policies import Policy
 from .result import SpecResult, failure_message, failure_notes
 from .spec import SafetySpec
+from .store import STORE_KEY, CounterexampleStore
 
 RESULT_KEY = pytest.StashKey[SpecResult]()
 #: The spec and the fixture values it ran with, for ``--refine``.
@@ -20,17 +21,30 @@ RUN_KEY = pytest.StashKey[tuple]()
 
 
 def run_spec_test(spec: SafetySpec, policy: Policy, request: Any, fixtures: Mapping[str, Any]) -> None:
-    """The body of a ``@safety_spec`` test: search, keep the result on the item, fail with notes."""
+    """The body of a ``@safety_spec`` test: replay the stored counterexamples, else search; keep
+    the result on the item, fail with notes."""
     __tracebackhide__ = True
     options = read_options(request.config)
     budget = options.budget if options.budget is not None else spec.budget
     seed = options.seed if options.seed is not None else spec.seed
-    result = find_counterexamples(
-        spec, policy, budget=budget, seed=seed, search=options.search, fixtures=fixtures
-    )
+    store = known = None
+    if options.store is not None:
+        store = CounterexampleStore(options.store, request.node.nodeid, request.config.invocation_params.dir)
+        known = store.replay(spec, policy, fixtures)
+    if known is not None and known.still_failing:
+        result = known.as_result(spec, search=options.search, seed=seed, budget=budget, fixtures=fixtures)
+    else:
+        result = find_counterexamples(
+            spec, policy, budget=budget, seed=seed, search=options.search, fixtures=fixtures
+        )
+    if store is not None:
+        store.record(known, result, spec, options.policy)
+    request.node.stash[STORE_KEY] = known.summary() if known is not None else None
     request.node.stash[RESULT_KEY] = result
     request.node.stash[RUN_KEY] = (spec, dict(fixtures), budget, seed)
     if result.passed:
+        if known is not None:
+            known.warn()
         return
     invocation_dir = request.config.invocation_params.dir
     policy_arg = options.policy
@@ -42,7 +56,12 @@ def run_spec_test(spec: SafetySpec, policy: Policy, request: Any, fixtures: Mapp
     if options.budget is not None:
         parts.append(f"--safety-budget={options.budget}")
     parts.append(f"'{request.node.nodeid}'")
-    error = SafetySpecFailure(failure_message(result), result)
-    for note in failure_notes(result, " ".join(parts)):
+    if known is not None and known.still_failing:
+        error = SafetySpecFailure(known.failure_message(result), result)
+        notes = known.failure_notes(result, " ".join(parts))
+    else:
+        error = SafetySpecFailure(failure_message(result), result)
+        notes = failure_notes(result, " ".join(parts)) + (known.notes() if known is not None else [])
+    for note in notes:
         error.add_note(note)
     raise error

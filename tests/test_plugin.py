@@ -210,7 +210,11 @@ def test_xdist_gives_the_same_report_as_a_serial_run(specs, cartpole_policy_path
     for extra in ([], ["-n", "2"]):
         path = tmp_path / f"report{len(reports)}.json"
         result = specs.runpytest_subprocess(
-            f"--policy={cartpole_policy_path}", "--safety-budget=15", f"--safety-report={path}", *extra
+            f"--policy={cartpole_policy_path}",
+            "--safety-budget=15",
+            f"--safety-report={path}",
+            "--safety-store=none",  # else the second run replays the first run's counterexamples
+            *extra,
         )
         result.assert_outcomes(passed=1, failed=1)
         report = json.loads(path.read_text())
