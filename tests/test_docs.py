@@ -1,0 +1,57 @@
+"""The docs name real options, link to real files, and the CI recipe is a well-formed workflow."""
+
+import re
+from pathlib import Path
+
+import pytest
+
+from pytest_policysafety.plugin import _FLAGS, _OPTIONS
+
+ROOT = Path(__file__).resolve().parent.parent
+DOCS = sorted((ROOT / "docs").glob("*.md")) + [ROOT / "README.md"]
+OPTIONS = (
+    {flag: ini for flag, ini, *_ in _OPTIONS}
+    | {flag: ini for flag, ini, _ in _FLAGS}
+    | {"--refine": "refine"}
+)
+MENTION = re.compile(r"(?<![\w-])--(?:policy|safety|refine)[\w-]*")
+
+
+def test_every_option_and_its_ini_key_is_in_the_options_page():
+    rows = [
+        line for line in (ROOT / "docs" / "options.md").read_text().splitlines() if line.startswith("| `--")
+    ]
+    documented = {re.match(r"\| `(--[\w-]+)", row).group(1): row for row in rows}
+    assert set(documented) == set(OPTIONS)
+    for flag, ini in OPTIONS.items():
+        assert f"`{ini}`" in documented[flag], flag
+
+
+@pytest.mark.parametrize("page", DOCS, ids=lambda p: p.name)
+def test_the_docs_mention_only_real_options_and_link_to_real_files(page):
+    text = page.read_text()
+    assert set(MENTION.findall(text)) <= set(OPTIONS)
+    for target in re.findall(r"\]\(([^)#]+\.md)\)", text):
+        assert (page.parent / target).is_file(), target
+
+
+def test_the_ci_recipe_is_a_workflow_that_gates_uploads_and_refines():
+    yaml = pytest.importorskip("yaml")
+    text = (ROOT / "docs" / "ci.md").read_text()
+    workflow = yaml.safe_load(re.search(r"```yaml\n(.*?)\n```", text, re.S).group(1))
+    gate, refine = workflow["jobs"]["gate"], workflow["jobs"]["refine"]
+    runs = {step.get("name"): step.get("run", "") for step in gate["steps"]}
+    command = next(run for run in runs.values() if run.startswith("pytest"))
+    assert "--policy=candidate.zip" in command and "--safety-artifacts=safety-artifacts" in command
+    uploads = next(s for s in gate["steps"] if s.get("uses", "").startswith("actions/upload-artifact"))
+    assert uploads["if"] == "always()"
+    assert {"safety-report.json", "safety-artifacts/", ".policysafety/"} <= set(
+        uploads["with"]["path"].split()
+    )
+    assert any("git add .policysafety" in run for run in runs.values())
+    refine_run = next(s["run"] for s in refine["steps"] if s.get("run", "").startswith("pytest"))
+    assert "--refine" in refine_run and "-n" not in refine_run.split()
+    from pytest_policysafety.refine.session import default_output
+
+    refined = next(s for s in refine["steps"] if s.get("uses", "").startswith("actions/upload-artifact"))
+    assert str(default_output("candidate.zip")) in refined["with"]["path"].split()
