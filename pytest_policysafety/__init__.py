@@ -42,6 +42,7 @@ _EXPORTS = {
     "Signal": "logic",
     "SpecError": "errors",
     "SpecResult": "result",
+    "StoreWarning": "store",
     "total_reward": "logic",
     "Trajectory": "trajectory",
 }
@@ -70,6 +71,7 @@ __all__ = [
     "Signal",
     "SpecError",
     "SpecResult",
+    "StoreWarning",
     "total_reward",
     "Trajectory",
 ]
@@ -95,4 +97,5 @@ if TYPE_CHECKING:
     from .policies import load_policy
     from .result import Counterexample, Evaluation, SpecResult
     from .spec import SafetySpec, safety_spec
+    from .store import StoreWarning
     from .trajectory import Trajectory

@@ -444,6 +444,12 @@ def dumps(value: Any, indent: str = "") -> str:
 
 def _misfit(spec: SafetySpec, params: Mapping[str, Any]) -> str | None:
     """Why ``params`` cannot be replayed under the spec's current bounds, or None if they can."""
+    unknown = [n for n in params if n not in spec.space.names]
+    missing = [n for n in spec.space.names if n not in params]
+    if unknown or missing:
+        reasons = [f"unknown parameters {unknown}"] if unknown else []
+        reasons += [f"no value for {missing}"] if missing else []
+        return "; ".join(reasons)
     try:
         x = spec.space.to_vector(params)
     except (SpecError, TypeError, ValueError) as exc:

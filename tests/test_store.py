@@ -185,7 +185,10 @@ def test_entries_survive_editing_the_body_and_out_of_bounds_ones_are_reported_no
     result, record = run(spec_source(limit=0.5, bounds=bounds))
     result.assert_outcomes(passed=1, warnings=1)
     result.stdout.fnmatch_lines(
-        ["*StoreWarning: * stored counterexample(s) in * no longer fit*", "*unknown [[]'force_mag'[]]*"]
+        [
+            "*StoreWarning: * stored counterexample(s) in * no longer fit*",
+            "*unknown parameters [[]'force_mag'[]]*",
+        ]
     )
     assert record["store"]["out_of_bounds"] == len(entries) and record["store"]["replayed"] == 0
     assert path.read_bytes() == before
