@@ -140,8 +140,12 @@ def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo) -> Any:
         result = item.stash.get(RESULT_KEY, None)
         if result is not None:
             from .result import spec_record
+            from .store import STORE_KEY, store_summary
 
+            store = item.stash.get(STORE_KEY, None)
             record = spec_record(item.nodeid, result)
+            record["summary"] += store_summary(store)
+            record["store"] = store
             report.policysafety = record  # travels to the xdist controller with the report
         plot = item.stash.get(PLOT_KEY, None)
         if plot is not None and item.config.getoption("htmlpath", None):  # pytest-html writes a report

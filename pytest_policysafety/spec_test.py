@@ -16,6 +16,7 @@ from .policies import Policy
 from .progress import live_progress
 from .result import SpecResult, failure_message, failure_notes, spec_record
 from .spec import SafetySpec
+from .store import STORE_KEY, CounterexampleStore
 
 RESULT_KEY = pytest.StashKey[SpecResult]()
 #: The spec and the fixture values it ran with, for ``--refine``.
@@ -31,29 +32,44 @@ def run_spec_test(
     fixtures: Mapping[str, Any],
     executor: Executor | None = None,
 ) -> None:
-    """The body of a ``@safety_spec`` test: search, keep the result on the item, fail with notes."""
+    """The body of a ``@safety_spec`` test: replay the stored counterexamples, else search; keep
+    the result on the item, fail with notes."""
     __tracebackhide__ = True
     options = read_options(request.config)
     budget = options.budget if options.budget is not None else spec.budget
     seed = options.seed if options.seed is not None else spec.seed
-    try:
-        with live_progress(request.config, request.node.nodeid) as progress:
-            result = find_counterexamples(
-                spec,
-                policy,
-                budget=budget,
-                seed=seed,
-                search=options.search,
-                fixtures=fixtures,
-                workers=options.workers,
-                executor=executor,
-                progress=progress,
-            )
-    except SearchInterrupted as interrupt:  # keep what was found, then let pytest stop
-        reporter = request.config.pluginmanager.getplugin("policysafety-reporter")
-        if reporter is not None:
-            reporter.add(spec_record(request.node.nodeid, interrupt.result))
-        raise
+    store = known = None
+    if options.store is not None:
+        store = CounterexampleStore(options.store, request.node.nodeid, request.config.invocation_params.dir)
+        known = store.replay(spec, policy, fixtures)
+    if known is not None and known.still_failing:
+        result = known.as_result(spec, search=options.search, seed=seed, budget=budget, fixtures=fixtures)
+    else:
+        try:
+            with live_progress(request.config, request.node.nodeid) as progress:
+                result = find_counterexamples(
+                    spec,
+                    policy,
+                    budget=budget,
+                    seed=seed,
+                    search=options.search,
+                    fixtures=fixtures,
+                    workers=options.workers,
+                    executor=executor,
+                    progress=progress,
+                )
+        except SearchInterrupted as interrupt:  # keep what was found, then let pytest stop
+            if store is not None:
+                store.record(known, interrupt.result, spec, options.policy)
+            reporter = request.config.pluginmanager.getplugin("policysafety-reporter")
+            if reporter is not None:
+                record = spec_record(request.node.nodeid, interrupt.result)
+                record["store"] = known.summary() if known is not None else None
+                reporter.add(record)
+            raise
+    if store is not None:
+        store.record(known, result, spec, options.policy)
+    request.node.stash[STORE_KEY] = known.summary() if known is not None else None
     request.node.stash[RESULT_KEY] = result
     request.node.stash[RUN_KEY] = (spec, dict(fixtures), budget, seed)
     artifacts = None
@@ -68,6 +84,8 @@ def run_spec_test(
         if artifacts.plot is not None:
             request.node.stash[PLOT_KEY] = artifacts.plot
     if result.passed:
+        if known is not None:
+            known.warn()
         return
     invocation_dir = request.config.invocation_params.dir
     policy_arg = options.policy
@@ -79,8 +97,13 @@ def run_spec_test(
     if options.budget is not None:
         parts.append(f"--safety-budget={options.budget}")
     parts.append(f"'{request.node.nodeid}'")
-    error = SafetySpecFailure(failure_message(result), result)
-    for note in failure_notes(result, " ".join(parts)):
+    if known is not None and known.still_failing:
+        error = SafetySpecFailure(known.failure_message(result), result)
+        notes = known.failure_notes(result, " ".join(parts))
+    else:
+        error = SafetySpecFailure(failure_message(result), result)
+        notes = failure_notes(result, " ".join(parts)) + (known.notes() if known is not None else [])
+    for note in notes:
         error.add_note(note)
     if artifacts is not None and artifacts.files:
         error.add_note(artifacts.note())

@@ -45,3 +45,5 @@ def test_ctrl_c_keeps_what_the_search_found_in_the_report(pytester, cartpole_pol
     assert 39 <= spec["evaluations"] < 200
     assert spec["failing_evaluations"] > 0 and spec["counterexamples"]
     assert len(spec["history"]) == spec["evaluations"]
+    stored = json.loads((pytester.path / ".policysafety" / "test_specs" / "test_interrupted.json").read_text())
+    assert len(stored["counterexamples"]) == len(spec["counterexamples"])  # the store has them too
