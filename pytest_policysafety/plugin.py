@@ -115,13 +115,18 @@ def pytest_configure(config: pytest.Config) -> None:
 @pytest.fixture(scope="session")
 def safety_policy(pytestconfig: pytest.Config) -> Any:
     """The policy under test, loaded once per session from ``--policy``."""
+    from .errors import PolicyError
     from .options import read_options
     from .policies import load_policy
 
-    path = read_options(pytestconfig).policy
-    if path is None:
+    __tracebackhide__ = True
+    options = read_options(pytestconfig)
+    if options.policy is None:
         pytest.skip("no policy to test: run with --policy=PATH (or set safety_policy in the ini file)")
-    return load_policy(path)
+    try:
+        return load_policy(options.policy, trust=options.policy_trust)
+    except PolicyError as exc:  # the message names the file and the problem; the loader's frames do not help
+        raise exc.with_traceback(None) from None
 
 
 @pytest.hookimpl(wrapper=True)

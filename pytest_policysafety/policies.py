@@ -1,4 +1,4 @@
-"""Load trained policies and run them deterministically.
+"""Load trained policies and run them deterministically, without running code from the file.
 
 Two formats:
 
@@ -6,10 +6,14 @@ Two formats:
   continuous actions). Read without unpickling anything: the weights come from ``policy.pth``
   via ``torch.load(weights_only=True)`` and the activation from the readable part of ``data``.
   The network runs as a numpy forward pass, which costs less per step than the simulators.
+  Any other SB3 file (SAC, TD3, DQN, custom or non-MLP policies) needs SB3's own loader, which
+  unpickles parts of ``data`` and so runs code stored in the file: only with ``trust=True``
+  (``--policy-trust``).
 * TorchScript ``.pt``: ``forward`` maps a batch of observations ``(B, obs_dim)`` to logits
   (discrete actions) or action means (continuous); an optional ``log_std`` parameter is kept for
   refinement. Deterministic actions are ``argmax`` of the logits, or the means clipped to the
-  action space.
+  action space. TorchScript's loader reads no pickled Python objects; pickled torch files
+  (``torch.save(model)``) are refused.
 """
 
 from __future__ import annotations
@@ -20,6 +24,7 @@ import pickle
 import re
 import warnings
 import zipfile
+import zlib
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -196,7 +201,38 @@ class TorchScriptPolicy:
         )
 
 
-Policy = MlpPolicy | TorchScriptPolicy
+@dataclass(eq=False)
+class TrustedSB3Policy:
+    """A Stable-Baselines3 model read by SB3's own loader (``--policy-trust``): the actor is
+    ``model.predict(observation, deterministic=True)``."""
+
+    path: str
+    model: Any
+    format: str
+
+    def bind(self, observation_space: gym.Space, action_space: gym.Space) -> Actor:
+        model_action = self.model.action_space
+        out_dim = (
+            int(model_action.n) if isinstance(model_action, gym.spaces.Discrete) else _flat_dim(model_action)
+        )
+        _check_spaces(self, _flat_dim(self.model.observation_space), out_dim, observation_space, action_space)
+        predict = self.model.predict
+        if isinstance(action_space, gym.spaces.Discrete):
+            return lambda observation: int(predict(observation, deterministic=True)[0])
+        shape, dtype = action_space.shape, action_space.dtype
+        return lambda observation: predict(observation, deterministic=True)[0].reshape(shape).astype(dtype)
+
+
+Policy = MlpPolicy | TorchScriptPolicy | TrustedSB3Policy
+
+
+class _NeedsSB3Loader(Exception):
+    """A readable SB3 archive that the unpickling-free loader cannot rebuild; ``data``: its JSON."""
+
+    def __init__(self, reason: str, data: dict[str, Any]) -> None:
+        super().__init__(reason)
+        self.reason = reason
+        self.data = data
 
 
 def _readable_activation(data: dict[str, Any]) -> str:
@@ -207,11 +243,13 @@ def _readable_activation(data: dict[str, Any]) -> str:
     match = re.search(r"\.(\w+)'>$", str(text))
     name = match.group(1) if match else str(text)
     if name not in _ACTIVATIONS:
-        raise PolicyError(f"activation {name!r} is not supported; known: {sorted(_ACTIVATIONS)}")
+        raise _NeedsSB3Loader(f"activation {name!r} is not one of {sorted(_ACTIVATIONS)}", data)
     return name
 
 
 def _load_sb3(path: Path) -> MlpPolicy:
+    """The actor of an SB3 archive, from ``policy.pth`` (weights only) and the JSON of ``data``;
+    raises :class:`_NeedsSB3Loader` for a readable archive it cannot rebuild."""
     import torch
 
     try:
@@ -220,16 +258,30 @@ def _load_sb3(path: Path) -> MlpPolicy:
             if "data" not in names or "policy.pth" not in names:
                 raise PolicyError(f"{path}: not a Stable-Baselines3 archive (no 'data' or 'policy.pth')")
             data = json.loads(archive.read("data"))
-            state = torch.load(io.BytesIO(archive.read("policy.pth")), map_location="cpu", weights_only=True)
-    except (zipfile.BadZipFile, EOFError, json.JSONDecodeError, RuntimeError, pickle.UnpicklingError) as exc:
+            weights = archive.read("policy.pth")
+    except (zipfile.BadZipFile, zlib.error, EOFError, json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise PolicyError(f"{path}: unreadable Stable-Baselines3 archive: {exc}") from exc
+    try:
+        state = torch.load(io.BytesIO(weights), map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as exc:
+        # SB3's own loader reads policy.pth with weights_only=True too: trust would not help.
+        detail = re.search(r"WeightsUnpickler error: ([^.]*)", str(exc))
+        raise PolicyError(
+            f"{path}: policy.pth holds objects other than tensors, which would run code when "
+            f"loaded, so it is refused ({detail.group(1) if detail else 'not a weights-only file'})"
+        ) from exc
+    except (RuntimeError, EOFError) as exc:
+        raise PolicyError(f"{path}: unreadable Stable-Baselines3 archive: policy.pth: {exc}") from exc
+    if not isinstance(data, dict) or not isinstance(state, dict):
+        raise PolicyError(f"{path}: unreadable Stable-Baselines3 archive: unexpected 'data' or policy.pth")
     if data.get("use_sde"):
-        raise PolicyError(f"{path}: policies trained with gSDE (use_sde=True) are not supported")
+        raise _NeedsSB3Loader("it was trained with gSDE (use_sde=True)", data)
     extractor = [k for k in state if "features_extractor" in k]
     if extractor or "action_net.weight" not in state:
-        raise PolicyError(
-            f"{path}: only actor-critic MlpPolicy networks (PPO, A2C) on vector observations are "
-            f"supported; found parameters {sorted(state)[:6]}..."
+        raise _NeedsSB3Loader(
+            "it is not an actor-critic MlpPolicy (PPO, A2C) on vector observations (its first "
+            f"parameters: {', '.join(sorted(state)[:3])})",
+            data,
         )
     to_np = lambda t: t.detach().cpu().numpy().astype(np.float32)  # noqa: E731
     layers = [
@@ -237,6 +289,39 @@ def _load_sb3(path: Path) -> MlpPolicy:
     ]
     log_std = to_np(state["log_std"]) if "log_std" in state else None
     return MlpPolicy(str(path), "sb3", layers, _readable_activation(data), log_std)
+
+
+# A key of ``data`` that only one SB3 algorithm saves, in the order checked.
+_ALGORITHM_KEYS = (
+    ("target_entropy", "SAC"),
+    ("exploration_rate", "DQN"),
+    ("policy_delay", "TD3"),
+    ("clip_range", "PPO"),
+    ("gae_lambda", "A2C"),
+)
+
+
+def _load_sb3_trusted(path: Path, data: dict[str, Any]) -> TrustedSB3Policy:
+    """Load with SB3's ``<Algorithm>.load``, the algorithm told by the keys of ``data``. Runs code
+    stored in the file: call only when the user trusts it."""
+    name = next((algorithm for key, algorithm in _ALGORITHM_KEYS if key in data), None)
+    if name == "TD3" and data.get("policy_delay") == 1 and data.get("target_noise_clip") == 0.0:
+        name = "DDPG"
+    if name is None:
+        raise PolicyError(f"{path}: cannot tell which Stable-Baselines3 algorithm saved this file")
+    try:
+        import stable_baselines3
+    except ImportError:
+        raise PolicyError(
+            f"{path}: --policy-trust loads with Stable-Baselines3: pip install stable-baselines3"
+        ) from None
+    try:
+        model = getattr(stable_baselines3, name).load(path, device="cpu")
+    except Exception as exc:
+        raise PolicyError(
+            f"{path}: Stable-Baselines3's {name}.load failed: {type(exc).__name__}: {exc}"
+        ) from exc
+    return TrustedSB3Policy(str(path), model, f"sb3-trusted:{name}")
 
 
 def jit_load(source: str | io.BytesIO) -> Any:
@@ -255,26 +340,57 @@ def _load_torchscript(path: Path) -> TorchScriptPolicy:
     try:
         module = jit_load(str(path))
     except RuntimeError as exc:
-        raise PolicyError(f"{path}: not a loadable TorchScript module: {exc}") from exc
+        detail = " ".join(str(exc).split())  # torch's message spans lines
+        raise PolicyError(f"{path}: not a loadable TorchScript module: {detail}") from exc
     module.eval()
     return TorchScriptPolicy(str(path), module)
 
 
-def load_policy(path: str | Path) -> Policy:
-    """Load a policy file without running code stored in it.
+_PICKLED_TORCH = (
+    "loading it would unpickle, which runs code stored in it, so it is refused. "
+    "Save the policy as TorchScript: torch.jit.script(model).save(path)"
+)
 
-    Raises :class:`PolicyError` for a missing, truncated or unknown file.
+
+def load_policy(path: str | Path, *, trust: bool = False) -> Policy:
+    """Load a policy file; without ``trust``, no code stored in the file runs.
+
+    Raises :class:`PolicyError` for a missing, empty, truncated, pickled or unknown file, and,
+    without ``trust``, for an SB3 file that only SB3's own (unpickling) loader can read.
     """
     path = Path(path)
     if not path.is_file():
         raise PolicyError(f"{path}: no such policy file")
-    if zipfile.is_zipfile(path):
+    if not zipfile.is_zipfile(path):
+        with path.open("rb") as f:
+            head = f.read(4)
+        if not head:
+            problem = "the file is empty"
+        elif head.startswith(b"PK"):
+            problem = "truncated or corrupt zip archive (SB3 .zip and TorchScript .pt files are zip archives)"
+        elif head.startswith(b"\x80"):
+            problem = f"a pickle file (legacy torch.save format); {_PICKLED_TORCH}"
+        else:
+            problem = "unknown policy format: expected a Stable-Baselines3 .zip or a TorchScript .pt"
+        raise PolicyError(f"{path}: {problem}")
+    try:
         with zipfile.ZipFile(path) as archive:
-            is_torchscript = any(
-                n.endswith("/constants.pkl") or n.endswith("/code/") or "/code/" in n
-                for n in archive.namelist()
-            )
-        return _load_torchscript(path) if is_torchscript else _load_sb3(path)
+            names = archive.namelist()
+    except zipfile.BadZipFile as exc:
+        raise PolicyError(f"{path}: corrupt zip archive: {exc}") from exc
+    if "data" not in names:
+        if any(n.endswith("/constants.pkl") or "/code/" in n for n in names):
+            return _load_torchscript(path)
+        if any(n.endswith("data.pkl") for n in names):
+            raise PolicyError(f"{path}: a pickled torch file (torch.save); {_PICKLED_TORCH}")
+    try:
+        return _load_sb3(path)
+    except _NeedsSB3Loader as exc:
+        needs = exc
+    if trust:
+        return _load_sb3_trusted(path, needs.data)
     raise PolicyError(
-        f"{path}: unknown policy format: expected a Stable-Baselines3 .zip or a TorchScript .pt"
+        f"{path}: cannot be read without unpickling: {needs.reason}. Only Stable-Baselines3's own "
+        "loader reads it, and it unpickles parts of the file, which runs code stored in it: "
+        "pass --policy-trust if you trust this file"
     )

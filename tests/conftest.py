@@ -5,6 +5,7 @@ from pathlib import Path
 # pytester's in-process runs drop modules first imported inside them; torch cannot be imported
 # twice in one process, so the heavy dependencies are imported once here, up front.
 import gymnasium  # noqa: F401
+import hypothesis  # noqa: F401 - its pytest plugin imports it in every run's terminal summary
 import pytest
 import sklearn.gaussian_process  # noqa: F401
 import torch  # noqa: F401

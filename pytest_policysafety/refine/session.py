@@ -8,7 +8,7 @@ from typing import Any
 import pytest
 
 from ..options import Options
-from ..policies import load_policy
+from ..policies import TrustedSB3Policy, load_policy
 from ..spec_test import RESULT_KEY, RUN_KEY
 from .algorithm import RefineSettings, SpecRun, refine_until_safe
 from .network import save
@@ -50,7 +50,14 @@ def refine_session(session: pytest.Session, options: Options) -> dict[str, Any] 
     if not any(run.result.failures for run in runs):
         section.update(passed=True, message="every spec passed: nothing to refine")
         return section
-    outcome = refine_until_safe(load_policy(options.policy), runs, settings, options.refine_iterations)
+    policy = load_policy(options.policy, trust=options.policy_trust)
+    if isinstance(policy, TrustedSB3Policy):
+        section.update(
+            message=f"refinement skipped: it rebuilds MlpPolicy (PPO, A2C) and TorchScript networks; "
+            f"{options.policy} is a {policy.format} model read by SB3's own loader (--policy-trust)"
+        )
+        return section
+    outcome = refine_until_safe(policy, runs, settings, options.refine_iterations)
     out = Path(options.refine_out) if options.refine_out else default_output(options.policy)
     save(outcome.policy, options.policy, out)
     failing = outcome.failing
