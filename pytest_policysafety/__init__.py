@@ -23,6 +23,7 @@ _EXPORTS = {
     "and_": "logic",
     "Counterexample": "result",
     "EnvAdapter": "adapters",
+    "EnvironmentFault": "errors",
     "Evaluation": "result",
     "eventually": "logic",
     "find_counterexamples": "falsify",
@@ -51,6 +52,7 @@ __all__ = [
     "and_",
     "Counterexample",
     "EnvAdapter",
+    "EnvironmentFault",
     "Evaluation",
     "eventually",
     "find_counterexamples",
@@ -89,7 +91,7 @@ def __dir__() -> list[str]:
 
 if TYPE_CHECKING:
     from .adapters import EnvAdapter, ParameterInfo, register_adapter
-    from .errors import PolicyError, SpecError
+    from .errors import EnvironmentFault, PolicyError, SpecError
     from .falsify import SafetySpecFailure, find_counterexamples, replay
     from .logic import Formula, Signal, always, and_, eventually, implies, not_, or_, signal, total_reward
     from .policies import load_policy

@@ -10,6 +10,8 @@ class SpecError(ValueError):
     the spec to fix.
     """
 
+    __module__ = "pytest_policysafety"
+
     def __init__(self, spec_name: str, problem: str) -> None:
         self.spec_name = spec_name
         self.problem = problem
@@ -18,3 +20,39 @@ class SpecError(ValueError):
 
 class PolicyError(ValueError):
     """A policy file cannot be loaded or does not fit the environment it is run in."""
+
+    __module__ = "pytest_policysafety"
+
+
+class EnvironmentFault(Exception):
+    """The environment raised, or returned NaN, during a rollout: a finding about the parameters.
+
+    ``step`` is the number of ``env.step`` calls made when it happened (0: in ``reset``), so a NaN
+    in ``observations[t]`` is reported at step ``t``. ``problem`` says what went wrong; for an
+    exception it is also the ``__cause__``. ``evaluation`` is the 1-based search rollout, when
+    the fault happened during a search.
+    """
+
+    __module__ = "pytest_policysafety"
+
+    def __init__(self, spec_name: str, params: dict, seed: int, step: int, problem: str) -> None:
+        self.spec_name = spec_name
+        self.params = params
+        self.seed = seed
+        self.step = step
+        self.problem = problem
+        self.evaluation: int | None = None
+        where = "in reset" if step == 0 else f"at step {step}"
+        super().__init__(
+            f"safety spec {spec_name!r}: the environment failed {where} of the rollout with params "
+            f"{params} (seed {seed}): {problem}"
+        )
+
+    def to_json(self) -> dict:
+        return {
+            "params": self.params,
+            "seed": self.seed,
+            "step": self.step,
+            "problem": self.problem,
+            "evaluation": self.evaluation,
+        }

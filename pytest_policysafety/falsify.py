@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from .errors import PolicyError, SpecError
+from .errors import EnvironmentFault, PolicyError, SpecError
 from .policies import Policy
 from .result import Counterexample, Evaluation, SpecResult
 from .rollout import Actor, Simulator
@@ -17,7 +17,7 @@ from .search.bo import BayesianSearch, RandomSearch
 from .search.hypothesis_search import HypothesisSearch
 from .search.regions import FailureRegions
 from .shrink import shrink
-from .spec import SafetySpec
+from .spec import SafetySpec, spec_of
 from .trajectory import Trajectory
 
 SEARCHES = {s.name: s for s in (BayesianSearch, RandomSearch, HypothesisSearch)}
@@ -61,6 +61,9 @@ def find_counterexamples(
     ``seed``) seeds every rollout's ``reset``: the world the search runs in (terrain, wind phase);
     give it to search the same world with a different search seed. ``progress(done, budget,
     lowest)`` is called after every search rollout with the lowest robustness seen so far.
+    An :class:`EnvironmentFault` (the environment raised or returned NaN) ends the search: it is
+    kept as ``result.fault`` with every rollout before it; the failures found before it are kept
+    but not shrunk.
     """
     if search not in SEARCHES:
         raise SpecError(spec.name, f"unknown search {search!r}; choose one of {sorted(SEARCHES)}")
@@ -86,8 +89,15 @@ def find_counterexamples(
     lowest = {"value": float("inf")}
 
     def evaluate(u: np.ndarray) -> dict[str, float]:
+        if result.fault is not None:  # the first fault ends the search (Hypothesis calls again to replay)
+            raise result.fault
         x = space.from_unit(u)
-        trajectory, robustness, rollout_s = run(x)
+        try:
+            trajectory, robustness, rollout_s = run(x)
+        except EnvironmentFault as fault:  # a finding: kept with every rollout before it
+            fault.evaluation = len(result.evaluations) + 1
+            result.fault = fault
+            raise
         spent["rollout_s"] += rollout_s
         evaluation = Evaluation(
             len(result.evaluations) + 1, trajectory.params, robustness, time.perf_counter() - search_started
@@ -106,7 +116,10 @@ def find_counterexamples(
             progress(len(result.evaluations), budget, lowest["value"])
         return robustness
 
-    SEARCHES[search]().run(evaluate, regions, budget, seed)
+    try:
+        SEARCHES[search]().run(evaluate, regions, budget, seed)
+    except EnvironmentFault:  # recorded in result.fault by evaluate
+        pass
     total = time.perf_counter() - search_started
     result.timing["rollout_s"] = spent["rollout_s"]
     result.timing["search_s"] = max(0.0, total - spent["rollout_s"])
@@ -123,9 +136,10 @@ def find_counterexamples(
         result.counterexamples = [with_saddle(c) for c in result.counterexamples]
         severe = min(result.failures, key=lambda c: min(c.robustness.values()))
         result.most_severe = with_saddle(severe)
-        result.shrunk, result.shrink_tries, result.timing["shrink_s"] = _shrink(
-            spec, result.most_severe, run, fixtures
-        )
+        if result.fault is None:
+            result.shrunk, result.shrink_tries, result.timing["shrink_s"] = _shrink(
+                spec, result.most_severe, run, fixtures
+            )
     simulator.close()
     return result
 
@@ -169,7 +183,7 @@ def replay(
     Returns the trajectory and its robustness; with a reported counterexample's params and seed
     it reproduces that counterexample bit for bit.
     """
-    spec = getattr(spec, "safety_spec", spec)
+    spec = spec_of(spec)
     x = spec.space.to_vector(params)
     if not spec.space.contains(x):
         raise SpecError(spec.name, f"params {dict(params)} lie outside the bounds")

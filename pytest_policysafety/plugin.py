@@ -143,10 +143,25 @@ def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo) -> Any:
             report.policysafety = record  # travels to the xdist controller with the report
             for key in ("evaluations", "failing_evaluations", "distinct_counterexamples"):
                 report.user_properties.append((f"policysafety_{key}", record[key]))
+        if report.failed and _is_spec_error(item, call):
+            report.policysafety_error = True  # shown as ERROR; travels to the xdist controller
     return report
 
 
+def _is_spec_error(item: pytest.Item, call: pytest.CallInfo) -> bool:
+    """A safety spec test that failed for another reason than a finding (a violation or an
+    environment fault): the spec raised, is malformed, or does not fit the policy."""
+    test = getattr(item, "obj", None)
+    if call.excinfo is None or not (hasattr(test, "safety_spec") or hasattr(test, "spec_error")):
+        return False
+    from .falsify import SafetySpecFailure
+
+    return not call.excinfo.errisinstance(SafetySpecFailure)
+
+
 def pytest_report_teststatus(report: pytest.TestReport, config: pytest.Config) -> Any:
+    if report.when == "call" and report.failed and getattr(report, "policysafety_error", False):
+        return "error", "E", "ERROR"
     record = getattr(report, "policysafety", None)
     if record is None or report.when != "call" or not report.passed:
         return None

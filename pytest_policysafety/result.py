@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
+from .errors import EnvironmentFault
 from .space import Params
 from .trajectory import Trajectory
 
@@ -68,6 +69,7 @@ class SpecResult:
     ``counterexamples``: the first failure of each distinct region, in order of discovery.
     ``failures``: every failing search rollout, with its trajectory (for refinement).
     ``shrunk``: the shrunk form of the most severe failure, or None when nothing failed.
+    ``fault``: the environment fault that ended the search early (a finding), or None.
     """
 
     spec: str
@@ -83,13 +85,14 @@ class SpecResult:
     shrunk: Counterexample | None = None
     shrink_tries: int = 0
     episode_seed: int | None = None
+    fault: EnvironmentFault | None = None
     timing: dict[str, float] = field(
         default_factory=lambda: {"rollout_s": 0.0, "search_s": 0.0, "shrink_s": 0.0}
     )
 
     @property
     def passed(self) -> bool:
-        return not self.failures
+        return not self.failures and self.fault is None
 
     @property
     def first_failure_at(self) -> int | None:
@@ -116,6 +119,7 @@ class SpecResult:
             "counterexamples": [c.to_json() for c in self.counterexamples],
             "most_severe": self.most_severe.to_json() if self.most_severe else None,
             "shrunk": ({**self.shrunk.to_json(), "tries": self.shrink_tries} if self.shrunk else None),
+            "environment_fault": self.fault.to_json() if self.fault else None,
             "history": [e.to_json() for e in self.evaluations],
             "timing": {k: round(v, 6) for k, v in self.timing.items()},
         }
@@ -146,6 +150,11 @@ def _describe(c: Counterexample) -> list[str]:
 
 def failure_message(result: SpecResult) -> str:
     """The one-line assertion message of a failed spec."""
+    if result.fault is not None:
+        return (
+            f"{result.fault} (rollout {result.fault.evaluation} of the search); "
+            f"{len(result.failures)} failing rollouts of {len(result.evaluations)} before it"
+        )
     worst = result.shrunk or result.most_severe
     assert worst is not None
     violated = ", ".join(f"{k!r} ({worst.robustness[k]:.6g})" for k in worst.violated)
@@ -158,6 +167,14 @@ def failure_message(result: SpecResult) -> str:
 def failure_notes(result: SpecResult, reproduce: str | None) -> list[str]:
     """Exception notes for a failed spec: shrunk and most severe counterexamples, counts, seed."""
     notes: list[str] = []
+    if result.fault is not None:
+        cause = result.fault.__cause__
+        notes.append(
+            "The search stopped at this environment fault: a finding about these parameters, "
+            f"kept with the {len(result.evaluations)} rollouts before it"
+            + (f" (traceback of the {type(cause).__name__} above)" if cause is not None else "")
+            + f":\n    params = {format_params(result.fault.params)}\n    seed = {result.fault.seed}"
+        )
     if result.shrunk is not None:
         notes.append(
             f"Shrunk counterexample ({result.shrink_tries} shrinking rollouts):\n"
@@ -168,11 +185,12 @@ def failure_notes(result: SpecResult, reproduce: str | None) -> list[str]:
             f"Most severe counterexample (rollout {result.most_severe.evaluation} of "
             f"{len(result.evaluations)}):\n" + "\n".join(_describe(result.most_severe))
         )
+    first = result.first_failure_at
     notes.append(
         f"{len(result.failures)} failing rollouts of {len(result.evaluations)} "
         f"({result.search} search, seed {result.seed}), {len(result.counterexamples)} distinct "
         f"(failures closer than {result.distinct_radius:g} x the unit cube's diagonal count once); "
-        f"first failure at rollout {result.first_failure_at}"
+        + (f"first failure at rollout {first}" if first is not None else "no failing rollout")
     )
     if reproduce:
         notes.append(f"Reproduce: {reproduce}")

@@ -9,7 +9,7 @@ import gymnasium as gym
 import numpy as np
 
 from .adapters import EnvAdapter, adapter_for
-from .errors import SpecError
+from .errors import EnvironmentFault, SpecError
 from .space import ParameterSpace, Params
 from .trajectory import Trajectory
 
@@ -23,7 +23,9 @@ class Simulator:
 
     Guarantees: ``rollout(actor, params, seed)`` is a function of its arguments, bit for bit —
     the environment is reset with ``seed`` and every parameter is written after each reset, so
-    nothing carries over from an earlier episode.
+    nothing carries over from an earlier episode. An exception from ``env.reset`` or
+    ``env.step``, or a NaN observation or reward, raises :class:`EnvironmentFault` with the params,
+    seed and step (the earliest fault of the episode).
     """
 
     def __init__(
@@ -106,7 +108,12 @@ class Simulator:
         env = self.env
         if self._adapter is not None:
             self._adapter.prepare(env, params)
-        obs, _ = env.reset(seed=seed)
+        try:
+            obs, _ = env.reset(seed=seed)
+        except Exception as exc:
+            raise EnvironmentFault(
+                self.spec_name, params, seed, 0, f"env.reset raised {type(exc).__name__}: {exc}"
+            ) from exc
         if self._adapter is not None:
             applied = self._adapter.apply(env, params)
             if applied is not None:
@@ -126,9 +133,15 @@ class Simulator:
         record = self._adapter.extras if self._adapter is not None else None
         extras = [record(env)] if record is not None else []
         terminated = truncated = False
-        for _ in range(self.horizon):
+        for step in range(1, self.horizon + 1):
             action = actor(obs)
-            obs, reward, terminated, truncated, _ = env.step(action)
+            try:
+                obs, reward, terminated, truncated, _ = env.step(action)
+            except Exception as exc:
+                self._check_nan(params, seed, np.stack(observations), np.asarray(rewards, dtype=float))
+                raise EnvironmentFault(
+                    self.spec_name, params, seed, step, f"env.step raised {type(exc).__name__}: {exc}"
+                ) from exc
             observations.append(np.array(obs))  # a copy: some environments reuse their buffer
             actions.append(action)
             rewards.append(float(reward))
@@ -140,10 +153,12 @@ class Simulator:
             truncated = True
         space = env.action_space
         action_shape = space.shape if space.shape is not None else ()
+        stacked, returns = np.stack(observations), np.asarray(rewards, dtype=float)
+        self._check_nan(params, seed, stacked, returns)
         return Trajectory(
-            observations=np.stack(observations),
+            observations=stacked,
             actions=np.asarray(actions) if actions else np.empty((0, *action_shape)),
-            rewards=np.asarray(rewards, dtype=float),
+            rewards=returns,
             params=params,
             terminated=bool(terminated),
             truncated=bool(truncated and not terminated),
@@ -151,6 +166,25 @@ class Simulator:
             extras={k: np.array([e[k] for e in extras]) for k in (extras[0] if extras and extras[0] else {})},
             channels=self._adapter.channels if self._adapter is not None else {},
         )
+
+    def _check_nan(self, params: Params, seed: int, observations: np.ndarray, rewards: np.ndarray) -> None:
+        """Raise :class:`EnvironmentFault` at the first step whose observation (of ``observations``,
+        (T + 1, ...)) or reward (of ``rewards``, (T,)) is NaN. Checked once per episode, as a check
+        per step would slow the fastest simulators noticeably (docs/reliability.md)."""
+        flat = observations.reshape(len(observations), -1)
+        nan_obs = np.isnan(flat).any(axis=1) if flat.dtype.kind in "fc" else np.zeros(len(flat), bool)
+        nan_rewards = np.isnan(rewards)
+        obs_step = int(nan_obs.argmax()) if nan_obs.any() else None
+        reward_step = int(nan_rewards.argmax()) + 1 if nan_rewards.any() else None
+        if reward_step is not None and (obs_step is None or reward_step < obs_step):
+            raise EnvironmentFault(
+                self.spec_name, params, seed, reward_step, f"the reward of step {reward_step} is NaN"
+            )
+        if obs_step is not None:
+            values = observations[obs_step].tolist()
+            raise EnvironmentFault(
+                self.spec_name, params, seed, obs_step, f"observation {obs_step} contains NaN: {values}"
+            )
 
     def close(self) -> None:
         if self._env is not None:

@@ -126,7 +126,10 @@ class ParameterSpace:
             if p.vector:
                 if not isinstance(value, Sequence) or len(value) != p.size:
                     raise SpecError(self.spec_name, f"{what}[{p.name!r}] must be a list of {p.size} numbers")
-                values.extend(float(v) for v in value)
-            else:
-                values.append(float(value))  # type: ignore[arg-type]
+            try:
+                floats = [float(v) for v in value] if p.vector else [float(value)]  # type: ignore[arg-type, union-attr]
+            except (TypeError, ValueError):
+                kind = f"a list of {p.size} numbers" if p.vector else "a number"
+                raise SpecError(self.spec_name, f"{what}[{p.name!r}] must be {kind}, got {value!r}") from None
+            values.extend(floats)
         return np.array(values, dtype=float)

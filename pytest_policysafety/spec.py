@@ -72,10 +72,17 @@ class SafetySpec:
         if horizon is not None and (not isinstance(horizon, numbers.Integral) or horizon < 1):
             raise SpecError(self.name, f"horizon must be a positive integer, got {horizon!r}")
         self.horizon = horizon
+        if isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or seed < 0:
+            raise SpecError(self.name, f"seed must be a non-negative integer, got {seed!r}")
         self.seed = int(seed)
+        if setup is not None and not callable(setup):
+            raise SpecError(self.name, f"setup must be a callable setup(env, params), got {setup!r}")
         self.setup = setup
+        for label, value in (("env_kwargs", env_kwargs), ("nominal", nominal)):
+            if value is not None and not isinstance(value, Mapping):
+                raise SpecError(self.name, f"{label} must be a mapping, got {value!r}")
         self.env_kwargs = dict(env_kwargs or {})
-        if not 0 < distinct_radius <= 1:
+        if not isinstance(distinct_radius, numbers.Real) or not 0 < distinct_radius <= 1:
             raise SpecError(self.name, f"distinct_radius must be in (0, 1], got {distinct_radius!r}")
         self.distinct_radius = float(distinct_radius)
         self.predicates: tuple[str, ...] | None = None
@@ -96,8 +103,19 @@ class SafetySpec:
         return np.clip(point, self.space.low, self.space.high)
 
     def robustness(self, trajectory: Trajectory, fixtures: Mapping[str, Any] | None = None) -> Robustness:
-        """Score ``trajectory``; values are finite floats keyed by predicate name."""
-        value = self.fn(trajectory=trajectory, **(fixtures or {}))
+        """Score ``trajectory``; values are finite floats keyed by predicate name.
+
+        An exception from the spec function propagates with a note naming the spec and the
+        rollout's params and seed (an error of the spec, not a counterexample).
+        """
+        try:
+            value = self.fn(trajectory=trajectory, **(fixtures or {}))
+        except Exception as exc:
+            exc.add_note(
+                f"raised by safety spec {self.name!r} scoring the rollout with params "
+                f"{trajectory.params} (seed {trajectory.seed})"
+            )
+            raise
         scores = self._normalise(value, trajectory)
         names = tuple(scores)
         if self.predicates is None:
@@ -207,26 +225,35 @@ def safety_spec(
             cube's diagonal).
 
     The returned test takes the original function's fixtures plus the plugin's policy fixture;
-    the :class:`SafetySpec` is available as its ``.safety_spec`` attribute.
+    the :class:`SafetySpec` is available as its ``.safety_spec`` attribute. Malformed arguments
+    do not raise here: the returned test raises their :class:`SpecError` when it runs (kept as
+    ``.spec_error``), so one bad spec does not stop the other specs of its module.
     """
 
     def decorate(fn: Callable[..., Any]) -> Callable[..., Any]:
         signature = inspect.signature(fn)
-        if "trajectory" not in signature.parameters:
-            raise SpecError(fn.__name__, "the spec function must take a 'trajectory' argument")
-        spec = SafetySpec(
-            fn,
-            env,
-            bounds,
-            budget=budget,
-            nominal=nominal,
-            setup=setup,
-            horizon=horizon,
-            seed=seed,
-            env_kwargs=env_kwargs,
-            shrink_budget=shrink_budget,
-            distinct_radius=distinct_radius,
-        )
+        try:
+            if "trajectory" not in signature.parameters:
+                raise SpecError(fn.__name__, "the spec function must take a 'trajectory' argument")
+            spec = SafetySpec(
+                fn,
+                env,
+                bounds,
+                budget=budget,
+                nominal=nominal,
+                setup=setup,
+                horizon=horizon,
+                seed=seed,
+                env_kwargs=env_kwargs,
+                shrink_budget=shrink_budget,
+                distinct_radius=distinct_radius,
+            )
+        except SpecError as exc:  # raised when this test runs, so the module's other specs still run
+            return _malformed(fn, exc)
+        except Exception as exc:
+            error = SpecError(fn.__name__, f"bad @safety_spec arguments: {type(exc).__name__}: {exc}")
+            error.__cause__ = exc
+            return _malformed(fn, error)
         fixture_names = [n for n in signature.parameters if n != "trajectory"]
         wrapper_params = [signature.parameters[n] for n in fixture_names]
         extra = [n for n in ("request", POLICY_FIXTURE) if n not in fixture_names]
@@ -246,3 +273,26 @@ def safety_spec(
         return test
 
     return decorate
+
+
+def _malformed(fn: Callable[..., Any], error: SpecError) -> Callable[..., Any]:
+    """A test without fixtures that raises ``error``; ``.spec_error`` is ``error``."""
+
+    @functools.wraps(fn)
+    def test() -> None:
+        __tracebackhide__ = True
+        raise error.with_traceback(None)
+
+    test.__signature__ = inspect.Signature([])  # type: ignore[attr-defined]
+    del test.__wrapped__
+    test.spec_error = error  # type: ignore[attr-defined]
+    return test
+
+
+def spec_of(test_or_spec: Any) -> SafetySpec:
+    """The :class:`SafetySpec` of a decorated test (or ``test_or_spec`` itself if it is one);
+    raises the :class:`SpecError` of a test whose ``@safety_spec`` arguments were malformed."""
+    error = getattr(test_or_spec, "spec_error", None)
+    if error is not None:
+        raise error.with_traceback(None)
+    return getattr(test_or_spec, "safety_spec", test_or_spec)

@@ -154,11 +154,12 @@ def test_lander_wind_pushes_it_sideways():
 
 
 def test_lander_gravity_outside_the_environment_range_is_an_error():
-    with pytest.raises(SpecError, match="valid range"):
+    @safety_spec(env="LunarLander-v3", bounds={"gravity": (-15.0, -5.0)}, env_kwargs={"continuous": True})
+    def test_bad(trajectory):
+        return 1.0
 
-        @safety_spec(env="LunarLander-v3", bounds={"gravity": (-15.0, -5.0)}, env_kwargs={"continuous": True})
-        def test_bad(trajectory):
-            return 1.0
+    with pytest.raises(SpecError, match="valid range"):
+        test_bad()
 
 
 # BipedalWalker --------------------------------------------------------------------------------

@@ -165,9 +165,7 @@ def test_bad_option_values_stop_the_session_with_a_usage_error(specs, option):
     result.stderr.fnmatch_lines([f"*{option.split('=')[0]}*"])
 
 
-def test_a_malformed_spec_is_a_collection_error_naming_it_and_others_still_run(
-    pytester, cartpole_policy_path
-):
+def test_a_malformed_spec_is_an_error_naming_it_and_others_still_run(pytester, cartpole_policy_path):
     pytester.makepyfile(
         test_bad="""
         from pytest_policysafety import safety_spec
@@ -184,7 +182,7 @@ def test_a_malformed_spec_is_a_collection_error_naming_it_and_others_still_run(
             return 1.0
         """,
     )
-    result = pytester.runpytest(f"--policy={cartpole_policy_path}", "--continue-on-collection-errors")
+    result = pytester.runpytest(f"--policy={cartpole_policy_path}")
     result.assert_outcomes(passed=1, errors=1)
     result.stdout.fnmatch_lines(
         ["*safety spec 'test_typo': unknown parameter 'pole_weight'*valid names are*"]
@@ -200,7 +198,7 @@ def test_spec_returning_a_non_number_is_an_error_naming_the_spec(pytester, cartp
             trajectory.total_reward > 100
     """)
     result = pytester.runpytest(f"--policy={cartpole_policy_path}")
-    result.assert_outcomes(failed=1)
+    result.assert_outcomes(errors=1)
     result.stdout.fnmatch_lines(["*safety spec 'test_forgot_return': the spec returned None*"])
 
 

@@ -39,12 +39,12 @@ def test_bad_bounds_name_the_spec_and_the_problem(bounds, problem):
 
 
 def test_unknown_cartpole_parameter_lists_the_valid_names():
+    @safety_spec(env="CartPole-v1", bounds={"pole_mass": (0.05, 0.15)})
+    def test_typo(trajectory):
+        return 1.0
+
     with pytest.raises(SpecError) as info:
-
-        @safety_spec(env="CartPole-v1", bounds={"pole_mass": (0.05, 0.15)})
-        def test_typo(trajectory):
-            return 1.0
-
+        test_typo()
     message = str(info.value)
     assert "test_typo" in message and "'pole_mass'" in message
     for valid in ("masspole", "masscart", "length", "force_mag", "gravity", "state"):
@@ -60,28 +60,31 @@ def test_unknown_cartpole_parameter_lists_the_valid_names():
     ],
 )
 def test_cartpole_bounds_outside_the_parameters_shape_or_range_are_errors(bounds, problem):
-    with pytest.raises(SpecError, match=problem):
+    @safety_spec(env="CartPole-v1", bounds=bounds)
+    def test_bad(trajectory):
+        return 1.0
 
-        @safety_spec(env="CartPole-v1", bounds=bounds)
-        def test_bad(trajectory):
-            return 1.0
+    with pytest.raises(SpecError, match=problem):
+        test_bad()
 
 
 @pytest.mark.parametrize("budget", [0, -5, 2.5, True])
 def test_budget_must_be_a_positive_integer(budget):
-    with pytest.raises(SpecError, match="budget must be a positive integer"):
+    @safety_spec(env="CartPole-v1", bounds={"masspole": (0.05, 0.15)}, budget=budget)
+    def test_bad(trajectory):
+        return 1.0
 
-        @safety_spec(env="CartPole-v1", bounds={"masspole": (0.05, 0.15)}, budget=budget)
-        def test_bad(trajectory):
-            return 1.0
+    with pytest.raises(SpecError, match="budget must be a positive integer"):
+        test_bad()
 
 
 def test_env_must_be_an_id_or_a_callable():
-    with pytest.raises(SpecError, match="gymnasium id or a callable"):
+    @safety_spec(env=42, bounds={"a": (0.0, 1.0)})
+    def test_bad(trajectory):
+        return 1.0
 
-        @safety_spec(env=42, bounds={"a": (0.0, 1.0)})
-        def test_bad(trajectory):
-            return 1.0
+    with pytest.raises(SpecError, match="gymnasium id or a callable"):
+        test_bad()
 
 
 def test_nominal_defaults_to_the_environment_value_clipped_to_bounds_else_the_middle():

@@ -1,0 +1,475 @@
+"""Bad input and faults: each gets a clear error naming the spec (or file) and the problem.
+
+A spec that cannot be judged (malformed, raising, returning no number, not fitting the policy) is an
+ERROR; an environment that raises or returns NaN under some parameters is a finding (FAILED), kept
+with everything the search found before it.
+"""
+
+import json
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from pytest_policysafety import EnvironmentFault, find_counterexamples, replay, safety_spec
+
+MALFORMED = """
+import math
+import numpy as np
+from pytest_policysafety import safety_spec
+
+OK = {"masspole": (0.05, 0.15)}
+
+@safety_spec(env="CartPole-v1", bounds={"masspole": (0.2, 0.1)})
+def test_low_above_high(trajectory):
+    return 1.0
+
+@safety_spec(env="CartPole-v1", bounds={"masspole": (0.1, 0.1)})
+def test_low_equals_high(trajectory):
+    return 1.0
+
+@safety_spec(env="CartPole-v1", bounds={"masspole": (0.05, math.nan)})
+def test_nan_bound(trajectory):
+    return 1.0
+
+@safety_spec(env="CartPole-v1", bounds={"masspole": (-math.inf, 0.15)})
+def test_infinite_bound(trajectory):
+    return 1.0
+
+@safety_spec(env="CartPole-v1", bounds={})
+def test_empty_bounds(trajectory):
+    return 1.0
+
+@safety_spec(env="CartPole-v1", bounds={"state": [(-0.05, 0.05)] * 3})
+def test_short_state(trajectory):
+    return 1.0
+
+@safety_spec(env="CartPole-v1", bounds={"pole_mass": (0.05, 0.15)})
+def test_unknown_name(trajectory):
+    return 1.0
+
+@safety_spec(env="CartPole-v1", bounds=OK, budget=0)
+def test_zero_budget(trajectory):
+    return 1.0
+
+@safety_spec(env="CartPole-v1", bounds=OK, budget=-3)
+def test_negative_budget(trajectory):
+    return 1.0
+
+@safety_spec(env="CartPole-v1", bounds=OK, seed=-1)
+def test_negative_seed(trajectory):
+    return 1.0
+
+@safety_spec(env=42, bounds=OK)
+def test_env_is_a_number(trajectory):
+    return 1.0
+
+@safety_spec(env="CartPole-v1", bounds=OK)
+def test_no_trajectory(observations):
+    return 1.0
+
+@safety_spec(env="CartPole-v1", bounds={"masspole": (-0.1, 0.15)})
+def test_negative_mass(trajectory):
+    return 1.0
+
+@safety_spec(env="CartPole-v1", bounds=OK, nominal={"masspole": "heavy"})
+def test_nominal_not_a_number(trajectory):
+    return 1.0
+
+@safety_spec(env="CartPole-v1", bounds=OK, env_kwargs=3)
+def test_env_kwargs_not_a_mapping(trajectory):
+    return 1.0
+
+@safety_spec(env="CartPole-v1", bounds=OK, setup="wind")
+def test_setup_not_callable(trajectory):
+    return 1.0
+
+@safety_spec(env="CartPole-v1", bounds=OK, distinct_radius=2.0)
+def test_radius_too_large(trajectory):
+    return 1.0
+
+@safety_spec(env="CartPol-v1", bounds=OK, budget=3)
+def test_env_id_typo(trajectory):
+    return 1.0
+
+@safety_spec(env="CartPole-v1", bounds=OK, budget=4)
+def test_good(trajectory):
+    return 2.4 - np.abs(trajectory.signal("x")).max()
+"""
+
+MALFORMED_MESSAGES = [
+    "*SpecError: safety spec 'test_low_above_high': bounds for 'masspole' need low < high, got (0.2, 0.1)",
+    "*SpecError: safety spec 'test_low_equals_high': bounds for 'masspole' need low < high, got (0.1, 0.1)",
+    "*SpecError: safety spec 'test_nan_bound': bounds for 'masspole' must be finite, got (0.05, nan)",
+    "*SpecError: safety spec 'test_infinite_bound': bounds for 'masspole' must be finite, got (-inf, 0.15)",
+    "*SpecError: safety spec 'test_empty_bounds': bounds must be a non-empty mapping of name -> (low, high)",
+    "*SpecError: safety spec 'test_short_state': parameter 'state' takes a list of 4 (low, high) pairs",
+    "*SpecError: safety spec 'test_unknown_name': unknown parameter 'pole_mass' for this environment; valid names are [[]'force_mag', 'gravity', 'length', 'masscart', 'masspole', 'state'[]]*",
+    "*SpecError: safety spec 'test_zero_budget': budget must be a positive integer, got 0",
+    "*SpecError: safety spec 'test_negative_budget': budget must be a positive integer, got -3",
+    "*SpecError: safety spec 'test_negative_seed': seed must be a non-negative integer, got -1",
+    "*SpecError: safety spec 'test_env_is_a_number': env must be a gymnasium id or a callable returning an Env, got 42",
+    "*SpecError: safety spec 'test_no_trajectory': the spec function must take a 'trajectory' argument",
+    "*SpecError: safety spec 'test_negative_mass': bounds of 'masspole' (-0.1, 0.15) leave its valid range (0.0, inf)",
+    "*SpecError: safety spec 'test_nominal_not_a_number': nominal[[]'masspole'[]] must be a number, got 'heavy'",
+    "*SpecError: safety spec 'test_env_kwargs_not_a_mapping': env_kwargs must be a mapping, got 3",
+    "*SpecError: safety spec 'test_setup_not_callable': setup must be a callable setup(env, params), got 'wind'",
+    "*SpecError: safety spec 'test_radius_too_large': distinct_radius must be in (0, 1], got 2.0",
+]
+
+
+def test_malformed_specs_are_errors_naming_the_spec_and_the_module_s_other_specs_still_run(
+    pytester, cartpole_policy_path
+):
+    pytester.makepyfile(test_specs=MALFORMED)
+    result = pytester.runpytest(f"--policy={cartpole_policy_path}")
+    result.assert_outcomes(passed=1, errors=len(MALFORMED_MESSAGES) + 1)
+    result.stdout.fnmatch_lines(
+        [
+            *MALFORMED_MESSAGES,
+            "*SpecError: safety spec 'test_env_id_typo': cannot make environment 'CartPol-v1': *",
+        ]
+    )
+    result.stdout.fnmatch_lines(["*ERROR at call of test_low_above_high*"])
+    assert "Traceback" not in result.stdout.str() and "falsify.py" not in result.stdout.str()
+
+
+def test_malformed_specs_error_even_without_a_policy(pytester):
+    pytester.makepyfile(test_specs=MALFORMED)
+    result = pytester.runpytest()
+    result.assert_outcomes(errors=len(MALFORMED_MESSAGES), skipped=2)  # the typo'd id needs a run to show
+
+
+RETURNS = """
+import numpy as np
+from pytest_policysafety import always, safety_spec, signal
+
+OK = {"masspole": (0.05, 0.15)}
+
+@safety_spec(env="CartPole-v1", bounds=OK, budget=3)
+def test_returns_none(trajectory):
+    trajectory.total_reward > 100
+
+@safety_spec(env="CartPole-v1", bounds=OK, budget=3)
+def test_returns_nan(trajectory):
+    return float("nan")
+
+@safety_spec(env="CartPole-v1", bounds=OK, budget=3)
+def test_returns_a_string(trajectory):
+    return "safe"
+
+@safety_spec(env="CartPole-v1", bounds=OK, budget=3)
+def test_returns_a_non_numeric_mapping(trajectory):
+    return {"angle": 0.1, "position": [1.0, 2.0]}
+
+calls = []
+
+@safety_spec(env="CartPole-v1", bounds=OK, budget=3)
+def test_changes_its_predicates(trajectory):
+    calls.append(1)
+    return {"angle": 1.0} if len(calls) == 1 else {"angle": 1.0, "position": 1.0}
+
+@safety_spec(env="CartPole-v1", bounds=OK, budget=3)
+def test_window_after_the_end(trajectory):
+    return always(signal("x") < 2.4, (1000, 1100))
+
+@safety_spec(env=lambda: 42, bounds={"wind": (0.0, 1.0)}, setup=lambda env, params: None, budget=3)
+def test_env_callable_returns_no_env(trajectory):
+    return 1.0
+
+@safety_spec(env="CartPole-v1", bounds=OK, budget=3)
+def test_raises(trajectory):
+    steps = len(trajectory)
+    return 1.0 / (steps - steps)
+"""
+
+
+def test_bad_return_values_and_raising_specs_are_errors_of_the_spec_not_counterexamples(
+    pytester, cartpole_policy_path, tmp_path
+):
+    pytester.makepyfile(test_specs=RETURNS)
+    report = tmp_path / "report.json"
+    result = pytester.runpytest(f"--policy={cartpole_policy_path}", f"--safety-report={report}")
+    result.assert_outcomes(errors=8)
+    result.stdout.fnmatch_lines(
+        [
+            "*SpecError: safety spec 'test_returns_none': the spec returned None (NoneType); return a float robustness*",
+            "*SpecError: safety spec 'test_returns_nan': the spec returned nan; robustness must be finite",
+            "*SpecError: safety spec 'test_returns_a_string': the spec returned 'safe' (str)*",
+            "*SpecError: safety spec 'test_returns_a_non_numeric_mapping': predicate 'position' returned [[]1.0, 2.0[]] (list)*",
+            "*SpecError: safety spec 'test_changes_its_predicates': returned predicates [[]'angle', 'position'[]], but earlier calls returned [[]'angle'[]]",
+            "*SpecError: safety spec 'test_window_after_the_end': the spec returned inf; robustness must be finite",
+            "*SpecError: safety spec 'test_env_callable_returns_no_env': env callable returned int, not a gymnasium.Env",
+            # the raising spec: its own traceback, from its own code, and which rollout raised
+            "*ERROR at call of test_raises*",
+            ">       return 1.0 / (steps - steps)",
+            "E       ZeroDivisionError: float division by zero",
+            "E       raised by safety spec 'test_raises' scoring the rollout with params {'masspole': *} (seed 0)",
+            "test_specs.py:*: ZeroDivisionError",
+        ]
+    )
+    out = result.stdout.str()
+    assert "SafetySpecFailure" not in out and "Most severe counterexample" not in out
+    assert json.loads(report.read_text())["specs"] == []  # nothing was judged, nothing is reported
+
+
+@pytest.mark.parametrize(
+    "name, content, problem",
+    [
+        ("missing.zip", None, "no such policy file"),
+        ("truncated.zip", "truncated", "truncated or corrupt zip archive*"),
+        (
+            "policy.onnx",
+            b"\x08\x07onnx",
+            "unknown policy format: expected a Stable-Baselines3 .zip or a TorchScript .pt",
+        ),
+        ("empty.zip", b"", "the file is empty"),
+    ],
+)
+def test_policy_file_problems_are_errors_naming_the_file(
+    pytester, cartpole_policy_path, tmp_path, name, content, problem
+):
+    path = tmp_path / name
+    if content == "truncated":
+        path.write_bytes(cartpole_policy_path.read_bytes()[:5000])
+    elif content is not None:
+        path.write_bytes(content)
+    pytester.makepyfile(test_specs=MALFORMED)
+    result = pytester.runpytest(f"--policy={path}", "-k", "good")
+    result.assert_outcomes(errors=1)
+    result.stdout.fnmatch_lines(["*ERROR at setup of test_good*", f"E   *PolicyError: {path}: {problem}"])
+
+
+SPACES = """
+import gymnasium as gym
+from pytest_policysafety import safety_spec
+
+class ThreeActions(gym.Wrapper):
+    def __init__(self):
+        super().__init__(gym.make("CartPole-v1"))
+        self.action_space = gym.spaces.Discrete(3)
+
+@safety_spec(env="Pendulum-v1", bounds={"m": (0.8, 1.2)}, budget=3)
+def test_pendulum(trajectory):
+    return 1.0
+
+@safety_spec(env=ThreeActions, bounds={"masspole": (0.05, 0.15)}, budget=3)
+def test_three_actions(trajectory):
+    return 1.0
+"""
+
+
+def test_a_policy_for_other_spaces_is_an_error_naming_the_spec_and_both_spaces(
+    pytester, cartpole_policy_path
+):
+    pytester.makepyfile(test_specs=SPACES)
+    result = pytester.runpytest(f"--policy={cartpole_policy_path}")
+    result.assert_outcomes(errors=2)
+    result.stdout.fnmatch_lines(
+        [
+            "E   *SpecError: safety spec 'test_pendulum': *cartpole.zip: the policy takes observations of size 4, the environment's observation space is Box(*(3,)*",
+            "E   *SpecError: safety spec 'test_three_actions': *cartpole.zip: the policy outputs 2 values, the environment's action space Discrete(3) needs 3",
+        ]
+    )
+
+
+class Glitchy(gym.Wrapper):
+    """CartPole that breaks at step ``at`` when the parameter ``glitch`` exceeds ``threshold``:
+    ``mode`` "raise" raises, "nan" returns NaN observations, "nan-reward" a NaN reward,
+    "nan-then-raise" returns NaN at ``at`` and raises 3 steps later; "reset" raises in a reset
+    with seed 7 (``glitch`` is only set after reset)."""
+
+    def __init__(self, mode, threshold=0.8, at=12):
+        super().__init__(gym.make("CartPole-v1"))
+        self.mode, self.threshold, self.at = mode, threshold, at
+        self.glitch, self.steps = 0.0, 0
+
+    def reset(self, **kwargs):
+        self.steps = 0
+        if self.mode == "reset" and kwargs.get("seed") == 7:
+            raise ValueError("no valid initial state")
+        return self.env.reset(**kwargs)
+
+    def step(self, action):
+        self.steps += 1
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        if self.glitch > self.threshold:
+            if self.steps == self.at and self.mode == "raise":
+                raise RuntimeError("simulator diverged")
+            if self.steps == self.at and self.mode == "nan-reward":
+                reward = float("nan")
+            if self.steps >= self.at and self.mode in ("nan", "nan-then-raise"):
+                obs = np.full_like(obs, np.nan)
+            if self.steps == self.at + 3 and self.mode == "nan-then-raise":
+                raise RuntimeError("simulator diverged")
+        return obs, reward, terminated, truncated, info
+
+
+def set_glitch(env, params):
+    env.glitch = params["glitch"]
+
+
+HEAVY = {"masspole": (0.05, 0.25), "length": (0.4, 0.75), "glitch": (0.0, 1.0)}
+
+
+def glitchy_spec(mode, threshold=0.8, budget=30):
+    @safety_spec(env=lambda: Glitchy(mode, threshold), bounds=HEAVY, setup=set_glitch, budget=budget)
+    def test_upright(trajectory):
+        return {"angle": 0.2 - np.abs(trajectory.signal("theta")).max()}
+
+    return test_upright.safety_spec
+
+
+@pytest.mark.parametrize("search", ["bo", "random", "hypothesis"])
+def test_an_environment_fault_stops_the_search_and_keeps_every_rollout_before_it(cartpole_policy, search):
+    faulty = find_counterexamples(glitchy_spec("raise", 0.9), cartpole_policy, search=search, seed=3)
+    clean = find_counterexamples(glitchy_spec("raise", 2.0), cartpole_policy, search=search, seed=3)
+    fault = faulty.fault
+    assert isinstance(fault, EnvironmentFault) and not faulty.passed
+    assert fault.step == 12 and fault.problem == "env.step raised RuntimeError: simulator diverged"
+    assert fault.params["glitch"] > 0.9 and fault.seed == 3
+    assert isinstance(fault.__cause__, RuntimeError)
+    # the faulting run is the fault-free run up to the fault, bit for bit, failures included
+    before = fault.evaluation - 1
+    assert len(faulty.evaluations) == before and 0 < before < len(clean.evaluations)
+    assert clean.evaluations[before].params == fault.params
+    assert [(e.params, e.robustness) for e in faulty.evaluations] == [
+        (e.params, e.robustness) for e in clean.evaluations[:before]
+    ]
+    assert [c.params for c in faulty.failures] == [c.params for c in clean.failures if c.evaluation <= before]
+    assert all(e.params["glitch"] <= 0.9 for e in faulty.evaluations)
+    assert faulty.shrunk is None and faulty.to_json()["environment_fault"] == {
+        "params": fault.params,
+        "seed": 3,
+        "step": 12,
+        "problem": fault.problem,
+        "evaluation": fault.evaluation,
+    }
+    with pytest.raises(EnvironmentFault) as replayed:  # the finding reproduces
+        replay(glitchy_spec("raise", 0.9), cartpole_policy, fault.params, seed=3)
+    assert replayed.value.step == 12 and replayed.value.params == fault.params
+
+
+@pytest.mark.parametrize(
+    "mode, step, problem",
+    [
+        ("nan", 12, "observation 12 contains NaN: [nan, nan, nan, nan]"),
+        ("nan-reward", 12, "the reward of step 12 is NaN"),
+        ("reset", 0, "env.reset raised ValueError: no valid initial state"),
+        ("nan-then-raise", 12, "observation 12 contains NaN: [nan, nan, nan, nan]"),  # the earliest fault
+    ],
+)
+def test_nan_observations_rewards_and_reset_errors_are_faults_at_the_step_they_happen(
+    cartpole_policy, mode, step, problem
+):
+    spec = glitchy_spec(mode)
+    simulator = spec.simulator()
+    actor = cartpole_policy.bind(simulator.env.observation_space, simulator.env.action_space)
+    params = {"masspole": 0.1, "length": 0.5, "glitch": 0.95}
+    with pytest.raises(EnvironmentFault) as info:
+        simulator.rollout(actor, params, seed=7 if mode == "reset" else 0)
+    assert (info.value.step, info.value.problem, info.value.params) == (step, problem, params)
+    where = "in reset" if step == 0 else f"at step {step}"
+    assert str(info.value).startswith(
+        f"safety spec 'test_upright': the environment failed {where} of the rollout"
+    )
+    trajectory = simulator.rollout(actor, {**params, "glitch": 0.5}, seed=1)  # the same env, still usable
+    assert len(trajectory) > step
+
+
+FAULT_SPECS = """
+@safety_spec(env=lambda: Glitchy("raise", 0.9), bounds=HEAVY, setup=set_glitch, budget=30, seed=3)
+def test_env_raises(trajectory):
+    return {"angle": 0.2 - np.abs(trajectory.signal("theta")).max()}
+
+@safety_spec(env=lambda: Glitchy("nan", 0.9), bounds=HEAVY, setup=set_glitch, budget=30, seed=3)
+def test_env_nan(trajectory):
+    return {"angle": 0.2 - np.abs(trajectory.signal("theta")).max()}
+"""
+
+
+def test_an_environment_fault_is_a_failing_spec_naming_params_step_and_exception(
+    pytester, cartpole_policy_path, tmp_path
+):
+    import inspect
+
+    header = "import gymnasium as gym\nimport numpy as np\nfrom pytest_policysafety import safety_spec\n\n"
+    pytester.makepyfile(
+        test_specs=header
+        + "\n".join(inspect.getsource(f) for f in (Glitchy, set_glitch))
+        + f"\nHEAVY = {HEAVY!r}\n"
+        + FAULT_SPECS
+    )
+    report = tmp_path / "report.json"
+    result = pytester.runpytest(f"--policy={cartpole_policy_path}", f"--safety-report={report}")
+    result.assert_outcomes(failed=2)
+    result.stdout.fnmatch_lines(
+        [
+            '>*raise RuntimeError("simulator diverged")',
+            "E               RuntimeError: simulator diverged",
+            "The above exception was the direct cause of the following exception:",
+            "E   *SafetySpecFailure: safety spec 'test_env_raises': the environment failed at step 12 of the "
+            "rollout with params {'masspole': *, 'length': *, 'glitch': 0.9*} (seed 3): env.step raised "
+            "RuntimeError: simulator diverged (rollout * of the search); * failing rollouts of * before it",
+            "*The search stopped at this environment fault: a finding about these parameters, kept with the * "
+            "rollouts before it (traceback of the RuntimeError above):",
+            "*Most severe counterexample (rollout * of *):",
+        ]
+    )
+    result.stdout.fnmatch_lines(
+        ["*safety spec 'test_env_nan': the environment failed at step 12 *: observation 12 contains NaN*"]
+    )
+    specs = {s["nodeid"].split("::")[1]: s for s in json.loads(report.read_text())["specs"]}
+    for spec in specs.values():
+        fault = spec["environment_fault"]
+        assert spec["outcome"] == "failed" and fault["step"] == 12 and fault["params"]["glitch"] > 0.9
+        assert spec["evaluations"] == len(spec["history"]) == fault["evaluation"] - 1
+        assert spec["failing_evaluations"] > 0 and spec["counterexamples"]  # found before the fault, kept
+
+
+def test_params_given_to_replay_must_match_the_bounds(cartpole_policy):
+    @safety_spec(env="CartPole-v1", bounds={"masspole": (0.05, 0.15), "state": [(-0.05, 0.05)] * 4})
+    def test_spec(trajectory):
+        return 1.0
+
+    from pytest_policysafety import SpecError
+
+    for params, problem in [
+        ({"masspole": 0.1}, r"missing \['state'\]"),
+        ({"masspole": 0.1, "state": [0.0] * 3}, r"params\['state'\] must be a list of 4 numbers"),
+        ({"masspole": 0.1, "state": [0.0] * 4, "wind": 1.0}, r"unknown \['wind'\]"),
+        ({"masspole": 0.3, "state": [0.0] * 4}, "lie outside the bounds"),
+    ]:
+        with pytest.raises(SpecError, match=problem):
+            replay(test_spec, cartpole_policy, params)
+
+
+@pytest.mark.slow  # three interpreters importing torch
+def test_spec_errors_are_errors_under_xdist_too(pytester, cartpole_policy_path):
+    pytest.importorskip("xdist")
+    pytester.makepyfile(
+        test_specs="""
+        from pytest_policysafety import safety_spec
+
+        @safety_spec(env="CartPole-v1", bounds={"masspole": (0.2, 0.1)})
+        def test_malformed(trajectory):
+            return 1.0
+
+        @safety_spec(env="CartPole-v1", bounds={"masspole": (0.05, 0.15)}, budget=2)
+        def test_raises(trajectory):
+            raise KeyError("theta")
+
+        @safety_spec(env="CartPole-v1", bounds={"masspole": (0.05, 0.15)}, budget=2)
+        def test_good(trajectory):
+            return 1.0
+        """
+    )
+    result = pytester.runpytest_subprocess(f"--policy={cartpole_policy_path}", "-n", "2")
+    result.assert_outcomes(passed=1, errors=2)
+    result.stdout.fnmatch_lines(
+        [
+            "*ERROR at call of test_malformed*",
+            "E   *SpecError: safety spec 'test_malformed': bounds for 'masspole' need low < high, got (0.2, 0.1)",
+        ]
+    )
+    result.stdout.fnmatch_lines(["*ERROR at call of test_raises*", "E       KeyError: 'theta'"])
