@@ -1,0 +1,81 @@
+"""What the environment-fault checks cost: CartPole rollouts with and without the NaN check.
+
+``Simulator.rollout`` checks the stacked observations and rewards for NaN once per episode (the
+try around ``env.step`` costs nothing until it raises). This times rollouts of the shipped
+CartPole policy with the check and with it switched off, interleaved, and a per-step check
+(``np.isnan(obs).any()`` on one observation) on its own, to compare with the time of one step.
+
+    python benchmarks/fault_checks.py --rollouts 200 --repeats 7
+
+Writes ``benchmarks/results/fault_checks.json`` and prints the medians.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+import timeit
+from datetime import date
+from pathlib import Path
+
+import numpy as np
+
+from pytest_policysafety import load_policy
+from pytest_policysafety.rollout import Simulator
+from pytest_policysafety.space import ParameterSpace
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def steps_per_second(simulator: Simulator, actor, rollouts: int) -> float:
+    steps = 0
+    started = time.perf_counter()
+    for i in range(rollouts):
+        steps += len(simulator.rollout(actor, {"masspole": 0.1}, seed=i))
+    return steps / (time.perf_counter() - started)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--rollouts", type=int, default=200)
+    parser.add_argument("--repeats", type=int, default=7)
+    args = parser.parse_args()
+
+    policy = load_policy(ROOT / "example_project" / "policies" / "cartpole.zip")
+    simulator = Simulator("bench", "CartPole-v1", ParameterSpace("bench", {"masspole": (0.05, 0.15)}))
+    actor = policy.bind(simulator.env.observation_space, simulator.env.action_space)
+    checked, unchecked = [], []
+    for _ in range(args.repeats):
+        checked.append(steps_per_second(simulator, actor, args.rollouts))
+        simulator._check_nan = lambda *a: None  # the check switched off, for this instance only
+        unchecked.append(steps_per_second(simulator, actor, args.rollouts))
+        del simulator._check_nan
+    observation = np.zeros(4, dtype=np.float32)
+    per_step_check_us = (
+        1e6 * min(timeit.repeat(lambda: np.isnan(observation).any(), number=100_000, repeat=5)) / 1e5
+    )
+
+    with_check, without_check = statistics.median(checked), statistics.median(unchecked)
+    step_us = 1e6 / without_check
+    result = {
+        "date": str(date.today()),
+        "rollouts": args.rollouts,
+        "repeats": args.repeats,
+        "steps_per_s_with_episode_check": round(with_check),
+        "steps_per_s_without_check": round(without_check),
+        "episode_check_slowdown": round(without_check / with_check - 1, 4),
+        "step_us": round(step_us, 2),
+        "per_step_check_us": round(per_step_check_us, 2),
+        "per_step_check_share_of_a_step": round(per_step_check_us / step_us, 3),
+    }
+    out = ROOT / "benchmarks" / "results" / "fault_checks.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=1) + "\n")
+    for key, value in result.items():
+        print(f"{key}: {value}")
+
+
+if __name__ == "__main__":
+    main()
