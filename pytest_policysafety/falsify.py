@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from .errors import SpecError
+from .errors import EnvironmentFault, SpecError
 from .policies import Policy
 from .result import Counterexample, Evaluation, SpecResult
 from .search import SEARCH_NAMES
@@ -17,7 +17,7 @@ from .search.bo import BayesianSearch, RandomSearch
 from .search.hypothesis_search import HypothesisSearch
 from .search.regions import FailureRegions
 from .shrink import shrink
-from .spec import SafetySpec
+from .spec import SafetySpec, spec_of
 from .trajectory import Trajectory
 from .workers import RolloutJob, Rollouts
 
@@ -78,7 +78,9 @@ def find_counterexamples(
     search seed. ``progress(done, budget, lowest)`` is called after every search rollout with the
     lowest robustness seen so far. Rollouts run in ``workers`` processes (1: this one), or on
     ``executor``; BO proposes ``batch`` points at a time (part of the search: it changes the
-    points, the workers do not).
+    points, the workers do not). An :class:`EnvironmentFault` (the environment raised or returned
+    NaN) ends the search: it is kept as ``result.fault`` with every rollout before it; the
+    failures found before it are kept but not shrunk.
     """
     if search not in SEARCHES:
         raise SpecError(spec.name, f"unknown search {search!r}; choose one of {sorted(SEARCHES)}")
@@ -97,7 +99,7 @@ def find_counterexamples(
             episode_seed=episode_seed,
         )
         _search(spec, rollouts, result, search, batch, fixtures, progress)
-        result.faults = rollouts.faults
+        result.worker_faults = rollouts.faults
     return result
 
 
@@ -124,12 +126,21 @@ def _search(
 
     def evaluate(us: np.ndarray) -> list[dict[str, float]]:
         nonlocal lowest
+        if result.fault is not None:  # the first fault ends the search (Hypothesis calls again to replay)
+            raise result.fault
         xs = [space.from_unit(u) for u in us]
-        started = time.perf_counter()
-        trajectories = list(rollouts.map(xs))
-        result.timing["rollout_s"] = result.timing.get("rollout_s", 0.0) + time.perf_counter() - started
+        outcomes = rollouts.map(xs)
         out = []
-        for x, trajectory in zip(xs, trajectories, strict=True):
+        for x in xs:
+            started = time.perf_counter()
+            try:
+                trajectory = next(outcomes)
+            except EnvironmentFault as fault:  # a finding: kept with every rollout before it
+                fault.evaluation = len(result.evaluations) + 1
+                result.fault = fault
+                raise
+            finally:
+                result.timing["rollout_s"] += time.perf_counter() - started
             robustness = spec.robustness(trajectory, fixtures)
             evaluation = Evaluation(
                 len(result.evaluations) + 1,
@@ -155,6 +166,8 @@ def _search(
     searcher = SEARCHES[search](batch=batch) if search != "hypothesis" else SEARCHES[search]()
     try:
         searcher.run(evaluate, regions, budget, result.seed)
+    except EnvironmentFault:  # recorded in result.fault by evaluate
+        pass
     except KeyboardInterrupt:
         result.interrupted = True
         raise SearchInterrupted(result) from None
@@ -175,9 +188,10 @@ def _search(
         result.counterexamples = [with_saddle(c) for c in result.counterexamples]
         severe = min(result.failures, key=lambda c: min(c.robustness.values()))
         result.most_severe = with_saddle(severe)
-        result.shrunk, result.shrink_tries, result.timing["shrink_s"] = _shrink(
-            spec, result.most_severe, lambda x: next(run([x])), fixtures
-        )
+        if result.fault is None:
+            result.shrunk, result.shrink_tries, result.timing["shrink_s"] = _shrink(
+                spec, result.most_severe, lambda x: next(run([x])), fixtures
+            )
 
 
 def _shrink(spec, severe: Counterexample, run, fixtures) -> tuple[Counterexample, int, float]:
@@ -219,7 +233,7 @@ def replay(
     Returns the trajectory and its robustness; with a reported counterexample's params and seed
     it reproduces that counterexample bit for bit.
     """
-    spec = getattr(spec, "safety_spec", spec)
+    spec = spec_of(spec)
     x = spec.space.to_vector(params)
     if not spec.space.contains(x):
         raise SpecError(spec.name, f"params {dict(params)} lie outside the bounds")

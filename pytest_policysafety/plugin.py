@@ -115,13 +115,18 @@ def pytest_configure(config: pytest.Config) -> None:
 @pytest.fixture(scope="session")
 def safety_policy(pytestconfig: pytest.Config) -> Any:
     """The policy under test, loaded once per session from ``--policy``."""
+    from .errors import PolicyError
     from .options import read_options
     from .policies import load_policy
 
-    path = read_options(pytestconfig).policy
-    if path is None:
+    __tracebackhide__ = True
+    options = read_options(pytestconfig)
+    if options.policy is None:
         pytest.skip("no policy to test: run with --policy=PATH (or set safety_policy in the ini file)")
-    return load_policy(path)
+    try:
+        return load_policy(options.policy, trust=options.policy_trust)
+    except PolicyError as exc:  # the message names the file and the problem; the loader's frames do not help
+        raise exc.with_traceback(None) from None
 
 
 @pytest.fixture(scope="session")
@@ -152,10 +157,25 @@ def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo) -> Any:
             from .artifacts import html_extra
 
             report.extras = [*getattr(report, "extras", []), html_extra(plot)]
+        if report.failed and _is_spec_error(item, call):
+            report.policysafety_error = True  # shown as ERROR; travels to the xdist controller
     return report
 
 
+def _is_spec_error(item: pytest.Item, call: pytest.CallInfo) -> bool:
+    """A safety spec test that failed for another reason than a finding (a violation or an
+    environment fault): the spec raised, is malformed, or does not fit the policy."""
+    test = getattr(item, "obj", None)
+    if call.excinfo is None or not (hasattr(test, "safety_spec") or hasattr(test, "spec_error")):
+        return False
+    from .falsify import SafetySpecFailure
+
+    return not call.excinfo.errisinstance(SafetySpecFailure)
+
+
 def pytest_report_teststatus(report: pytest.TestReport, config: pytest.Config) -> Any:
+    if report.when == "call" and report.failed and getattr(report, "policysafety_error", False):
+        return "error", "E", "ERROR"
     record = getattr(report, "policysafety", None)
     if record is None or report.when != "call" or not report.passed:
         return None

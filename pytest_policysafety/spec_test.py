@@ -6,10 +6,12 @@ import warnings
 from collections.abc import Mapping
 from concurrent.futures import Executor
 from pathlib import Path
+from types import TracebackType
 from typing import Any
 
 import pytest
 
+from .errors import PolicyError, SpecError
 from .falsify import SafetySpecFailure, SearchInterrupted, find_counterexamples
 from .options import read_options
 from .policies import Policy
@@ -67,6 +69,10 @@ def run_spec_test(
                 record["store"] = known.summary() if known is not None else None
                 reporter.add(record)
             raise
+        except (SpecError, PolicyError) as exc:  # bad input: the message says it all, not the engine's frames
+            raise exc.with_traceback(None) from None
+        except Exception as exc:  # an error of the spec: its traceback from the user's code on
+            raise exc.with_traceback(_from_user_code(exc.__traceback__, spec)) from exc.__cause__
     if store is not None:
         store.record(known, result, spec, options.policy)
     request.node.stash[STORE_KEY] = known.summary() if known is not None else None
@@ -107,4 +113,23 @@ def run_spec_test(
         error.add_note(note)
     if artifacts is not None and artifacts.files:
         error.add_note(artifacts.note())
-    raise error
+    raise error from _environment_cause(result)
+
+
+def _environment_cause(result: SpecResult) -> BaseException | None:
+    """The exception an environment raised in the fault that ended the search, with its traceback
+    from the environment's own frames on (shown above the failure); None for other failures."""
+    cause = result.fault.__cause__ if result.fault is not None else None
+    if cause is None or cause.__traceback__ is None:
+        return cause
+    return cause.with_traceback(cause.__traceback__.tb_next or cause.__traceback__)
+
+
+def _from_user_code(tb: TracebackType | None, spec: SafetySpec) -> TracebackType | None:
+    """The part of ``tb`` from the first frame of the spec function, its ``setup`` or its ``env``
+    callable on (all of ``tb`` when none is in it)."""
+    codes = {getattr(f, "__code__", None) for f in (spec.fn, spec.setup, spec.env)} - {None}
+    entry = tb
+    while entry is not None and entry.tb_frame.f_code not in codes:
+        entry = entry.tb_next
+    return entry or tb

@@ -62,7 +62,9 @@ def test_any_executor_gives_the_serial_result(serial, cartpole_policy):
 def test_a_dask_cluster_gives_the_serial_result(serial, cartpole_policy):
     distributed = pytest.importorskip("distributed")
     with (
-        distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster,
+        distributed.LocalCluster(
+            n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None
+        ) as cluster,
         distributed.Client(cluster) as client,
     ):
         on_dask = find_counterexamples(
@@ -170,7 +172,7 @@ def safety_executor():
 
 
 def _report(pytester, policy, path, *args):
-    result = pytester.runpytest(f"--policy={policy}", f"--safety-report={path}", *args)
+    result = pytester.runpytest(f"--policy={policy}", f"--safety-report={path}", "--safety-store=none", *args)
     result.assert_outcomes(failed=1)
     report = json.loads(path.read_text())
     for spec in report["specs"]:
@@ -191,3 +193,23 @@ def test_safety_workers_and_a_dask_executor_fixture_give_the_same_report(
     dask = _report(pytester, cartpole_policy_path, tmp_path / "dask.json")
     assert serial["specs"][0]["failing_evaluations"] > 0
     assert serial == pool == dask
+
+
+def test_an_environment_fault_in_a_worker_is_the_same_finding_as_in_process(cartpole_policy):
+    def nan_setup(env, params):
+        if params["length"] > 0.3:
+            env.unwrapped.state = np.array([np.nan, 0.0, 0.0, 0.0])
+            return np.array([np.nan, 0.0, 0.0, 0.0], dtype=np.float32)
+        return None
+
+    @safety_spec(env="CartPole-v1", bounds={"length": (0.1, 0.5)}, setup=nan_setup, horizon=20, budget=12)
+    def spec(trajectory):
+        return 1.0
+
+    results = [
+        find_counterexamples(spec.safety_spec, cartpole_policy, workers=w, search="random") for w in (1, 2)
+    ]
+    faults = [r.fault for r in results]
+    assert all(f is not None for f in faults)
+    assert faults[0].to_json() == faults[1].to_json()
+    assert comparable(results[0]) == comparable(results[1])
