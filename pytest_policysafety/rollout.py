@@ -61,6 +61,12 @@ class Simulator:
         return self._adapter
 
     @property
+    def channels(self) -> dict[str, Any]:
+        """The adapter's named observation channels ({} without an adapter)."""
+        adapter = self.adapter
+        return adapter.channels if adapter is not None else {}
+
+    @property
     def horizon(self) -> int:
         self.env  # noqa: B018
         assert self._horizon is not None
@@ -164,7 +170,7 @@ class Simulator:
             truncated=bool(truncated and not terminated),
             seed=seed,
             extras={k: np.array([e[k] for e in extras]) for k in (extras[0] if extras and extras[0] else {})},
-            channels=self._adapter.channels if self._adapter is not None else {},
+            channels=self.channels,
         )
 
     def _check_nan(self, params: Params, seed: int, observations: np.ndarray, rewards: np.ndarray) -> None:

@@ -43,7 +43,10 @@ def run_spec_test(
     store = known = None
     if options.store is not None:
         store = CounterexampleStore(options.store, request.node.nodeid, request.config.invocation_params.dir)
-        known = store.replay(spec, policy, fixtures)
+        try:
+            known = store.replay(spec, policy, fixtures)
+        except (SpecError, PolicyError) as exc:  # bad input: the message says it all
+            raise exc.with_traceback(None) from None
     if known is not None and known.still_failing:
         result = known.as_result(spec, search=options.search, seed=seed, budget=budget, fixtures=fixtures)
     else:

@@ -17,6 +17,7 @@ environment must be a gymnasium id or a callable the executor's workers can unpi
 
 from __future__ import annotations
 
+import dataclasses
 import multiprocessing
 import signal
 import threading
@@ -102,7 +103,9 @@ def run_rollout(job: RolloutJob, x: np.ndarray, seed: int) -> Trajectory | _Rais
     """
     try:
         simulator, actor = _simulator(job)
-        return simulator.rollout(actor, job.space.to_params(x), seed)
+        trajectory = simulator.rollout(actor, job.space.to_params(x), seed)
+        # channels may hold functions that do not pickle; the caller has the same ones
+        return dataclasses.replace(trajectory, channels={})
     except Exception as exc:  # noqa: BLE001 - carried back to the caller, which re-raises it
         exc.add_note("raised in a worker process:\n" + traceback.format_exc().rstrip())
         return _Raised(exc)
@@ -195,8 +198,18 @@ class Rollouts:
             self._pool = None
 
     def _retry(self, x: np.ndarray, error: BaseException, pool: Any) -> Trajectory | _Raised:
-        """Run ``x`` once more after its worker died; raise :class:`SpecError` if it dies again."""
+        """Run ``x`` once more after its worker died; raise :class:`SpecError` if it dies again.
+
+        From our own pool only a broken pool is a death (any other error, such as a result that
+        does not pickle, is raised at once); from another executor any error of the task is.
+        """
         params = self.job.space.to_params(x)
+        if pool is self._pool and not isinstance(error, BrokenProcessPool):
+            raise SpecError(
+                self.job.spec_name,
+                f"the rollout of params {params} (seed {self.seed}) could not come back from its "
+                f"worker process: {type(error).__name__}: {error}",
+            ) from error
         fault = {"params": params, "seed": self.seed, "error": f"{type(error).__name__}: {error}"}
         self.faults.append(fault)
         if isinstance(error, BrokenProcessPool):
@@ -215,6 +228,16 @@ class Rollouts:
             ) from again
         fault["retried"] = "ok"
         return outcome
+
+    def _raise_here(self, x: np.ndarray, raised: _Raised) -> None:
+        """Re-raise a worker's exception, from a rerun in this process when the rerun raises too
+        (rollouts are deterministic), so its traceback points into the user's code."""
+        simulator, actor = self.local()
+        try:
+            simulator.rollout(actor, self.job.space.to_params(x), self.seed)
+        except type(raised.error) as here:
+            raise here from here.__cause__
+        raise raised.error
 
     def map(self, points: Sequence[np.ndarray]) -> Iterator[Trajectory]:
         """Trajectories of the parameter vectors ``points`` (each (dim,)), in order."""
@@ -236,8 +259,8 @@ class Rollouts:
                 if isinstance(outcome, BaseException):
                     outcome = self._retry(x, outcome, pool)
                 if isinstance(outcome, _Raised):
-                    raise outcome.error
-                yield outcome
+                    self._raise_here(x, outcome)
+                yield dataclasses.replace(outcome, channels=self.local()[0].channels)
         finally:
             for future, _ in submitted:
                 future.cancel()

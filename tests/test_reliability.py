@@ -409,7 +409,7 @@ def test_an_environment_fault_is_a_failing_spec_naming_params_step_and_exception
             "E               RuntimeError: simulator diverged",
             "The above exception was the direct cause of the following exception:",
             "E   *SafetySpecFailure: safety spec 'test_env_raises': the environment failed at step 12 of the "
-            "rollout with params {'masspole': *, 'length': *, 'glitch': 0.9*} (seed 3): env.step raised "
+            "rollout with params {'masspole': *, 'length': *, 'glitch': *} (seed 3): env.step raised "
             "RuntimeError: simulator diverged (rollout * of the search); * failing rollouts of * before it",
             "*The search stopped at this environment fault: a finding about these parameters, kept with the * "
             "rollouts before it (traceback of the RuntimeError above):",

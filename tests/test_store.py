@@ -215,7 +215,7 @@ def test_a_broken_store_file_is_an_error_naming_it(pytester, cartpole_policy_pat
     path.parent.mkdir(parents=True)
     path.write_text('<<<<<<< HEAD\n{"counterexamples": []}\n=======\n')
     result = pytester.runpytest(f"--policy={cartpole_policy_path}", "-p", "no:cacheprovider")
-    result.assert_outcomes(failed=1)
+    result.assert_outcomes(errors=1)  # bad input: an error, not a finding
     result.stdout.fnmatch_lines(
         [
             "*safety spec 'test_heavy_pole': the counterexample store file *test_heavy_pole.json is not valid JSON*"

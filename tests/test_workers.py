@@ -134,7 +134,7 @@ def test_a_rollout_that_kills_its_worker_twice_is_reported_with_its_params(tmp_p
             next(results)
 
 
-def test_an_exception_in_a_worker_is_raised_here_with_the_workers_traceback(cartpole_policy):
+def test_an_exception_in_a_worker_is_raised_here_with_a_traceback_into_the_users_code(cartpole_policy):
     def broken_setup(env, params):
         raise RuntimeError("the setup hook is broken")
 
@@ -145,7 +145,7 @@ def test_an_exception_in_a_worker_is_raised_here_with_the_workers_traceback(cart
     with Rollouts(job_for(spec.safety_spec, cartpole_policy), 0, workers=2) as rollouts:
         with pytest.raises(RuntimeError, match="the setup hook is broken") as raised:
             list(rollouts.map([np.array([0.2])]))
-    assert any("broken_setup" in note for note in raised.value.__notes__)
+    assert "broken_setup" in [entry.name for entry in raised.traceback]  # rerun here, so real frames
 
 
 PLUGIN_SPECS = """

@@ -8,6 +8,7 @@ import gymnasium as gym
 import numpy as np
 
 from ..space import Params
+from ..trajectory import Trajectory
 from . import EnvAdapter, ParameterInfo
 
 POSITIVE = (0.0, math.inf)
@@ -45,6 +46,11 @@ class CartPoleAdapter(EnvAdapter):
         return None
 
 
+def _pendulum_angle(trajectory: Trajectory) -> np.ndarray:
+    """The pendulum's angle (T + 1,) from its (cos, sin) observations."""
+    return np.arctan2(trajectory.observations[:, 1], trajectory.observations[:, 0])
+
+
 class PendulumAdapter(EnvAdapter):
     """Pendulum-v1: initial ``theta`` (rad, 0 = upright) and ``theta_dot``; physical ``m``, ``l``,
     ``g``; the speed clip ``max_speed`` and the motor's torque limit ``max_torque``.
@@ -69,7 +75,7 @@ class PendulumAdapter(EnvAdapter):
                 "cos_theta": 0,
                 "sin_theta": 1,
                 "theta_dot": 2,
-                "theta": lambda tr: np.arctan2(tr.observations[:, 1], tr.observations[:, 0]),
+                "theta": _pendulum_angle,
             },
         )
 
