@@ -21,10 +21,14 @@ from typing import TYPE_CHECKING, Any
 _EXPORTS = {
     "always": "logic",
     "and_": "logic",
+    "Certificate": "certify",
+    "certify": "certify",
     "Counterexample": "result",
+    "Distribution": "uncertainty",
     "EnvAdapter": "adapters",
     "Evaluation": "result",
     "eventually": "logic",
+    "failure_rate_bound": "certify",
     "find_counterexamples": "falsify",
     "Formula": "logic",
     "implies": "logic",
@@ -35,6 +39,7 @@ _EXPORTS = {
     "PolicyError": "errors",
     "register_adapter": "adapters",
     "replay": "falsify",
+    "rollouts_needed": "certify",
     "safety_spec": "spec",
     "SafetySpec": "spec",
     "SafetySpecFailure": "falsify",
@@ -44,15 +49,22 @@ _EXPORTS = {
     "SpecResult": "result",
     "total_reward": "logic",
     "Trajectory": "trajectory",
+    "truncated_normal": "uncertainty",
+    "UncertaintyModel": "uncertainty",
+    "write_failure_map": "failure_map",
 }
 
 __all__ = [
     "always",
     "and_",
+    "Certificate",
+    "certify",
     "Counterexample",
+    "Distribution",
     "EnvAdapter",
     "Evaluation",
     "eventually",
+    "failure_rate_bound",
     "find_counterexamples",
     "Formula",
     "implies",
@@ -63,6 +75,7 @@ __all__ = [
     "PolicyError",
     "register_adapter",
     "replay",
+    "rollouts_needed",
     "safety_spec",
     "SafetySpec",
     "SafetySpecFailure",
@@ -72,6 +85,9 @@ __all__ = [
     "SpecResult",
     "total_reward",
     "Trajectory",
+    "truncated_normal",
+    "UncertaintyModel",
+    "write_failure_map",
 ]
 
 
@@ -89,10 +105,13 @@ def __dir__() -> list[str]:
 
 if TYPE_CHECKING:
     from .adapters import EnvAdapter, ParameterInfo, register_adapter
+    from .certify import Certificate, certify, failure_rate_bound, rollouts_needed
     from .errors import PolicyError, SpecError
+    from .failure_map import write_failure_map
     from .falsify import SafetySpecFailure, find_counterexamples, replay
     from .logic import Formula, Signal, always, and_, eventually, implies, not_, or_, signal, total_reward
     from .policies import load_policy
     from .result import Counterexample, Evaluation, SpecResult
     from .spec import SafetySpec, safety_spec
     from .trajectory import Trajectory
+    from .uncertainty import Distribution, UncertaintyModel, truncated_normal

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable, Mapping
 from typing import Any
@@ -52,6 +53,8 @@ def find_counterexamples(
     fixtures: Mapping[str, Any] | None = None,
     episode_seed: int | None = None,
     progress: Callable[[int, int, float], None] | None = None,
+    certify: float | None = None,
+    confidence: float = 0.95,
 ) -> SpecResult:
     """Search ``spec``'s bounds for rollouts of ``policy`` that violate it.
 
@@ -61,6 +64,9 @@ def find_counterexamples(
     ``seed``) seeds every rollout's ``reset``: the world the search runs in (terrain, wind phase);
     give it to search the same world with a different search seed. ``progress(done, budget,
     lowest)`` is called after every search rollout with the lowest robustness seen so far.
+    ``certify``: after a search that finds nothing, certify that the failure rate under the spec's
+    uncertainty model is below this rate at ``confidence`` (:mod:`.certify`); a failing
+    certification rollout is a counterexample, and ``result.certificate`` holds the claim.
     """
     if search not in SEARCHES:
         raise SpecError(spec.name, f"unknown search {search!r}; choose one of {sorted(SEARCHES)}")
@@ -111,14 +117,14 @@ def find_counterexamples(
     result.timing["rollout_s"] = spent["rollout_s"]
     result.timing["search_s"] = max(0.0, total - spent["rollout_s"])
 
+    if certify is not None and not result.failures:
+        from .certify import certify_search
+
+        certify_search(spec, run, result, regions, certify, confidence)
+
     if result.failures:
-        with_saddle = lambda c: Counterexample(  # noqa: E731
-            c.params,
-            c.robustness,
-            spec.saddle_step(c.trajectory, fixtures),
-            c.trajectory,
-            c.region,
-            c.evaluation,
+        with_saddle = lambda c: dataclasses.replace(  # noqa: E731
+            c, saddle_step=spec.saddle_step(c.trajectory, fixtures)
         )
         result.counterexamples = [with_saddle(c) for c in result.counterexamples]
         severe = min(result.failures, key=lambda c: min(c.robustness.values()))

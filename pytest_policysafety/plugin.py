@@ -39,7 +39,8 @@ _OPTIONS = [
         "--safety-certify",
         "safety_certify",
         "RATE",
-        "after a clean search, certify the failure rate is below RATE with uniform rollouts",
+        "after a clean search, certify the failure rate is below RATE with independent rollouts "
+        "drawn from the spec's uncertainty model (default uniform over the bounds)",
     ),
     ("--safety-confidence", "safety_confidence", "C", "confidence of --safety-certify (default 0.95)"),
     (

@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from .space import Params
 from .trajectory import Trajectory
+
+if TYPE_CHECKING:
+    from .certify import Certificate
 
 
 @dataclass(frozen=True)
@@ -32,7 +35,11 @@ class Evaluation:
 
 @dataclass(frozen=True)
 class Counterexample:
-    """A failing rollout with its trajectory; ``region``: index of its distinct failure region."""
+    """A failing rollout with its trajectory; ``region``: index of its distinct failure region.
+
+    ``evaluation``: its 1-based index among the search's rollouts; ``certification``: among the
+    certification rollouts, when certification found it.
+    """
 
     params: Params
     robustness: dict[str, float]
@@ -40,6 +47,7 @@ class Counterexample:
     trajectory: Trajectory
     region: int | None = None
     evaluation: int | None = None
+    certification: int | None = None
 
     @property
     def violated(self) -> list[str]:
@@ -55,6 +63,8 @@ class Counterexample:
         }
         if self.evaluation is not None:
             out["evaluation"] = self.evaluation
+        if self.certification is not None:
+            out["certification"] = self.certification
         if self.region is not None:
             out["region"] = self.region
         return out
@@ -66,8 +76,9 @@ class SpecResult:
 
     ``evaluations``: every search rollout, in order (``len == budget`` for BO and random).
     ``counterexamples``: the first failure of each distinct region, in order of discovery.
-    ``failures``: every failing search rollout, with its trajectory (for refinement).
+    ``failures``: every failing rollout of the search, then of certification, with its trajectory.
     ``shrunk``: the shrunk form of the most severe failure, or None when nothing failed.
+    ``certificate``: the failure-rate certificate (``--safety-certify``), None when none was drawn.
     """
 
     spec: str
@@ -83,13 +94,14 @@ class SpecResult:
     shrunk: Counterexample | None = None
     shrink_tries: int = 0
     episode_seed: int | None = None
+    certificate: Certificate | None = None
     timing: dict[str, float] = field(
         default_factory=lambda: {"rollout_s": 0.0, "search_s": 0.0, "shrink_s": 0.0}
     )
 
     @property
     def passed(self) -> bool:
-        return not self.failures
+        return not self.failures and (self.certificate is None or self.certificate.holds)
 
     @property
     def first_failure_at(self) -> int | None:
@@ -117,6 +129,7 @@ class SpecResult:
             "most_severe": self.most_severe.to_json() if self.most_severe else None,
             "shrunk": ({**self.shrunk.to_json(), "tries": self.shrink_tries} if self.shrunk else None),
             "history": [e.to_json() for e in self.evaluations],
+            "certificate": self.certificate.to_json() if self.certificate else None,
             "timing": {k: round(v, 6) for k, v in self.timing.items()},
         }
 
@@ -150,9 +163,18 @@ def failure_message(result: SpecResult) -> str:
     assert worst is not None
     violated = ", ".join(f"{k!r} ({worst.robustness[k]:.6g})" for k in worst.violated)
     return (
-        f"safety spec {result.spec!r} violated: {violated}; {len(result.failures)} failing rollouts "
-        f"of {len(result.evaluations)}, {len(result.counterexamples)} distinct"
+        f"safety spec {result.spec!r} violated: {violated}; {_failing(result)}, "
+        f"{len(result.counterexamples)} distinct"
     )
+
+
+def _failing(result: SpecResult) -> str:
+    """How many rollouts failed, of the search's and of certification's."""
+    searched = sum(c.certification is None for c in result.failures)
+    text = f"{searched} failing rollouts of {len(result.evaluations)}"
+    if result.certificate is not None:
+        text += f" and {result.certificate.failures} of {result.certificate.rollouts} certification rollouts"
+    return text
 
 
 def failure_notes(result: SpecResult, reproduce: str | None) -> list[str]:
@@ -163,24 +185,40 @@ def failure_notes(result: SpecResult, reproduce: str | None) -> list[str]:
             f"Shrunk counterexample ({result.shrink_tries} shrinking rollouts):\n"
             + "\n".join(_describe(result.shrunk))
         )
-    if result.most_severe is not None:
-        notes.append(
-            f"Most severe counterexample (rollout {result.most_severe.evaluation} of "
-            f"{len(result.evaluations)}):\n" + "\n".join(_describe(result.most_severe))
+    severe = result.most_severe
+    if severe is not None:
+        where = (
+            f"certification rollout {severe.certification} of {result.certificate.rollouts}"
+            if severe.certification is not None and result.certificate is not None
+            else f"rollout {severe.evaluation} of {len(result.evaluations)}"
         )
+        notes.append(f"Most severe counterexample ({where}):\n" + "\n".join(_describe(severe)))
+    first = result.first_failure_at
     notes.append(
-        f"{len(result.failures)} failing rollouts of {len(result.evaluations)} "
-        f"({result.search} search, seed {result.seed}), {len(result.counterexamples)} distinct "
-        f"(failures closer than {result.distinct_radius:g} x the unit cube's diagonal count once); "
-        f"first failure at rollout {result.first_failure_at}"
+        f"{_failing(result)} ({result.search} search, seed {result.seed}), "
+        f"{len(result.counterexamples)} distinct (failures closer than {result.distinct_radius:g} x the "
+        "unit cube's diagonal count once)"
+        + (f"; first failure at rollout {first}" if first is not None else "")
     )
+    if result.certificate is not None:
+        notes.append(f"Certification: {result.certificate.claim()}")
     if reproduce:
         notes.append(f"Reproduce: {reproduce}")
     return notes
 
 
 def passed_summary(result: SpecResult) -> str:
-    """What a passing spec tried, for ``-v`` output."""
+    """What a passing spec tried, and with ``--safety-certify`` what it certifies, for ``-v`` output."""
     lowest = result.lowest
     low = f", lowest robustness {lowest[1]:.4g} ({lowest[0]})" if lowest else ""
+    if result.certificate is not None:
+        kind = _SEARCH_WORDS.get(result.search, result.search)
+        return (
+            f"no counterexample in {len(result.evaluations)} {kind} rollouts; "
+            f"{result.certificate.claim()}; seed {result.seed}{low}"
+        )
     return f"{len(result.evaluations)} rollouts, {result.search} search, seed {result.seed}{low}"
+
+
+#: How the claim of a certified pass names the search's rollouts.
+_SEARCH_WORDS = {"bo": "guided", "random": "random", "hypothesis": "Hypothesis"}

@@ -22,6 +22,7 @@ from .logic import Formula
 from .rollout import EnvSource, Setup, Simulator
 from .space import ParameterSpace, Params
 from .trajectory import Trajectory
+from .uncertainty import UncertaintyModel
 
 Robustness = dict[str, float]
 
@@ -50,6 +51,8 @@ class SafetySpec:
         env_kwargs: Mapping[str, Any] | None = None,
         shrink_budget: int = 100,
         distinct_radius: float = 0.1,
+        uncertainty: Mapping[str, Any] | None = None,
+        failure_map: tuple[str, str] | None = None,
     ) -> None:
         self.fn = fn
         self.name = fn.__name__
@@ -83,6 +86,25 @@ class SafetySpec:
         if adapter is not None:
             adapter.check(self.name, self.space, has_setup=setup is not None)
         self.nominal = self._nominal(nominal, adapter.nominal(self.space) if adapter else {})
+        self.uncertainty = UncertaintyModel(self.space, uncertainty)
+        self.failure_map = self._pair(failure_map)
+
+    def _pair(self, pair: Any) -> tuple[str, str] | None:
+        """The two dimension labels a failure map plots, checked against the bounds."""
+        if pair is None:
+            return None
+        labels = self.space.labels()
+        if (
+            isinstance(pair, (str, bytes))
+            or not isinstance(pair, (tuple, list))
+            or len(pair) != 2
+            or pair[0] == pair[1]
+            or any(p not in labels for p in pair)
+        ):
+            raise SpecError(
+                self.name, f"failure_map must be two different parameters of {labels}, got {pair!r}"
+            )
+        return (pair[0], pair[1])
 
     def _nominal(self, given: Mapping[str, Any] | None, known: Params) -> np.ndarray:
         """Nominal point (dim,): given values, else the adapter's, else the middle; clipped to bounds."""
@@ -187,6 +209,8 @@ def safety_spec(
     env_kwargs: Mapping[str, Any] | None = None,
     shrink_budget: int = 100,
     distinct_radius: float = 0.1,
+    uncertainty: Mapping[str, Any] | None = None,
+    failure_map: tuple[str, str] | None = None,
 ) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
     """Turn a function ``f(trajectory, **fixtures) -> robustness`` into a pytest safety test.
 
@@ -205,6 +229,12 @@ def safety_spec(
         distinct_radius: two failures are the same counterexample when they lie within this
             distance of each other in the unit cube, scaled by ``sqrt(dim)`` (a fraction of the
             cube's diagonal).
+        uncertainty: name -> distribution of that parameter for ``--safety-certify``: a
+            :func:`truncated_normal`, or a ``scipy.stats`` frozen continuous distribution, truncated
+            to the bounds (for a vector parameter one for every component, or a list of one per
+            component with None for uniform). Parameters not named are uniform over their bounds.
+        failure_map: the two parameters (``"name"`` or ``"name[i]"`` for a vector component) the
+            failure map plots; default the two the robustness is most sensitive to.
 
     The returned test takes the original function's fixtures plus the plugin's policy fixture;
     the :class:`SafetySpec` is available as its ``.safety_spec`` attribute.
@@ -226,6 +256,8 @@ def safety_spec(
             env_kwargs=env_kwargs,
             shrink_budget=shrink_budget,
             distinct_radius=distinct_radius,
+            uncertainty=uncertainty,
+            failure_map=failure_map,
         )
         fixture_names = [n for n in signature.parameters if n != "trajectory"]
         wrapper_params = [signature.parameters[n] for n in fixture_names]

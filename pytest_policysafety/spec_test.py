@@ -26,7 +26,14 @@ def run_spec_test(spec: SafetySpec, policy: Policy, request: Any, fixtures: Mapp
     budget = options.budget if options.budget is not None else spec.budget
     seed = options.seed if options.seed is not None else spec.seed
     result = find_counterexamples(
-        spec, policy, budget=budget, seed=seed, search=options.search, fixtures=fixtures
+        spec,
+        policy,
+        budget=budget,
+        seed=seed,
+        search=options.search,
+        fixtures=fixtures,
+        certify=options.certify,
+        confidence=options.confidence,
     )
     request.node.stash[RESULT_KEY] = result
     request.node.stash[RUN_KEY] = (spec, dict(fixtures), budget, seed)
@@ -41,6 +48,10 @@ def run_spec_test(spec: SafetySpec, policy: Policy, request: Any, fixtures: Mapp
         parts.append(f"--safety-search={options.search}")
     if options.budget is not None:
         parts.append(f"--safety-budget={options.budget}")
+    if result.certificate is not None:
+        parts.append(f"--safety-certify={options.certify:g}")
+        if options.confidence != 0.95:
+            parts.append(f"--safety-confidence={options.confidence:g}")
     parts.append(f"'{request.node.nodeid}'")
     error = SafetySpecFailure(failure_message(result), result)
     for note in failure_notes(result, " ".join(parts)):
