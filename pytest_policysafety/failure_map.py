@@ -26,21 +26,26 @@ from .spec import SafetySpec
 
 #: Grid points per axis of the plane.
 RESOLUTION = 80
+#: Below this mean certainty (``1 - sd / prior sd``) over the plane, a panel says the GP is unsure.
+UNSURE = 0.15
 #: Hyperparameter refits (each at most ``REFIT_ITERATIONS`` L-BFGS steps) until the length scales
 #: settle; the search stops early, a map is drawn once.
 FIT_ROUNDS = 8
 
 
-def _matplotlib() -> tuple[Any, Any, Any]:
+def _matplotlib() -> Any:
+    """The matplotlib modules the map draws with, or an ImportError saying what to install."""
     try:
-        from matplotlib.backends.backend_agg import FigureCanvasAgg
-        from matplotlib.colors import Normalize, TwoSlopeNorm
-        from matplotlib.figure import Figure
+        import matplotlib
+        import matplotlib.backends.backend_agg
+        import matplotlib.cm
+        import matplotlib.colors
+        import matplotlib.figure
     except ImportError:
         raise ImportError(
             "the failure map needs matplotlib: pip install 'pytest-policysafety[plots]'"
         ) from None
-    return Figure, FigureCanvasAgg, (Normalize, TwoSlopeNorm)
+    return matplotlib
 
 
 def _points(spec: SafetySpec, result: SpecResult) -> tuple[np.ndarray, list[dict[str, float]]]:
@@ -119,69 +124,34 @@ def write_failure_map(
     spec's ``failure_map``, else the lowest predicate's two most sensitive dimensions.
     One panel per predicate, the lowest first.
     """
-    Figure, FigureCanvasAgg, (Normalize, TwoSlopeNorm) = _matplotlib()
-    labels = spec.space.labels()
+    mpl = _matplotlib()
     x, scores, gps, predicates = fit_predicates(spec, result)
     dims, why = plane(spec, gps, predicates[0], pair)
-    nominal = spec.space.to_unit(spec.nominal)
-    shrunk = result.shrunk
-    shrunk_u = spec.space.to_unit(spec.space.to_vector(shrunk.params)) if shrunk is not None else None
-    low, high = spec.space.low, spec.space.high
-
-    def box(j: int, u: np.ndarray) -> np.ndarray:
-        return low[j] + u * (high[j] - low[j])
-
-    figure = Figure(figsize=(max(6.4, 5.4 * len(predicates)), 5.0), layout="constrained")
-    FigureCanvasAgg(figure)
+    figure = mpl.figure.Figure(figsize=(max(6.4, 5.4 * len(predicates)), 5.0), layout="constrained")
+    mpl.backends.backend_agg.FigureCanvasAgg(figure)
     axes = figure.subplots(1, len(predicates), squeeze=False)[0]
-    a = dims[0]
+    labels = spec.space.labels()
+    view = _View(spec, dims)
+    shrunk = result.shrunk
     for ax, k in zip(axes, predicates, strict=True):
         y = np.array([s[k] for s in scores])
+        title = f"predicate {k!r}"
         if len(dims) == 2:
-            b = dims[1]
-            grid = np.linspace(0.0, 1.0, RESOLUTION)
-            ga, gb = np.meshgrid(grid, grid)
-            query = np.tile(nominal, (ga.size, 1))
-            query[:, a], query[:, b] = ga.ravel(), gb.ravel()
-            mean = gps[k].predict(query)[0].reshape(ga.shape)
-            lo, hi = float(mean.min()), float(mean.max())
-            # white at 0; where both signs occur each gets its full half of the colour map
-            if lo < 0 < hi:
-                norm, ticks = TwoSlopeNorm(0.0, lo, hi), [lo, lo / 2, 0.0, hi / 2, hi]
-            else:
-                reach = max(abs(lo), abs(hi), 1e-12)
-                norm, ticks = Normalize(-reach, reach), None
-            image = ax.imshow(
-                mean,
-                origin="lower",
-                extent=(low[a], high[a], low[b], high[b]),
-                aspect="auto",
-                cmap="RdBu",
-                norm=norm,
-                interpolation="bilinear",
-            )
-            figure.colorbar(
-                image, ax=ax, ticks=ticks, format="%.3g", label=f"{k}: GP posterior mean (red: violated)"
-            )
-            if lo < 0 < hi:
-                ax.contour(box(a, ga), box(b, gb), mean, levels=[0.0], colors="black", linewidths=1.6)
-            px, py = box(a, x[:, a]), box(b, x[:, b])
-            star = box(b, shrunk_u[b]) if shrunk_u is not None else None
-            ax.set_ylabel(labels[b])
+            if _surface(mpl, figure, ax, gps[k], view, k) < UNSURE:
+                title += "\nthe GP is unsure over this plane: read the rollouts"
+            px, py = view.box(0, x[:, dims[0]]), view.box(1, x[:, dims[1]])
+            ax.set_ylabel(labels[dims[1]])
         else:
-            grid = np.linspace(0.0, 1.0, RESOLUTION * 4)
-            mean, sd = gps[k].predict(grid[:, None])
-            ax.fill_between(box(a, grid), mean - 2 * sd, mean + 2 * sd, color="tab:blue", alpha=0.2)
-            ax.plot(box(a, grid), mean, color="tab:blue", label="GP posterior mean, 2 sd band")
-            ax.axhline(0.0, color="black", linewidth=1.2)
-            px, py = box(a, x[:, a]), y
-            star = shrunk.robustness[k] if shrunk is not None else None
+            _curve(ax, gps[k], view)
+            px, py = view.box(0, x[:, dims[0]]), y
             ax.set_ylabel(k)
         _outcomes(ax, px, py, y < 0, k)
-        if shrunk_u is not None:
+        if shrunk is not None:
+            u = spec.space.to_unit(spec.space.to_vector(shrunk.params))
+            sy = view.box(1, u[dims[1]]) if len(dims) == 2 else shrunk.robustness[k]
             ax.scatter(
-                [box(a, shrunk_u[a])],
-                [star],
+                [view.box(0, u[dims[0]])],
+                [sy],
                 s=260,
                 marker="*",
                 c="gold",
@@ -190,20 +160,77 @@ def write_failure_map(
                 linewidths=1.0,
                 label="shrunk counterexample",
             )
-        ax.set_xlabel(labels[a])
-        ax.set_title(f"predicate {k!r}")
-        ax.legend(loc="best", fontsize=7, framealpha=0.8)
-    others = "others at nominal; " if spec.space.dim > len(dims) else ""
-    line = "black line: predicted failure boundary (mean 0)" if len(dims) == 2 else "black line: robustness 0"
+        ax.set_xlabel(labels[dims[0]])
+        ax.set_title(title, fontsize=10)
+        ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.13), ncol=3, fontsize=7, frameon=False)
+    others = "; others at nominal" if spec.space.dim > len(dims) else ""
+    outcome = "passed" if result.passed else "failed"
+    key = (
+        "black line: predicted failure boundary (mean 0); faded where the GP is unsure"
+        if len(dims) == 2
+        else "black line: robustness 0"
+    )
     figure.suptitle(
-        f"{spec.name}: {'passed' if result.passed else 'failed'}; {len(x)} rollouts, projected\n"
-        f"plane: {why}\n{others}{line}",
+        f"{spec.name}: {outcome}; {len(x)} rollouts, projected onto the plane\nplane: {why}{others}\n{key}",
         fontsize=9,
     )
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     figure.savefig(path, format="png", dpi=110)
     return path
+
+
+class _View:
+    """The plotted dimensions ``dims`` of ``spec``, and the map from unit to box coordinates."""
+
+    def __init__(self, spec: SafetySpec, dims: tuple[int, ...]) -> None:
+        self.dims = dims
+        self.nominal = spec.space.to_unit(spec.nominal)
+        self.low = spec.space.low[list(dims)]
+        self.high = spec.space.high[list(dims)]
+
+    def box(self, axis: int, u: np.ndarray) -> np.ndarray:
+        return self.low[axis] + u * (self.high[axis] - self.low[axis])
+
+
+def _surface(mpl: Any, figure: Any, ax: Any, gp: PredicateGP, view: _View, predicate: str) -> float:
+    """The posterior mean over the plane, faded to grey as the posterior sd nears the prior sd.
+
+    Returns the mean over the plane of ``1 - sd / prior sd``: near 0 where the GP knows nothing
+    of this plane (the rollouts lie far from it, or the robustness has no smooth structure).
+    """
+    a, b = view.dims
+    grid = np.linspace(0.0, 1.0, RESOLUTION)
+    ga, gb = np.meshgrid(grid, grid)
+    query = np.tile(view.nominal, (ga.size, 1))
+    query[:, a], query[:, b] = ga.ravel(), gb.ravel()
+    mean, sd = (v.reshape(ga.shape) for v in gp.predict(query))
+    lo, hi = float(mean.min()), float(mean.max())
+    if lo < 0 < hi:  # white at 0, each sign with its full half of the colour map
+        norm, ticks = mpl.colors.TwoSlopeNorm(0.0, lo, hi), [lo, lo / 2, 0.0, hi / 2, hi]
+    else:
+        reach = max(abs(lo), abs(hi), 1e-12)
+        norm, ticks = mpl.colors.Normalize(-reach, reach), None
+    cmap = mpl.colormaps["RdBu"]
+    known = np.clip(1.0 - sd / (gp.y_scale * np.sqrt(gp.amplitude)), 0.0, 1.0)[..., None]
+    rgb = known * cmap(norm(mean))[..., :3] + (1.0 - known) * 0.82
+    extent = (view.low[0], view.high[0], view.low[1], view.high[1])
+    ax.imshow(rgb, origin="lower", extent=extent, aspect="auto", interpolation="bilinear")
+    mappable = mpl.cm.ScalarMappable(norm=norm, cmap=cmap)
+    label = f"{predicate}: GP posterior mean (red: violated)"
+    figure.colorbar(mappable, ax=ax, ticks=ticks, format="%.3g", label=label)
+    if lo < 0 < hi:
+        ax.contour(view.box(0, ga), view.box(1, gb), mean, levels=[0.0], colors="black", linewidths=1.6)
+    return float(known.mean())
+
+
+def _curve(ax: Any, gp: PredicateGP, view: _View) -> None:
+    """The posterior mean with a two-standard-deviation band along the only dimension."""
+    grid = np.linspace(0.0, 1.0, RESOLUTION * 4)
+    mean, sd = gp.predict(grid[:, None])
+    ax.fill_between(view.box(0, grid), mean - 2 * sd, mean + 2 * sd, color="tab:blue", alpha=0.2)
+    ax.plot(view.box(0, grid), mean, color="tab:blue", label="GP posterior mean, 2 sd band")
+    ax.axhline(0.0, color="black", linewidth=1.2)
 
 
 def _outcomes(ax: Any, px: np.ndarray, py: np.ndarray, violated: np.ndarray, predicate: str) -> None:

@@ -104,6 +104,11 @@ class SpecResult:
         return not self.failures and (self.certificate is None or self.certificate.holds)
 
     @property
+    def failing_evaluations(self) -> int:
+        """How many of the search's rollouts failed (certification's are counted by its certificate)."""
+        return sum(e.failed for e in self.evaluations)
+
+    @property
     def first_failure_at(self) -> int | None:
         return next((e.index for e in self.evaluations if e.failed), None)
 
@@ -122,7 +127,7 @@ class SpecResult:
             "budget": self.budget,
             "evaluations": len(self.evaluations),
             "first_failure_at": self.first_failure_at,
-            "failing_evaluations": len(self.failures),
+            "failing_evaluations": self.failing_evaluations,
             "distinct_counterexamples": len(self.counterexamples),
             "distinct_radius": self.distinct_radius,
             "counterexamples": [c.to_json() for c in self.counterexamples],
@@ -170,8 +175,7 @@ def failure_message(result: SpecResult) -> str:
 
 def _failing(result: SpecResult) -> str:
     """How many rollouts failed, of the search's and of certification's."""
-    searched = sum(c.certification is None for c in result.failures)
-    text = f"{searched} failing rollouts of {len(result.evaluations)}"
+    text = f"{result.failing_evaluations} failing rollouts of {len(result.evaluations)}"
     if result.certificate is not None:
         text += f" and {result.certificate.failures} of {result.certificate.rollouts} certification rollouts"
     return text

@@ -236,6 +236,7 @@ def test_a_rate_above_the_target_is_refused_and_its_failures_are_counterexamples
     assert "first failure at rollout" not in notes  # the search had none
     section = result.to_json()
     assert section["outcome"] == "failed" and section["certificate"]["holds"] is False
+    assert section["failing_evaluations"] == 0 and section["evaluations"] == 3
     assert all("certification" in c for c in section["counterexamples"])
 
 
