@@ -21,11 +21,15 @@ from typing import TYPE_CHECKING, Any
 _EXPORTS = {
     "always": "logic",
     "and_": "logic",
+    "Certificate": "certify",
+    "certify": "certify",
     "Counterexample": "result",
+    "Distribution": "uncertainty",
     "EnvAdapter": "adapters",
     "EnvironmentFault": "errors",
     "Evaluation": "result",
     "eventually": "logic",
+    "failure_rate_bound": "certify",
     "find_counterexamples": "falsify",
     "Formula": "logic",
     "implies": "logic",
@@ -36,6 +40,7 @@ _EXPORTS = {
     "PolicyError": "errors",
     "register_adapter": "adapters",
     "replay": "falsify",
+    "rollouts_needed": "certify",
     "safety_spec": "spec",
     "SafetySpec": "spec",
     "SafetySpecFailure": "falsify",
@@ -47,16 +52,23 @@ _EXPORTS = {
     "StoreWarning": "store",
     "total_reward": "logic",
     "Trajectory": "trajectory",
+    "truncated_normal": "uncertainty",
+    "UncertaintyModel": "uncertainty",
+    "write_failure_map": "failure_map",
 }
 
 __all__ = [
     "always",
     "and_",
+    "Certificate",
+    "certify",
     "Counterexample",
+    "Distribution",
     "EnvAdapter",
     "EnvironmentFault",
     "Evaluation",
     "eventually",
+    "failure_rate_bound",
     "find_counterexamples",
     "Formula",
     "implies",
@@ -67,6 +79,7 @@ __all__ = [
     "PolicyError",
     "register_adapter",
     "replay",
+    "rollouts_needed",
     "safety_spec",
     "SafetySpec",
     "SafetySpecFailure",
@@ -78,6 +91,9 @@ __all__ = [
     "StoreWarning",
     "total_reward",
     "Trajectory",
+    "truncated_normal",
+    "UncertaintyModel",
+    "write_failure_map",
 ]
 
 
@@ -95,7 +111,9 @@ def __dir__() -> list[str]:
 
 if TYPE_CHECKING:
     from .adapters import EnvAdapter, ParameterInfo, register_adapter
+    from .certify import Certificate, certify, failure_rate_bound, rollouts_needed
     from .errors import EnvironmentFault, PolicyError, SpecError
+    from .failure_map import write_failure_map
     from .falsify import SafetySpecFailure, SearchInterrupted, find_counterexamples, replay
     from .logic import Formula, Signal, always, and_, eventually, implies, not_, or_, signal, total_reward
     from .policies import load_policy
@@ -103,3 +121,4 @@ if TYPE_CHECKING:
     from .spec import SafetySpec, safety_spec
     from .store import StoreWarning
     from .trajectory import Trajectory
+    from .uncertainty import Distribution, UncertaintyModel, truncated_normal

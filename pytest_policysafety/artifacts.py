@@ -241,8 +241,8 @@ def write_spec_artifacts(
 ) -> SpecArtifacts:
     """Write ``root/<nodeid>/`` for one spec and return what was written.
 
-    Earlier files of this spec are removed first, so the folder always describes this run; a
-    passing spec leaves no folder. A failing spec gets every counterexample's ``.npz``, ``.csv``
+    Earlier files of this spec are removed first, so the folder always describes this run. Every
+    spec with rollouts gets its failure map (``failure-map.png``). A failing spec gets every counterexample's ``.npz``, ``.csv``
     and ``.json``, the shrunk one's plot (PNG) and, with ``render``, its GIF. Without the
     ``plots`` extra the data files are still written and ``problems`` says what to install.
     """
@@ -267,11 +267,24 @@ def write_spec_artifacts(
             ]
         if result.shrunk is not None:
             _write_pictures(artifacts, spec, policy, result.shrunk, shrunk_series, render)
-    # The one place for pictures of every spec, passing or failing (the failure map): make the
-    # folder, write the file into it and append its path to artifacts.files (spec.json lists it).
+    if result.evaluations:  # every spec, passing or failing, gets its failure map
+        _write_failure_map(artifacts, spec, result)
     if artifacts.files:
         _write_index(artifacts, nodeid, result)
     return artifacts
+
+
+def _write_failure_map(artifacts: SpecArtifacts, spec: SafetySpec, result: SpecResult) -> None:
+    from .failure_map import write_failure_map
+
+    artifacts.folder.mkdir(parents=True, exist_ok=True)
+    try:
+        artifacts.files.append(write_failure_map(spec, result, artifacts.folder / "failure-map.png"))
+    except ImportError as exc:
+        if not any(PLOTS_HINT in problem for problem in artifacts.problems):
+            artifacts.problems.append(f"no failure map: {exc}")
+    except ValueError as exc:  # nothing to map (a pair the spec cannot have, say)
+        artifacts.problems.append(f"no failure map: {exc}")
 
 
 def _write_pictures(

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable, Iterator, Mapping
 from concurrent.futures import Executor
@@ -67,6 +68,8 @@ def find_counterexamples(
     workers: int = 1,
     executor: Executor | None = None,
     batch: int = 4,
+    certify: float | None = None,
+    confidence: float = 0.95,
 ) -> SpecResult:
     """Search ``spec``'s bounds for rollouts of ``policy`` that violate it.
 
@@ -80,7 +83,10 @@ def find_counterexamples(
     ``executor``; BO proposes ``batch`` points at a time (part of the search: it changes the
     points, the workers do not). An :class:`EnvironmentFault` (the environment raised or returned
     NaN) ends the search: it is kept as ``result.fault`` with every rollout before it; the
-    failures found before it are kept but not shrunk.
+    failures found before it are kept but not shrunk. ``certify``: after a search that finds
+    nothing, certify that the failure rate under the spec's uncertainty model is below this rate
+    at ``confidence`` (:mod:`.certify`); a failing certification rollout is a counterexample, and
+    ``result.certificate`` holds the claim.
     """
     if search not in SEARCHES:
         raise SpecError(spec.name, f"unknown search {search!r}; choose one of {sorted(SEARCHES)}")
@@ -98,7 +104,7 @@ def find_counterexamples(
             spec.distinct_radius,
             episode_seed=episode_seed,
         )
-        _search(spec, rollouts, result, search, batch, fixtures, progress)
+        _search(spec, rollouts, result, search, batch, fixtures, progress, certify, confidence)
         result.worker_faults = rollouts.faults
     return result
 
@@ -111,8 +117,11 @@ def _search(
     batch: int,
     fixtures: Mapping[str, Any] | None,
     progress: Callable[[int, int, float], None] | None,
+    certify: float | None,
+    confidence: float,
 ) -> None:
-    """Run the search into ``result``, then find saddle steps and shrink the most severe failure."""
+    """Run the search into ``result``, certify a clean one (when asked), then find saddle steps
+    and shrink the most severe failure."""
     space = spec.space
     regions = FailureRegions(space.dim, spec.distinct_radius)
     budget = result.budget
@@ -176,14 +185,17 @@ def _search(
         result.timing.setdefault("rollout_s", 0.0)
         result.timing["search_s"] = max(0.0, total - result.timing["rollout_s"])
 
+    if certify is not None and not result.failures and result.fault is None:
+        from .certify import certify_search
+
+        try:
+            certify_search(spec, run, result, regions, certify, confidence)
+        except EnvironmentFault as fault:  # a finding, like one in the search
+            result.fault = fault
+
     if result.failures:
-        with_saddle = lambda c: Counterexample(  # noqa: E731
-            c.params,
-            c.robustness,
-            spec.saddle_step(c.trajectory, fixtures),
-            c.trajectory,
-            c.region,
-            c.evaluation,
+        with_saddle = lambda c: dataclasses.replace(  # noqa: E731
+            c, saddle_step=spec.saddle_step(c.trajectory, fixtures)
         )
         result.counterexamples = [with_saddle(c) for c in result.counterexamples]
         severe = min(result.failures, key=lambda c: min(c.robustness.values()))

@@ -62,6 +62,8 @@ def run_spec_test(
                     workers=options.workers,
                     executor=executor,
                     progress=progress,
+                    certify=options.certify,
+                    confidence=options.confidence,
                 )
         except SearchInterrupted as interrupt:  # keep what was found, then let pytest stop
             if store is not None:
@@ -105,6 +107,10 @@ def run_spec_test(
         parts.append(f"--safety-search={options.search}")
     if options.budget is not None:
         parts.append(f"--safety-budget={options.budget}")
+    if result.certificate is not None:
+        parts.append(f"--safety-certify={options.certify:g}")
+        if options.confidence != 0.95:
+            parts.append(f"--safety-confidence={options.confidence:g}")
     parts.append(f"'{request.node.nodeid}'")
     if known is not None and known.still_failing:
         error = SafetySpecFailure(known.failure_message(result), result)

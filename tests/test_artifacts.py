@@ -113,7 +113,7 @@ def test_a_failing_spec_gets_trajectory_files_numpy_and_pandas_read(session):
     assert params["nodeid"] == HEAVY_ID and params["seed"] == shrunk["seed"]
 
 
-def test_every_distinct_counterexample_is_written_and_a_passing_spec_gets_no_folder(session):
+def test_every_distinct_counterexample_is_written_and_a_passing_spec_gets_only_its_failure_map(session):
     root, _, report = session
     heavy = report[HEAVY_ID]
     index = json.loads((root / "artifacts" / HEAVY_FOLDER / "spec.json").read_text())
@@ -125,7 +125,10 @@ def test_every_distinct_counterexample_is_written_and_a_passing_spec_gets_no_fol
         )
         assert written["params"] == c["params"] and written["robustness"] == c["robustness"]
     assert all((root / "artifacts" / HEAVY_FOLDER / f).is_file() for f in index["files"])
-    assert [p.name for p in (root / "artifacts").iterdir()] == [HEAVY_FOLDER]
+    assert "failure-map.png" in index["files"]
+    passing = root / "artifacts" / "test_specs.py__test_on_track"
+    assert sorted(p.name for p in (root / "artifacts").iterdir()) == sorted([HEAVY_FOLDER, passing.name])
+    assert sorted(p.name for p in passing.iterdir()) == ["failure-map.png", "spec.json"]
 
 
 def test_the_plot_is_a_png_and_the_gif_has_a_frame_per_kept_step(session):
