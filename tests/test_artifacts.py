@@ -229,7 +229,8 @@ def test_without_matplotlib_the_data_is_written_with_a_message_what_to_install(s
         import sys
 
         sys.modules.pop("pytest_policysafety.plots", None)
-        sys.modules["matplotlib"] = None  # import matplotlib now raises ImportError
+        for name in [m for m in sys.modules if m.split(".")[0] == "matplotlib"] + ["matplotlib"]:
+            sys.modules[name] = None  # import matplotlib (or any part of it) now raises ImportError
     """)
     result = specs.runpytest(
         f"--policy={cartpole_policy_path}", "--safety-artifacts=artifacts", "--safety-render", "-k", "heavy"

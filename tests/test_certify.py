@@ -314,12 +314,13 @@ def test_a_spec_uncertainty_model_is_used_and_named_in_the_claim(cartpole_policy
 
 
 def test_a_bad_uncertainty_argument_names_the_spec():
-    with pytest.raises(SpecError, match="'misnamed'.*uncertainty names \\['mass'\\]"):
+    @safety_spec(
+        env="CartPole-v1",
+        bounds={"masspole": (LOW, HIGH)},
+        uncertainty={"mass": truncated_normal(0.1, 0.01)},
+    )
+    def misnamed(trajectory):
+        return 1.0
 
-        @safety_spec(
-            env="CartPole-v1",
-            bounds={"masspole": (LOW, HIGH)},
-            uncertainty={"mass": truncated_normal(0.1, 0.01)},
-        )
-        def misnamed(trajectory):
-            return 1.0
+    with pytest.raises(SpecError, match="'misnamed'.*uncertainty names \\['mass'\\]"):
+        misnamed()  # a malformed spec is an error when its test runs, not at import

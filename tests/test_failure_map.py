@@ -69,11 +69,13 @@ def test_the_spec_can_name_its_pair_and_a_wrong_name_is_a_spec_error():
         return 1.0
 
     assert named.safety_spec.failure_map == ("masspole", "state[1]")
-    with pytest.raises(SpecError, match="failure_map must be two different parameters"):
 
-        @safety_spec(env="CartPole-v1", bounds=SEVEN, failure_map=("masspole", "mass"))
-        def wrong(trajectory):
-            return 1.0
+    @safety_spec(env="CartPole-v1", bounds=SEVEN, failure_map=("masspole", "mass"))
+    def wrong(trajectory):
+        return 1.0
+
+    with pytest.raises(SpecError, match="failure_map must be two different parameters"):
+        wrong()  # a malformed spec is an error when its test runs, not at import
 
 
 def test_a_one_parameter_spec_gets_a_curve(cartpole_policy, tmp_path):
