@@ -242,8 +242,9 @@ def write_spec_artifacts(
     """Write ``root/<nodeid>/`` for one spec and return what was written.
 
     Earlier files of this spec are removed first, so the folder always describes this run. Every
-    spec with rollouts gets its failure map (``failure-map.png``). A failing spec gets every counterexample's ``.npz``, ``.csv``
-    and ``.json``, the shrunk one's plot (PNG) and, with ``render``, its GIF. Without the
+    spec with rollouts gets its failure map (``failure-map.png``). A failing spec gets every
+    counterexample's ``.npz``, ``.csv`` and ``.json``, the shrunk one's plot (PNG) and, with
+    ``render``, its GIF. Without the
     ``plots`` extra the data files are still written and ``problems`` says what to install.
     """
     folder = spec_folder(Path(root), nodeid)

@@ -180,6 +180,13 @@ def _describe(c: Counterexample) -> list[str]:
     ]
 
 
+def violated_predicates(result: SpecResult) -> str:
+    """The violated predicates of the shrunk (else the most severe) failure, with their values."""
+    worst = result.shrunk or result.most_severe
+    assert worst is not None
+    return ", ".join(f"{k!r} ({worst.robustness[k]:.6g})" for k in worst.violated)
+
+
 def failure_message(result: SpecResult) -> str:
     """The one-line assertion message of a failed spec."""
     if result.fault is not None:
@@ -187,11 +194,8 @@ def failure_message(result: SpecResult) -> str:
             f"{result.fault} (rollout {result.fault.evaluation} of the search); "
             f"{len(result.failures)} failing rollouts of {len(result.evaluations)} before it"
         )
-    worst = result.shrunk or result.most_severe
-    assert worst is not None
-    violated = ", ".join(f"{k!r} ({worst.robustness[k]:.6g})" for k in worst.violated)
     return (
-        f"safety spec {result.spec!r} violated: {violated}; {_failing(result)}, "
+        f"safety spec {result.spec!r} violated: {violated_predicates(result)}; {_failing(result)}, "
         f"{len(result.counterexamples)} distinct"
     )
 

@@ -39,7 +39,7 @@ import pytest
 
 from .errors import PolicyError, SpecError
 from .policies import Policy
-from .result import Counterexample, Evaluation, SpecResult, format_params
+from .result import Counterexample, Evaluation, SpecResult, format_params, violated_predicates
 from .search.regions import FailureRegions
 from .spec import SafetySpec
 from .trajectory import Trajectory
@@ -238,13 +238,10 @@ class KnownCounterexamples:
 
     def failure_message(self, result: SpecResult) -> str:
         """The assertion message of a spec failed by a stored counterexample."""
-        worst = result.shrunk or result.most_severe
-        assert worst is not None
-        violated = ", ".join(f"{k!r} ({worst.robustness[k]:.6g})" for k in worst.violated)
         return (
             f"safety spec {result.spec!r} violated by a KNOWN counterexample from the store "
-            f"({self.shown_path}): {violated}; {len(self.still_failing)} of {len(self.replayed)} "
-            "stored counterexamples still fail; no search was run"
+            f"({self.shown_path}): {violated_predicates(result)}; {len(self.still_failing)} of "
+            f"{len(self.replayed)} stored counterexamples still fail; no search was run"
         )
 
     def failure_notes(self, result: SpecResult, reproduce: str | None) -> list[str]:
