@@ -4,9 +4,9 @@ from pathlib import Path
 
 # pytester's in-process runs drop modules first imported inside them; torch cannot be imported
 # twice in one process, so the heavy dependencies are imported once here, up front.
+import contourpy  # noqa: F401 - a pybind11 module (matplotlib's contours) cannot be imported twice
 import gymnasium  # noqa: F401
 import hypothesis  # noqa: F401 - its pytest plugin imports it in every run's terminal summary
-import matplotlib.contour  # noqa: F401 - contourpy (pybind11) cannot be imported twice
 import matplotlib.figure  # noqa: F401 - classes of a second import fail the first's isinstance checks
 import pytest
 import sklearn.gaussian_process  # noqa: F401
