@@ -4,10 +4,12 @@ import numpy as np
 import pytest
 from scipy.stats import norm
 from sklearn.gaussian_process import GaussianProcessRegressor
+from sklearn.gaussian_process.kernels import ConstantKernel, Matern, WhiteKernel
 
+from pytest_policysafety.search import gp as gp_module
 from pytest_policysafety.search.acquisition import expected_improvement, maximise
 from pytest_policysafety.search.bo import BayesianSearch, RandomSearch
-from pytest_policysafety.search.gp import PredicateGP
+from pytest_policysafety.search.gp import REFIT_POINTS, PredicateGP, log_marginal_likelihood
 from pytest_policysafety.search.regions import FailureRegions
 
 
@@ -21,20 +23,102 @@ def branin(u):
     )
 
 
+def _sklearn_kernel(gp):
+    return ConstantKernel(gp.amplitude, "fixed") * Matern(gp.length_scales, "fixed", nu=2.5) + WhiteKernel(
+        gp.noise, "fixed"
+    )
+
+
+def _smooth_data(n, dim, seed=0):
+    rng = np.random.default_rng(seed)
+    x = rng.random((n, dim))
+    return rng, x, np.sin(4 * x[:, 0]) + x[:, 1] ** 2 - x[:, 2:].sum(1)
+
+
 def test_posterior_equals_scikit_learn_with_the_same_hyperparameters():
-    rng = np.random.default_rng(0)
-    x = rng.random((40, 3))
-    y = np.sin(4 * x[:, 0]) + x[:, 1] ** 2 - x[:, 2]
+    rng, x, y = _smooth_data(40, 3)
     gp = PredicateGP(3, seed=0)
     gp.fit(x, y, optimise=True)
-    reference = GaussianProcessRegressor(kernel=gp.kernel, optimizer=None, normalize_y=True).fit(x, y)
+    reference = GaussianProcessRegressor(kernel=_sklearn_kernel(gp), optimizer=None, normalize_y=True).fit(
+        x, y
+    )
     test = rng.random((100, 3))
     mean, std = gp.predict(test)
     ref_mean, ref_std = reference.predict(test, return_std=True)
-    np.testing.assert_allclose(mean, ref_mean, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(mean, ref_mean, rtol=0, atol=1e-8)
     # sklearn's std includes the white-noise variance; ours is the latent function's
     noise = gp.noise * np.std(y) ** 2
-    np.testing.assert_allclose(std**2 + noise, ref_std**2, rtol=1e-4, atol=1e-8)
+    np.testing.assert_allclose(std**2 + noise, ref_std**2, rtol=0, atol=1e-8)
+
+
+def test_log_marginal_likelihood_and_gradient_match_scikit_learn_and_finite_differences():
+    _, x, y = _smooth_data(30, 4)
+    z = (y - y.mean()) / y.std()
+    theta = np.log([0.7, 0.2, 0.5, 1.3, 0.1, 1e-3])  # s^2, four length scales, n^2
+    value, grad = log_marginal_likelihood(theta, x, z)
+    kernel = ConstantKernel() * Matern(np.ones(4), nu=2.5) + WhiteKernel()
+    ref_value, ref_grad = (
+        GaussianProcessRegressor(kernel, optimizer=None)
+        .fit(x, z)
+        .log_marginal_likelihood(theta, eval_gradient=True)
+    )
+    assert value == pytest.approx(ref_value, abs=1e-9)
+    h = 1e-5
+    central = [
+        (log_marginal_likelihood(theta + h * e, x, z)[0] - log_marginal_likelihood(theta - h * e, x, z)[0])
+        / (2 * h)
+        for e in np.eye(len(theta))
+    ]
+    np.testing.assert_allclose(grad, central, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(grad, ref_grad, rtol=1e-9, atol=1e-9)
+
+
+def test_hyperparameter_refit_raises_the_marginal_likelihood():
+    _, x, y = _smooth_data(60, 3)
+    gp = PredicateGP(3, seed=0)
+    z = (y - y.mean()) / y.std()
+    before = log_marginal_likelihood(gp.theta, x, z)[0]
+    gp.fit(x, y, optimise=True)
+    assert log_marginal_likelihood(gp.theta, x, z)[0] > before + 1.0
+
+
+@pytest.mark.parametrize("refit_points", [REFIT_POINTS, 30])  # exact refit, and refit on a subset
+def test_fit_is_deterministic(monkeypatch, refit_points):
+    monkeypatch.setattr(gp_module, "REFIT_POINTS", refit_points)
+    rng, x, y = _smooth_data(50, 2)
+    test = rng.random((50, 2))
+    results = []
+    for _ in range(2):
+        gp = PredicateGP(2, seed=3)
+        gp.fit(x[:40], y[:40], optimise=True)
+        gp.fit(x, y, optimise=True)
+        results.append((gp.theta, *gp.predict(test)))
+    for first, second in zip(*results, strict=True):
+        assert np.array_equal(first, second)
+
+
+def test_a_refit_does_not_depend_on_earlier_fits():
+    _, x, y = _smooth_data(50, 3)
+    fresh = PredicateGP(3, seed=0)
+    fresh.fit(x, y, optimise=True)
+    used = PredicateGP(3, seed=0)
+    used.fit(x[:20] ** 2, y[:20], optimise=True)  # other data: other hyperparameters
+    used.fit(x, y, optimise=True)
+    assert np.array_equal(used.theta, fresh.theta)
+
+
+def test_appending_rows_gives_the_same_posterior_as_a_fresh_factorisation():
+    rng, x, y = _smooth_data(80, 3)
+    extended = PredicateGP(3, seed=0)
+    extended.fit(x[:50], y[:50], optimise=True)
+    for m in (51, 55, 70, 80):  # one row, then batches, as BO and its fantasies append them
+        extended.fit(x[:m], y[:m], optimise=False)
+    fresh = PredicateGP(3, seed=0)
+    fresh.theta = extended.theta.copy()
+    fresh.fit(x, y, optimise=False)
+    test = rng.random((100, 3))
+    for a, b in zip(extended.predict(test), fresh.predict(test), strict=True):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-9)
 
 
 def test_posterior_interpolates_the_data_and_is_uncertain_away_from_it():
@@ -83,6 +167,19 @@ def test_maximise_skips_disallowed_points():
     assert (
         maximise(acquisition, candidates, lambda u: np.zeros(len(u), bool), np.random.default_rng(0)) is None
     )
+
+
+def test_maximise_polishes_the_best_candidate_towards_the_optimum():
+    optimum = np.array([0.3137, 0.7211, 0.5555])
+    acquisition = lambda u: np.exp(-20 * ((u - optimum) ** 2).sum(1))  # noqa: E731
+    candidates = np.random.default_rng(0).random((64, 3))
+    everywhere = lambda u: np.ones(len(u), bool)  # noqa: E731
+    best_candidate = candidates[np.argmax(acquisition(candidates))]
+    best = maximise(acquisition, candidates, everywhere)
+    assert np.linalg.norm(best - optimum) < 1e-3 < np.linalg.norm(best_candidate - optimum)
+    # a polished point inside a removed region is not returned: the best allowed candidate is
+    outside = lambda u: np.linalg.norm(u - optimum, axis=1) > 0.01  # noqa: E731
+    assert np.array_equal(maximise(acquisition, candidates, outside), best_candidate)
 
 
 def _first_hit(search, seed, f, threshold, budget=60):

@@ -146,7 +146,8 @@ def test_refine_removes_a_real_failure_and_the_refined_policy_passes_on_its_own(
             "*policysafety refinement*",
             "*the refined policy passes every spec*",
             "*test_heavy_pole*-> 0*",
-            "*refined policy (iteration 1 of 1) written to*cartpole.refined.zip",
+            # how many iterations it takes depends on how hard the re-check's BO search looks
+            "*refined policy (iteration * of *) written to*cartpole.refined.zip",
         ]
     )
     assert result.ret == pytest.ExitCode.OK  # the final policy's result

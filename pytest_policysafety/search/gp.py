@@ -2,99 +2,169 @@
 
 Kernel, with one length scale ``l_j`` per input dimension (automatic relevance determination)::
 
-    k(x, x') = s^2 * (1 + sqrt(5) r + 5/3 r^2) * exp(-sqrt(5) r) + n^2 * [x == x'],
+    k(x, x') = s^2 * M(r) + n^2 * [x == x'],   M(r) = (1 + sqrt(5) r + 5/3 r^2) exp(-sqrt(5) r),
     r^2 = sum_j ((x_j - x'_j) / l_j)^2                      (Matern, nu = 5/2)
 
 Inputs are points of ``[0, 1]^d``; outputs are standardised (``y' = (y - m) / sd``) before
 fitting, so the hyperparameter bounds hold for any predicate's scale.
 
 Posterior of the latent function at test points ``X*`` given data ``(X, y')``, with
-``K = k(X, X) = L L^T`` (Rasmussen & Williams, eq. 2.25-2.26)::
+``K = k(X, X) + 1e-10 I = L L^T`` (Rasmussen & Williams, eq. 2.25-2.26)::
 
-    mean(X*) = m + sd * k(X*, X) K^-1 y'
+    mean(X*) = m + sd * k(X*, X) alpha,            alpha = K^-1 y'
     var(X*)  = sd^2 * (s^2 - || L^-1 k(X, X*) ||^2)
 
-The hyperparameters ``(s, l, n)`` maximise the log marginal likelihood (scikit-learn's
-objective and gradient, L-BFGS-B warm-started from the previous fit, at most 25 iterations).
-Between refits they stay fixed and a new observation costs one Cholesky factorisation.
-Prediction is computed here in numpy, without scikit-learn's per-call input validation, because
-the acquisition optimiser calls it thousands of times per iteration.
+The hyperparameters ``theta = log(s^2, l_1..l_d, n^2)`` maximise the log marginal likelihood
+(eq. 2.30, 5.9)::
+
+    log p(y' | X, theta) = -1/2 y'^T alpha - sum_i log L_ii - n/2 log(2 pi)
+    d/d theta_p          = 1/2 tr((alpha alpha^T - K^-1) dK/d theta_p)
+    dK/d log s^2 = s^2 M(r),   dK/d log n^2 = n^2 I,
+    dK/d log l_j = s^2 * 5/3 (1 + sqrt(5) r) exp(-sqrt(5) r) * ((x_j - x'_j) / l_j)^2
+
+by L-BFGS-B in ``theta``, at most :data:`REFIT_ITERATIONS` iterations, on at most
+:data:`REFIT_POINTS` of the data. Every refit starts cold, from :data:`INITIAL`: a refit
+warm-started from the previous optimum stays there once it has every length scale at its lower
+bound (the kernel matrix is then diagonal and the gradient vanishes), and such runs found a
+quarter fewer distinct failures (``benchmarks/search_settings.py``). Between refits the
+hyperparameters stay fixed; when the new data extend the previous data (new rows appended,
+as in a BO loop or a batch of fantasies), the Cholesky factor is extended by the new rows instead
+of recomputed: O(n^2 k) for k new points instead of O(n^3).
 """
 
 from __future__ import annotations
 
-import warnings
-
 import numpy as np
-from scipy.linalg import cho_solve, cholesky, solve_triangular
+from scipy.linalg import LinAlgError, cho_solve
+from scipy.linalg.blas import dtrmm
+from scipy.linalg.lapack import dpotrf, dpotri, dtrtri
 from scipy.optimize import minimize
-from sklearn.exceptions import ConvergenceWarning
-from sklearn.gaussian_process import GaussianProcessRegressor
-from sklearn.gaussian_process.kernels import ConstantKernel, Kernel, Matern, WhiteKernel
 
 _SQRT5 = np.sqrt(5.0)
-_JITTER = 1e-10  # the diagonal term scikit-learn adds (its alpha default)
+_LOG_2PI = np.log(2.0 * np.pi)
+_JITTER = 1e-10  # keeps K positive definite when the noise sits at its lower bound
 
-
-def default_kernel(dim: int) -> Kernel:
-    """ARD Matern-5/2 times a constant, plus white noise, for standardised outputs on the cube."""
-    return ConstantKernel(1.0, (1e-2, 1e2)) * Matern(
-        length_scale=np.full(dim, 0.3), length_scale_bounds=(1e-2, 1e2), nu=2.5
-    ) + WhiteKernel(1e-4, (1e-8, 1e-1))
-
-
-#: Iterations of L-BFGS-B per hyperparameter refit. Refits start from the previous optimum, so a
-#: few iterations suffice; uncapped, a refit at n = 200 took up to 2 s.
+#: Initial hyperparameters: amplitude s^2, length scale (every dimension), noise n^2.
+INITIAL = (1.0, 0.3, 1e-4)
+#: Box for (s^2, l_j, n^2) during the refit.
+BOUNDS = ((1e-2, 1e2), (1e-2, 1e2), (1e-8, 1e-1))
+#: L-BFGS-B iterations per refit (from :data:`INITIAL`).
 REFIT_ITERATIONS = 25
-
-
-def _warm_optimiser(objective, initial_theta: np.ndarray, bounds: np.ndarray) -> tuple[np.ndarray, float]:
-    """scikit-learn's optimiser protocol: minimise the negative log marginal likelihood."""
-    result = minimize(
-        objective,
-        initial_theta,
-        method="L-BFGS-B",
-        jac=True,
-        bounds=bounds,
-        options={"maxiter": REFIT_ITERATIONS},
-    )
-    return result.x, float(result.fun)
+#: Points the hyperparameters are fitted on: above this, a random subset (seeded by the GP's seed
+#: and n) stands for the data, so a refit never costs more than at this n (each likelihood
+#: evaluation is O(n^3)). The posterior always uses all the data.
+REFIT_POINTS = 256
 
 
 def matern52(a: np.ndarray, b: np.ndarray, length_scales: np.ndarray) -> np.ndarray:
-    """Unit-amplitude Matern-5/2 kernel matrix between ``a`` (m, d) and ``b`` (n, d): (m, n)."""
-    a = a / length_scales
-    b = b / length_scales
-    sq = (a * a).sum(1)[:, None] + (b * b).sum(1)[None, :] - 2.0 * a @ b.T
-    r = np.sqrt(np.maximum(sq, 0.0))
-    return (1.0 + _SQRT5 * r + (5.0 / 3.0) * r * r) * np.exp(-_SQRT5 * r)
+    """Unit-amplitude Matern-5/2 kernel matrix ``M(r)`` between ``a`` (m, d) and ``b`` (n, d): (m, n)."""
+    scale = _SQRT5 / length_scales
+    b = b * scale
+    return _matern52_scaled(a * scale, b, (b * b).sum(1))
+
+
+def _matern52_scaled(a: np.ndarray, b: np.ndarray, b_norms: np.ndarray) -> np.ndarray:
+    """``M(r)`` between points already multiplied by ``sqrt(5) / l``; ``b_norms = (b * b).sum(1)``."""
+    t = _distance(a, b, b_norms)  # sqrt(5) r
+    m = t * t
+    m *= 1.0 / 3.0
+    m += t
+    m += 1.0
+    np.negative(t, out=t)
+    np.exp(t, out=t)
+    m *= t
+    return m
+
+
+def _distance(a: np.ndarray, b: np.ndarray, b_norms: np.ndarray) -> np.ndarray:
+    """``||a_i - b_j||`` for ``a`` (m, d), ``b`` (n, d), ``b_norms = (b * b).sum(1)``: (m, n)."""
+    t = (-2.0 * a) @ b.T
+    t += (a * a).sum(1)[:, None]
+    t += b_norms
+    np.maximum(t, 0.0, out=t)
+    np.sqrt(t, out=t)
+    return t
+
+
+def _cholesky(k: np.ndarray) -> np.ndarray | None:
+    """Lower Cholesky factor of the symmetric ``k`` (n, n), or None when it is not positive definite."""
+    chol, info = dpotrf(k, lower=True, clean=True, overwrite_a=False)
+    return chol if info == 0 else None
+
+
+def log_marginal_likelihood(theta: np.ndarray, x: np.ndarray, z: np.ndarray) -> tuple[float, np.ndarray]:
+    """``log p(z | x, theta)`` and its gradient (d + 2,) in ``theta = log(s^2, l_1..l_d, n^2)``.
+
+    ``x`` (n, d), ``z`` (n,). Returns ``(-inf, 0)`` when the kernel matrix is not positive definite.
+    """
+    amplitude, length_scales, noise = np.exp(theta[0]), np.exp(theta[1:-1]), np.exp(theta[-1])
+    n = len(z)
+    xs = x * (_SQRT5 / length_scales)
+    t = _distance(xs, xs, (xs * xs).sum(1))  # sqrt(5) r
+    decay = np.exp(-t)
+    slope = t + 1.0
+    slope *= decay  # (1 + sqrt(5) r) exp(-sqrt(5) r)
+    unit = t * t
+    unit *= decay
+    unit *= 1.0 / 3.0
+    unit += slope  # M(r)
+    k = unit * amplitude
+    k.flat[:: n + 1] += noise + _JITTER
+    chol, info = dpotrf(k.T, lower=1, clean=1, overwrite_a=1)  # k is symmetric: k.T is k, in LAPACK's order
+    if info != 0:
+        return -np.inf, np.zeros_like(theta)
+    alpha = cho_solve((chol, True), z, check_finite=False)
+    value = -0.5 * z @ alpha - np.log(np.diag(chol)).sum() - 0.5 * n * _LOG_2PI
+    lower_inv, info = dpotri(chol, lower=1, overwrite_c=1)  # K^-1 in the lower triangle, zeros above
+    if info != 0:
+        return -np.inf, np.zeros_like(theta)
+    w = lower_inv + lower_inv.T
+    w.flat[:: n + 1] *= 0.5
+    np.subtract(np.outer(alpha, alpha), w, out=w)  # alpha alpha^T - K^-1 = 2 d log p / dK
+    grad = np.empty_like(theta)
+    grad[0] = 0.5 * amplitude * np.vdot(w, unit)
+    grad[-1] = 0.5 * noise * np.trace(w)
+    # with P = 1/2 W * dK/d log l_j / D_j and D_j = (xs_aj - xs_bj)^2 / 5:
+    # sum_ab P_ab D_j,ab = 2/5 (sum_a xs_aj^2 (P 1)_a - xs_j^T P xs_j)
+    w *= slope
+    w *= 0.5 * amplitude / 3.0
+    grad[1:-1] = 2.0 * (w.sum(1) @ (xs * xs) - (xs * (w @ xs)).sum(0))
+    return float(value), grad
 
 
 class PredicateGP:
     """GP posterior for one predicate.
 
     Guarantees after :meth:`fit`: ``predict`` returns the exact posterior of the kernel above
-    with the current hyperparameters; ``length_scales`` are those hyperparameters.
+    with the current hyperparameters (``amplitude``, ``length_scales``, ``noise``); the same
+    calls in the same order give the same results. ``theta`` (dim + 2,) holds
+    ``log(s^2, l_1..l_d, n^2)``. The factor kept is ``W = L^-1`` (lower triangular), so a
+    prediction is one triangular matrix product, not a triangular solve.
     """
 
     def __init__(self, dim: int, seed: int) -> None:
         self.dim = dim
         self.seed = seed
-        self.kernel: Kernel = default_kernel(dim)
+        s2, length, n2 = INITIAL
+        self._initial = np.log(np.array([s2, *[length] * dim, n2]))
+        self.theta = self._initial.copy()
+        self._bounds = np.log([BOUNDS[0], *[BOUNDS[1]] * dim, BOUNDS[2]])
         self._x: np.ndarray | None = None
 
     @property
     def amplitude(self) -> float:
-        return float(self.kernel.k1.k1.constant_value)
+        """Signal variance ``s^2`` of the standardised GP."""
+        return float(np.exp(self.theta[0]))
 
     @property
     def length_scales(self) -> np.ndarray:
         """ARD length scales (dim,), in unit-cube units: small means the predicate is sensitive."""
-        return np.broadcast_to(np.asarray(self.kernel.k1.k2.length_scale, dtype=float), (self.dim,)).copy()
+        return np.exp(self.theta[1:-1])
 
     @property
     def noise(self) -> float:
-        return float(self.kernel.k2.noise_level)
+        """Noise variance ``n^2`` of the standardised GP."""
+        return float(np.exp(self.theta[-1]))
 
     @property
     def y_scale(self) -> float:
@@ -104,31 +174,97 @@ class PredicateGP:
     def fit(self, x: np.ndarray, y: np.ndarray, *, optimise: bool) -> None:
         """Condition on ``x`` (n, dim) in the unit cube and ``y`` (n,).
 
-        ``optimise``: refit the hyperparameters first, starting from the current ones.
+        ``optimise``: refit the hyperparameters first (from :data:`INITIAL`, so the result does
+        not depend on earlier fits). Without it, costs O(n^2 k) when ``x`` is the previously
+        fitted ``x`` with ``k`` rows appended, O(n^3) otherwise.
         """
+        x = np.array(x, dtype=float)
+        y = np.asarray(y, dtype=float)
         self._mean = float(np.mean(y))
         sd = float(np.std(y))
         self._sd = sd if sd > 1e-12 else 1.0
         z = (y - self._mean) / self._sd
         if optimise:
-            model = GaussianProcessRegressor(
-                kernel=self.kernel, normalize_y=False, optimizer=_warm_optimiser, random_state=self.seed
-            )
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", ConvergenceWarning)
-                model.fit(x, z)
-            self.kernel = model.kernel_
-        k = self.amplitude * matern52(x, x, self.length_scales)
-        k[np.diag_indices_from(k)] += self.noise + _JITTER
-        self._chol = cholesky(k, lower=True)
-        self._alpha = cho_solve((self._chol, True), z)
+            self._refit(x, z)
+            self._inverse_factor = self._factor(x)
+        elif self._extends(x):
+            self._inverse_factor = self._extend(x)
+        else:
+            self._inverse_factor = self._factor(x)
+        w = self._inverse_factor
+        self._alpha = w.T @ (w @ z)
         self._x = x
+        self._scaled_x = x * (_SQRT5 / self.length_scales)
+        self._scaled_norms = (self._scaled_x * self._scaled_x).sum(1)
 
     def predict(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Posterior mean (m,) and standard deviation (m,) at ``x`` (m, dim), in y's units."""
         assert self._x is not None, "fit before predict"
-        k_star = self.amplitude * matern52(x, self._x, self.length_scales)
+        amplitude = self.amplitude
+        k_star = _matern52_scaled(x * (_SQRT5 / self.length_scales), self._scaled_x, self._scaled_norms)
+        k_star *= amplitude
         mean = k_star @ self._alpha
-        v = solve_triangular(self._chol, k_star.T, lower=True)
-        var = np.maximum(self.amplitude - (v * v).sum(0), 1e-18)
+        v = dtrmm(1.0, self._inverse_factor, k_star.T, lower=1)  # L^-1 k(X, X*): (n, m)
+        var = np.maximum(amplitude - np.einsum("ij,ij->j", v, v), 1e-18)
         return self._mean + self._sd * mean, self._sd * np.sqrt(var)
+
+    def _refit(self, x: np.ndarray, z: np.ndarray) -> None:
+        n = len(x)
+        if n > REFIT_POINTS:
+            subset = np.sort(np.random.default_rng([self.seed, n]).choice(n, REFIT_POINTS, replace=False))
+            x, z = x[subset], z[subset]
+
+        def objective(theta: np.ndarray) -> tuple[float, np.ndarray]:
+            value, grad = log_marginal_likelihood(theta, x, z)
+            return -value, -grad
+
+        result = minimize(
+            objective,
+            self._initial,
+            method="L-BFGS-B",
+            jac=True,
+            bounds=self._bounds,
+            options={"maxiter": REFIT_ITERATIONS},
+        )
+        if np.isfinite(result.fun):
+            self.theta = result.x
+
+    def _kernel(self, a: np.ndarray, b: np.ndarray, noise: bool) -> np.ndarray:
+        k = matern52(a, b, self.length_scales)
+        k *= self.amplitude
+        if noise:
+            k[np.diag_indices_from(k)] += self.noise + _JITTER
+        return k
+
+    def _factor(self, x: np.ndarray) -> np.ndarray:
+        """``L^-1`` (n, n) for ``K(x, x) = L L^T``."""
+        chol = _cholesky(self._kernel(x, x, noise=True))
+        if chol is None:
+            raise LinAlgError(f"GP kernel matrix of {len(x)} points is not positive definite")
+        return dtrtri(chol, lower=1)[0]
+
+    def _extends(self, x: np.ndarray) -> bool:
+        old = self._x
+        return old is not None and len(x) >= len(old) and np.array_equal(x[: len(old)], old)
+
+    def _extend(self, x: np.ndarray) -> np.ndarray:
+        """``L^-1`` for ``K(x, x)`` from the stored one of its leading block (block Cholesky).
+
+        With ``L = [[L11, 0], [L21, L22]]``: ``L21 = (L11^-1 K12)^T``,
+        ``L22 L22^T = K22 - L21 L21^T``, and ``L^-1 = [[L11^-1, 0], [-L22^-1 L21 L11^-1, L22^-1]]``.
+        """
+        old, w11 = self._x, self._inverse_factor
+        n_old = len(old)
+        if n_old == len(x):
+            return w11
+        new = x[n_old:]
+        cross = dtrmm(1.0, w11, self._kernel(old, new, noise=False), lower=1)  # L21^T: (n_old, k)
+        corner = _cholesky(self._kernel(new, new, noise=True) - cross.T @ cross)
+        if corner is None:  # rounding in the update: factor from scratch
+            return self._factor(x)
+        w22 = dtrtri(corner, lower=1)[0]
+        w = np.zeros((len(x), len(x)), order="F")  # LAPACK's order: no copy per product
+        w[:n_old, :n_old] = w11
+        w[n_old:, :n_old] = -w22 @ (cross.T @ w11)
+        w[n_old:, n_old:] = w22
+        return w
