@@ -146,6 +146,7 @@ def test_refine_removes_a_real_failure_and_the_refined_policy_passes_on_its_own(
             "*policysafety refinement*",
             "*the refined policy passes every spec*",
             "*test_heavy_pole*-> 0*",
+            # how many iterations it takes depends on how hard the re-check's BO search looks
             "*refined policy (iteration * of *) written to*cartpole.refined.zip",
         ]
     )
