@@ -163,10 +163,6 @@ class Rollouts:
             self._local = self.job.bound()
         return self._local
 
-    def check(self) -> None:
-        """Make the environment and bind the policy here, so a bad spec fails before any work."""
-        self.local()
-
     def __enter__(self) -> Rollouts:
         return self
 
