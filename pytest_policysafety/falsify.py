@@ -9,6 +9,7 @@ from concurrent.futures import Executor
 from typing import Any
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from .errors import EnvironmentFault, SpecError
 from .policies import Policy
@@ -87,13 +88,21 @@ def find_counterexamples(
     nothing, certify that the failure rate under the spec's uncertainty model is below this rate
     at ``confidence`` (:mod:`.certify`); a failing certification rollout is a counterexample, and
     ``result.certificate`` holds the claim.
+
+    BLAS runs single-threaded in this process for the whole call: the search's matrices (a few
+    hundred rows) gain nothing from threads, and threaded BLAS made a LunarLander search 15 times
+    slower when another process held the second core, and changed its results by rounding
+    (docs/benchmarks.md, "BLAS threads").
     """
     if search not in SEARCHES:
         raise SpecError(spec.name, f"unknown search {search!r}; choose one of {sorted(SEARCHES)}")
     budget = spec.budget if budget is None else int(budget)
     seed = spec.seed if seed is None else int(seed)
     episode_seed = seed if episode_seed is None else int(episode_seed)
-    with Rollouts(job_for(spec, policy), episode_seed, workers=workers, executor=executor) as rollouts:
+    with (
+        threadpool_limits(limits=1, user_api="blas"),
+        Rollouts(job_for(spec, policy), episode_seed, workers=workers, executor=executor) as rollouts,
+    ):
         simulator, _ = rollouts.local()  # makes the environment and binds the policy, or fails here
         result = SpecResult(
             spec.name,

@@ -98,3 +98,24 @@ def test_hypothesis_search_records_at_most_the_budget(cartpole_policy):
     assert found.search == "hypothesis"
     again = find_counterexamples(upright.safety_spec, cartpole_policy, search="hypothesis", budget=25, seed=0)
     assert [e.params for e in again.evaluations] == [e.params for e in found.evaluations]
+
+
+def test_the_search_runs_blas_single_threaded_whatever_the_caller_set(cartpole_policy):
+    """Threaded BLAS changed a search's results by rounding (and slowed it 15x on a shared
+    machine): inside the search BLAS has one thread, so two thread settings give one result."""
+    from threadpoolctl import threadpool_info, threadpool_limits
+
+    seen = []
+
+    @safety_spec(env="CartPole-v1", bounds=HEAVY_POLE, budget=24)
+    def records_threads(trajectory):
+        seen.append({i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"})
+        return 0.2 - np.abs(trajectory.signal("theta")).max()
+
+    runs = []
+    for threads in (1, 2):
+        with threadpool_limits(limits=threads, user_api="blas"):
+            runs.append(find_counterexamples(records_threads.safety_spec, cartpole_policy, seed=3))
+            assert {i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"} == {threads}
+    assert seen and all(s == {1} for s in seen)
+    assert [e.robustness for e in runs[0].evaluations] == [e.robustness for e in runs[1].evaluations]
