@@ -51,7 +51,7 @@ def _leaky_relu(h: np.ndarray) -> np.ndarray:
 
 # Activations applied in place (the argument is overwritten and returned).
 _ACTIVATIONS: dict[str, Callable[[np.ndarray], np.ndarray]] = {
-    "Tanh": lambda h: np.tanh(h, out=h),
+    "Tanh": lambda h: np.tanh(h, h),
     "ReLU": lambda h: np.maximum(h, 0.0, out=h),
     "ELU": _elu,
     "LeakyReLU": _leaky_relu,
@@ -151,20 +151,27 @@ class MlpPolicy:
         """
         _check_spaces(self, self.obs_dim, self.out_dim, observation_space, action_space)
         act = _ACTIVATIONS[self.activation]
-        layers = self.layers
-        buffers = [np.empty(w.shape[0], dtype=np.float32) for w, _ in layers]
-        last = len(layers) - 1
+        # (W, b, output buffer, whether the activation follows): the same operations in the same
+        # order as ``forward``, with the per-step Python work cut to one loop (this runs every step).
+        plan = [
+            (w, b, np.empty(w.shape[0], dtype=np.float32), i < len(self.layers) - 1)
+            for i, (w, b) in enumerate(self.layers)
+        ]
+        dot, add, float32 = np.dot, np.add, np.float32
 
         def forward(observation: np.ndarray) -> np.ndarray:
-            h = np.asarray(observation, dtype=np.float32).reshape(-1)
-            for i, ((w, b), out) in enumerate(zip(layers, buffers, strict=True)):
-                np.dot(w, h, out=out)
-                out += b
-                if i < last:
+            h = np.asarray(observation, dtype=float32).reshape(-1)
+            for w, b, out, hidden in plan:
+                dot(w, h, out)
+                add(out, b, out)
+                if hidden:
                     act(out)
                 h = out
             return h
 
+        if isinstance(action_space, gym.spaces.Discrete):
+            start = int(action_space.start)
+            return lambda observation: int(forward(observation).argmax()) + start
         decode = _action_decoder(action_space)
         return lambda observation: decode(forward(observation))
 

@@ -17,6 +17,25 @@ EnvSource = str | Callable[[], gym.Env]
 Setup = Callable[[gym.Env, Params], Any]
 Actor = Callable[[np.ndarray], Any]
 
+#: Wrappers ``gym.make`` adds by default. Episodes step beneath them when they are the only ones:
+#: the rollout loop enforces the horizon itself, always resets first, and the checker only looks
+#: at the first step; skipping them saves about 0.7 us per step, a tenth of CartPole's own step.
+_DEFAULT_WRAPPERS = (
+    gym.wrappers.TimeLimit,
+    gym.wrappers.OrderEnforcing,
+    gym.wrappers.PassiveEnvChecker,
+)
+
+
+def _stepper(env: gym.Env) -> Callable[[Any], tuple]:
+    """``env.step``, or the unwrapped environment's when only default wrappers sit above it."""
+    inner = env
+    while isinstance(inner, gym.Wrapper):
+        if type(inner) not in _DEFAULT_WRAPPERS:
+            return env.step
+        inner = inner.env
+    return inner.step
+
 
 class Simulator:
     """Episodes of one spec's environment, made once and reset for every rollout.
@@ -47,6 +66,7 @@ class Simulator:
         self._env: gym.Env | None = None
         self._adapter: EnvAdapter | None = None
         self._horizon: int | None = None
+        self._step: Callable[[Any], tuple] | None = None
 
     @property
     def env(self) -> gym.Env:
@@ -107,6 +127,7 @@ class Simulator:
         if int(horizon) < 1:
             raise SpecError(self.spec_name, f"horizon must be at least 1, got {horizon}")
         self._horizon = int(horizon)
+        self._step = _stepper(env)
         return env
 
     def reset(self, params: Params, seed: int) -> np.ndarray:
@@ -133,6 +154,7 @@ class Simulator:
     def rollout(self, actor: Actor, params: Params, seed: int) -> Trajectory:
         """One episode of at most ``horizon`` steps with the deterministic ``actor``."""
         env = self.env
+        step_env = self._step
         obs = self.reset(params, seed)
         observations = [np.array(obs)]
         actions, rewards = [], []
@@ -142,7 +164,7 @@ class Simulator:
         for step in range(1, self.horizon + 1):
             action = actor(obs)
             try:
-                obs, reward, terminated, truncated, _ = env.step(action)
+                obs, reward, terminated, truncated, _ = step_env(action)
             except Exception as exc:
                 self._check_nan(params, seed, np.stack(observations), np.asarray(rewards, dtype=float))
                 raise EnvironmentFault(
