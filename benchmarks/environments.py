@@ -45,6 +45,8 @@ def main() -> None:
                     "distinct": [len(r.counterexamples) for r, _ in runs],
                     "first_failure_at": [r.first_failure_at for r, _ in runs],
                     "wall_s": [s for _, s in runs],
+                    "rollout_s": [r.timing["rollout_s"] for r, _ in runs],
+                    "search_overhead_s": [r.timing["search_s"] for r, _ in runs],
                 }
                 if search == "bo":
                     first = runs[0][0]
@@ -68,15 +70,17 @@ def main() -> None:
     (ROOT / "benchmarks" / "results" / args.out).write_text(json.dumps(out, indent=1) + "\n")
     print(
         "| spec | budget | BO failing (median) | BO distinct (median) | random failing | random distinct "
-        "| BO wall s (median) |"
+        "| BO wall s (median) | BO overhead / rollout time (median) |"
     )
-    print("|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|")
     for r in rows:
         bo, rnd = r["bo"], r["random"]
+        overhead = [o / t for o, t in zip(bo["search_overhead_s"], bo["rollout_s"], strict=True)]
         print(
             f"| {r['env']}: {r['spec']} | {r['budget']} | {statistics.median(bo['failing']):g} | "
             f"{statistics.median(bo['distinct']):g} | {statistics.median(rnd['failing']):g} | "
-            f"{statistics.median(rnd['distinct']):g} | {statistics.median(bo['wall_s']):.1f} |"
+            f"{statistics.median(rnd['distinct']):g} | {statistics.median(bo['wall_s']):.1f} | "
+            f"{statistics.median(overhead):.0%} |"
         )
 
 

@@ -29,6 +29,7 @@ from datetime import date
 from pathlib import Path
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from pytest_policysafety import load_policy, safety_spec
 from pytest_policysafety.falsify import SEARCHES
@@ -116,7 +117,9 @@ def main() -> None:
     parser.add_argument("--batch", type=int, default=4, help="BO's batch size (the random search uses 1)")
     parser.add_argument("--volume-samples", type=int, default=5000)
     parser.add_argument("--problems", nargs="+", default=["cartpole", "styblinski-1%", "styblinski-0.1%"])
+    parser.add_argument("--out", default="first_failure.json", help="file name in benchmarks/results")
     args = parser.parse_args()
+    threadpool_limits(limits=1, user_api="blas")  # as find_counterexamples runs the search
     problems = {}
     for name in args.problems:
         if name == "cartpole":
@@ -133,15 +136,16 @@ def main() -> None:
         print(f"\n{name}: failing volume {volume:.4f}; budget {args.budget}; BO batch {args.batch}")
         print(
             "| search | found (of seeds) | median rollouts to first failure | min-max | median wall s "
-            "| median search overhead s |"
+            "| mean | median search overhead s |"
         )
-        print("|---|---|---|---|---|---|")
+        print("|---|---|---|---|---|---|---|")
         for search, rs in runs.items():
             counts = [r["rollouts"] if r["rollouts"] is not None else args.budget + 1 for r in rs]
             found = sum(r["rollouts"] is not None for r in rs)
             print(
                 f"| {search} | {found}/{len(rs)} | {statistics.median(counts):g} | "
                 f"{min(counts)}-{max(counts)} | {statistics.median(r['wall_s'] for r in rs):.2f} | "
+                f"{statistics.mean(counts):.1f} | "
                 f"{statistics.median(r['wall_s'] - r['rollout_s'] for r in rs):.2f} |",
                 flush=True,
             )
@@ -149,13 +153,13 @@ def main() -> None:
         "date": date.today().isoformat(),
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
         "command": f"python benchmarks/first_failure.py --seeds {args.seeds} --budget {args.budget} "
-        f"--batch {args.batch}",
+        f"--batch {args.batch}" + (f" --out {args.out}" if args.out != "first_failure.json" else ""),
         "volume_samples": args.volume_samples,
         "budget": args.budget,
         "batch": args.batch,
         "problems": problems,
     }
-    path = ROOT / "benchmarks" / "results" / "first_failure.json"
+    path = ROOT / "benchmarks" / "results" / args.out
     path.write_text(json.dumps(out, indent=1) + "\n")
 
 

@@ -43,6 +43,7 @@ from scipy.optimize import minimize
 from sklearn.exceptions import ConvergenceWarning
 from sklearn.gaussian_process import GaussianProcessRegressor
 from sklearn.gaussian_process.kernels import ConstantKernel, Matern, WhiteKernel
+from threadpoolctl import threadpool_info, threadpool_limits
 
 from pytest_policysafety.search.acquisition import expected_improvement, maximise
 from pytest_policysafety.search.bo import sobol_points
@@ -159,6 +160,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--refit-every", type=int, default=10)
     args = parser.parse_args()
+    threadpool_limits(limits=1, user_api="blas")  # as find_counterexamples runs the search
     load_before = os.getloadavg()[0]
     rows = []
     for dim in args.dims:
@@ -182,7 +184,7 @@ def main() -> None:
         "date": date.today().isoformat(),
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
         "command": command + f" --repeats {args.repeats} --refit-every {args.refit_every}",
-        "blas_threads": os.environ.get("OPENBLAS_NUM_THREADS") or os.environ.get("OMP_NUM_THREADS"),
+        "blas_threads": sorted({i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"}),
         "load_average": [load_before, os.getloadavg()[0]],  # 1-minute, at the start and the end
         "rows": rows,
     }

@@ -33,6 +33,7 @@ from datetime import date
 import first_failure
 from examples import example_module, example_policy_path
 from overhead import local_rounds_maximise
+from threadpoolctl import threadpool_limits
 
 from pytest_policysafety import load_policy
 from pytest_policysafety.falsify import find_counterexamples
@@ -81,6 +82,7 @@ def main() -> None:
     parser.add_argument("--budget", type=int, default=400)
     parser.add_argument("--heavy-budget", type=int, default=40)
     args = parser.parse_args()
+    threadpool_limits(limits=1, user_api="blas")  # as find_counterexamples runs the search
 
     settings = {"local rounds": (local_rounds_maximise, POLISH_FTOL)}
     for cap in args.caps:
