@@ -6,7 +6,7 @@ library's default (one per core), on an idle machine and beside one CPU-bound pr
 side in one run. The competing process is a busy loop in its own session (its own scheduler
 autogroup), as another job or another agent on the machine would be.
 
-    python benchmarks/blas_threads.py cartpole lunarlander --repeats 3
+    python benchmarks/blas_threads.py cartpole --repeats 1
 
 Writes ``benchmarks/results/blas_threads.json`` and prints a Markdown table: the median wall time
 of each condition and whether the robustness values of every rollout equal the single-threaded
@@ -75,6 +75,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     args = parser.parse_args()
     threads = sorted({i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"})
+    command = f"python benchmarks/blas_threads.py {' '.join(args.envs)} --repeats {args.repeats}"
     rows = []
     for env in args.envs:
         spec = next(s for s in example_specs(env) if s.name == SPECS[env])
@@ -97,14 +98,15 @@ def main() -> None:
             }
             rows.append(row)
             print(json.dumps(row), flush=True)
-    out = {
-        "date": date.today().isoformat(),
-        "command": f"python benchmarks/blas_threads.py {' '.join(args.envs)} --repeats {args.repeats}",
-        "cores": len(os.sched_getaffinity(0)),
-        "default_blas_threads": threads,
-        "results": rows,
-    }
-    (ROOT / "benchmarks" / "results" / "blas_threads.json").write_text(json.dumps(out, indent=1) + "\n")
+            out = {  # after every row: the slow rows can take many minutes
+                "date": date.today().isoformat(),
+                "command": command,
+                "cores": len(os.sched_getaffinity(0)),
+                "default_blas_threads": threads,
+                "results": rows,
+            }
+            path = ROOT / "benchmarks" / "results" / "blas_threads.json"
+            path.write_text(json.dumps(out, indent=1) + "\n")
     print("| spec | other process | one BLAS thread s | default BLAS threads s | ratio | same results |")
     print("|---|---|---|---|---|---|")
     for r in rows:

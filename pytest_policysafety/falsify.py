@@ -90,7 +90,7 @@ def find_counterexamples(
     ``result.certificate`` holds the claim.
 
     BLAS runs single-threaded in this process for the whole call: the search's matrices (a few
-    hundred rows) gain nothing from threads, and threaded BLAS made a LunarLander search 15 times
+    hundred rows) gain nothing from threads, and threaded BLAS made a CartPole search 110 times
     slower when another process held the second core, and changed its results by rounding
     (docs/benchmarks.md, "BLAS threads").
     """
