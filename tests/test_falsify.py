@@ -101,8 +101,8 @@ def test_hypothesis_search_records_at_most_the_budget(cartpole_policy):
 
 
 def test_the_search_runs_blas_single_threaded_whatever_the_caller_set(cartpole_policy):
-    """Threaded BLAS changed a search's results by rounding (and slowed it 4-110x on a
-    machine): inside the search BLAS has one thread, so two thread settings give one result."""
+    """Threaded BLAS changed a search's results by rounding and slowed it 4-110 times
+    (docs/benchmarks.md): inside the search BLAS has one thread, so two settings give one result."""
     from threadpoolctl import threadpool_info, threadpool_limits
 
     seen = []
