@@ -12,6 +12,15 @@ import pytest
 import sklearn.gaussian_process  # noqa: F401
 import torch  # noqa: F401
 
+import pytest_policysafety
+
+# The package resolves its exports lazily and keeps them: an export first resolved inside one
+# pytester run would keep pointing at that run's copy of its module, while the next run imports a
+# fresh copy (a spec returning total_reward(...) > 0 then failed isinstance(..., Formula)).
+# Resolving every export here, before any pytester run, keeps one copy of each module.
+for _name in pytest_policysafety.__all__:
+    getattr(pytest_policysafety, _name)
+
 ROOT = Path(__file__).resolve().parent.parent
 CARTPOLE_POLICY = ROOT / "example_project" / "policies" / "cartpole.zip"
 

@@ -1,7 +1,7 @@
 """The example project: every spec file runs against its own shipped policy.
 
-The default run checks each file end to end with a tiny budget; ``-m slow`` runs them at their
-full budgets and checks the outcomes the docs report.
+Each file runs at its specs' full budgets (46 s for the four on 2 cores) and gives the outcomes
+the docs report; CartPole's failure line is the README's, word for word.
 """
 
 import shutil
@@ -12,7 +12,7 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 EXAMPLES = ROOT / "example_project"
 # environment -> (passed, failed) at the specs' own budgets, seed 0
-EXPECTED = {"cartpole": (2, 1), "pendulum": (0, 1), "lunarlander": (3, 1), "bipedalwalker": None}
+EXPECTED = {"cartpole": (2, 1), "pendulum": (0, 1), "lunarlander": (3, 1), "bipedalwalker": (0, 2)}
 
 
 def run_example(pytester, env, *args):
@@ -23,19 +23,12 @@ def run_example(pytester, env, *args):
     return pytester.runpytest(f"--policy={policy}", "-p", "no:cacheprovider", *args)
 
 
-@pytest.mark.parametrize("env", ["cartpole", "pendulum", "lunarlander"])
-def test_each_example_file_runs_against_its_policy(pytester, env):
-    result = run_example(pytester, env, "--safety-budget=3")
-    outcomes = result.parseoutcomes()
-    assert outcomes.get("errors", 0) == 0 and outcomes.get("passed", 0) + outcomes.get("failed", 0) >= 1
-
-
-@pytest.mark.slow
 @pytest.mark.parametrize("env", sorted(EXPECTED))
 def test_examples_at_full_budget_give_the_documented_outcomes(pytester, env):
-    result = run_example(pytester, env)
-    if EXPECTED[env] is None:
-        assert result.parseoutcomes().get("errors", 0) == 0
-        return
+    result = run_example(pytester, env, "--safety-store=none")
     passed, failed = EXPECTED[env]
     result.assert_outcomes(passed=passed, failed=failed)
+    if env == "cartpole":
+        readme = (ROOT / "README.md").read_text()
+        documented = next(line for line in readme.splitlines() if "SafetySpecFailure" in line)
+        assert documented in result.stdout.lines

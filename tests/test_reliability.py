@@ -444,7 +444,6 @@ def test_params_given_to_replay_must_match_the_bounds(cartpole_policy):
             replay(test_spec, cartpole_policy, params)
 
 
-@pytest.mark.slow  # three interpreters importing torch
 def test_spec_errors_are_errors_under_xdist_too(pytester, cartpole_policy_path):
     pytest.importorskip("xdist")
     pytester.makepyfile(
