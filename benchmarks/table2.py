@@ -1,0 +1,421 @@
+"""The paper's Table 2: baseline PPO policies against the refined policy, failures and training steps.
+
+For each environment's refinement spec (``refinement.SPECS``), the shipped policy is falsified
+(BO, the spec's budget, seed = the spec's seed); its failures are the counterexamples every row
+may use. Then the rows of the paper's section 5:
+
+- A: PPO from scratch (train.py's recipe and hyperparameters) at the environment's nominal
+  parameters, reward ``R + beta * phi`` (the spec's penalty, as pi_c's environment shapes it):
+  the parameter variations are not known in training.
+- B: PPO from scratch on the counterexample starts only, with the penalty: the library's pi_c
+  (``train_subpolicy`` on ``StartsBeforeSaddle``, ``init="fresh"``, pi_c's step count).
+- C: PPO from scratch (train.py's recipe) on nominal starts and counterexample starts, about
+  half each, with the penalty.
+- D: pi_new of ``refine_until_safe`` (as ``pytest --refine`` and ``benchmarks/refinement.py``),
+  from the shipped policy; its wall time is split by phase. ``--epochs`` adds D rows with fewer
+  correction epochs (the library's default is 30).
+- plain (only with ``--rows plain``): train.py's training itself, no penalty; a control for A
+  (is a robust A the penalty's doing or the training seed's?).
+
+Every policy is checked by fresh BO searches (the spec's budget, ``--check-seeds``) in the same
+world (reset seed = the spec's seed); also the shipped policy's own counterexamples are re-run
+against it (how many still fail), and its mean return over 20 nominal episodes.
+
+    python benchmarks/table2.py cartpole --train-seeds 0 1 2 --epochs 10 3
+    python benchmarks/table2.py pendulum --train-seeds 0 1 2
+    python benchmarks/table2.py cartpole --rows plain --train-seeds 0 1 2 --out table2_plain.json
+
+Writes (merges per environment into) ``benchmarks/results/<--out>`` (default ``table2.json``),
+the failing parameters of every check search into ``<stem>_failures.json``, and prints a
+Markdown table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import dataclasses
+import functools
+import importlib.util
+import json
+import statistics
+import tempfile
+import time
+from collections.abc import Callable, Iterator, Sequence
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from examples import ROOT, example_policy_path
+from refinement import load_spec
+from stable_baselines3 import PPO
+from stable_baselines3.common.env_util import make_vec_env
+
+from pytest_policysafety import SafetySpec, Trajectory, find_counterexamples, load_policy
+from pytest_policysafety.policies import Policy
+from pytest_policysafety.refine import algorithm
+from pytest_policysafety.refine.algorithm import (
+    RefineSettings,
+    SpecFailures,
+    SpecRun,
+    nominal_states_and_reward,
+    refine_until_safe,
+)
+from pytest_policysafety.refine.subpolicy import Start, StartsBeforeSaddle, train_subpolicy
+
+RESULTS = ROOT / "benchmarks" / "results"
+NOMINAL_SEED = 100_000  # reset seeds of the nominal starts: NOMINAL_SEED + i
+NOMINAL_STARTS = 10_000
+
+
+def train_recipes() -> dict[str, dict[str, Any]]:
+    """``RECIPES`` of ``example_project/train.py``: env id, steps, n_envs and PPO hyperparameters."""
+    path = ROOT / "example_project" / "train.py"
+    module_spec = importlib.util.spec_from_file_location("example_train", path)
+    module = importlib.util.module_from_spec(module_spec)
+    module_spec.loader.exec_module(module)
+    return module.RECIPES
+
+
+def nominal_starts(spec: SafetySpec, count: int, scale: float) -> list[Start]:
+    """``count`` starts at step 0 of nominal episodes (reset seeds ``NOMINAL_SEED + i``).
+
+    A start's pre-saddle states are ``range(0, saddle_step)``; with ``saddle_step = 1`` its only
+    state is the initial one, so ``StartsBeforeSaddle`` begins an ordinary episode there: the
+    environment's own physics and reset distribution (the parameters nominal rollouts use), with
+    the spec's penalty in units of ``scale``.
+    """
+    simulator = spec.simulator()
+    params = algorithm._nominal_params(spec, simulator)
+    space = simulator.env.action_space
+    adapter = simulator.adapter
+    starts = []
+    for i in range(count):
+        obs = simulator.reset(params, NOMINAL_SEED + i)
+        extras = adapter.extras(simulator.env) if adapter else {}
+        record = Trajectory(
+            observations=np.array(obs)[None],
+            actions=np.empty((0, *(space.shape or ())), dtype=space.dtype),
+            rewards=np.empty(0),
+            params=params,
+            terminated=False,
+            truncated=False,
+            seed=NOMINAL_SEED + i,
+            extras={k: np.array([v]) for k, v in extras.items()},
+            channels=simulator.channels,
+        )
+        starts.append(Start(spec, record, 1, None, scale))
+    simulator.close()
+    return starts
+
+
+def train_recipe_ppo(recipe: dict[str, Any], starts: Sequence[Start], settings: RefineSettings, seed: int):
+    """SB3 PPO with train.py's hyperparameters, n_envs and step count, on ``StartsBeforeSaddle``
+    environments over ``starts``. Returns the model."""
+    torch.set_num_threads(1)
+    env = make_vec_env(
+        lambda: StartsBeforeSaddle(starts, settings.beta, settings.window), n_envs=recipe["n_envs"], seed=seed
+    )
+    model = PPO("MlpPolicy", env, seed=seed, verbose=0, device="cpu", **recipe["ppo"])
+    model.learn(total_timesteps=recipe["steps"])
+    return model
+
+
+def train_plain_ppo(recipe: dict[str, Any], seed: int):
+    """train.py's training itself (no penalty, the environment's own episodes). Returns the model."""
+    torch.set_num_threads(1)
+    env = make_vec_env(recipe["env_id"], n_envs=recipe["n_envs"], seed=seed, env_kwargs=recipe["env_kwargs"])
+    model = PPO("MlpPolicy", env, seed=seed, verbose=0, device="cpu", **recipe["ppo"])
+    model.learn(total_timesteps=recipe["steps"])
+    return model
+
+
+def as_policy(model: Any) -> Policy:
+    """An SB3 model as the library's policy, through a saved archive (the ``--policy`` path)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "policy.zip"
+        model.save(path)
+        return load_policy(path)
+
+
+def check(spec: SafetySpec, policy: Policy, seeds: Sequence[int], shipped_failures: Sequence[Any]) -> dict:
+    """Fresh BO searches at ``seeds`` (world of the spec's seed), the shipped policy's
+    counterexamples re-run, and the nominal return."""
+    searches = []
+    for s in seeds:
+        started = time.perf_counter()
+        result = find_counterexamples(spec, policy, seed=s, episode_seed=spec.seed)
+        searches.append(
+            {
+                "seed": s,
+                "failing": len(result.failures),
+                "distinct": len(result.counterexamples),
+                "wall_s": time.perf_counter() - started,
+                "failing_params": [c.params for c in result.failures],
+            }
+        )
+    simulator = spec.simulator()
+    actor = policy.bind(simulator.env.observation_space, simulator.env.action_space)
+    still = sum(
+        min(spec.robustness(simulator.rollout(actor, c.params, c.trajectory.seed)).values()) < 0
+        for c in shipped_failures
+    )
+    simulator.close()
+    return {
+        "searches": searches,
+        "failing_median": statistics.median(r["failing"] for r in searches),
+        "distinct_median": statistics.median(r["distinct"] for r in searches),
+        "shipped_counterexamples_still_failing": int(still),
+        "shipped_counterexamples": len(shipped_failures),
+        "nominal_reward": nominal_states_and_reward(spec, policy, 20, 0)[1],
+    }
+
+
+@contextlib.contextmanager
+def phase_timer() -> Iterator[dict[str, float]]:
+    """Seconds spent in each phase of ``refine_until_safe``, by timing the functions of
+    ``pytest_policysafety.refine.algorithm`` it calls (restored on exit)."""
+    spent: dict[str, float] = {}
+    names = {
+        "train_subpolicy": "pi_c PPO",
+        "_corrected_data": "pi_c corrected rollouts",
+        "correct": "correction (PPO clip + retention)",
+        "find_counterexamples": "re-check searches",
+        "paired_distance": "variation distance",
+        "nominal_states_and_reward": "nominal rollouts",
+    }
+    originals = {name: getattr(algorithm, name) for name in names}
+
+    def timed(name: str):
+        def call(*args: Any, **kwargs: Any) -> Any:
+            started = time.perf_counter()
+            try:
+                return originals[name](*args, **kwargs)
+            finally:
+                spent[names[name]] = spent.get(names[name], 0.0) + time.perf_counter() - started
+
+        return call
+
+    for name in names:
+        setattr(algorithm, name, timed(name))
+    try:
+        yield spent
+    finally:
+        for name, original in originals.items():
+            setattr(algorithm, name, original)
+
+
+def row_d(spec, env, shipped, before, settings, iterations, shipped_steps, seeds) -> dict:
+    """D: ``refine_until_safe`` from the shipped policy, timed by phase, then checked."""
+    started = time.perf_counter()
+    with phase_timer() as phases:
+        outcome = refine_until_safe(
+            shipped, [SpecRun(env, spec, before, None, spec.budget, spec.seed)], settings, iterations
+        )
+    wall = time.perf_counter() - started
+    update = sum(r["corrected_states"] for r in outcome.iterations) * settings.epochs
+    return {
+        "row": "D",
+        "epochs": settings.epochs,
+        "train_seed": settings.seed,
+        "iterations_run": len(outcome.iterations),
+        "best_iteration": outcome.best_iteration,
+        "recheck_failing_per_iteration": [r["failing_evaluations"] for r in outcome.iterations],
+        "corrected_states_per_iteration": [r["corrected_states"] for r in outcome.iterations],
+        "training_steps": {
+            "shipped_policy": shipped_steps,
+            "pi_c": sum(r["subpolicy_steps"] for r in outcome.iterations),
+            "update_samples_x_epochs": update,
+        },
+        "train_wall_s": wall,
+        "phases_s": phases,
+        **check(spec, outcome.policy, seeds, before.failures),
+    }
+
+
+def run(env: str, args: argparse.Namespace, save: Callable[[dict], None]) -> dict:
+    """Every row for ``env``; ``save(entry)`` is called after each row with the entry so far."""
+    torch.set_num_threads(1)
+    spec = load_spec(env)
+    recipe = dict(train_recipes()[env])
+    shipped_steps = recipe["steps"]
+    if args.steps is not None:
+        recipe["steps"] = args.steps
+    settings = RefineSettings(subpolicy_steps=args.pi_c_steps, beta=args.beta)
+    shipped = load_policy(example_policy_path(env))
+    started = time.perf_counter()
+    before = find_counterexamples(spec, shipped)
+    first_search_s = time.perf_counter() - started
+    failure_starts = algorithm._starts([SpecFailures(spec, before.failures)])
+    scale = failure_starts[0].scale
+    nominal = nominal_starts(spec, NOMINAL_STARTS, scale)
+    repeat = max(1, round(len(nominal) / len(failure_starts)))
+    mixed = nominal + failure_starts * repeat
+    rows: list[dict] = []
+    entry = {
+        "spec": spec.name,
+        "budget": spec.budget,
+        "first_search": {
+            "seed": spec.seed,
+            "failing": len(before.failures),
+            "distinct": len(before.counterexamples),
+            "wall_s": first_search_s,
+        },
+        "penalty_scale": scale,
+        "failure_starts": len(failure_starts),
+        "nominal_starts": len(nominal),
+        "C_counterexample_fraction": len(failure_starts) * repeat / len(mixed),
+        "rows": rows,
+    }
+
+    def add(row: dict) -> None:
+        rows.append(row)
+        save(entry)
+        print(json.dumps({k: v for k, v in row.items() if k != "searches"}), flush=True)
+
+    add(
+        {
+            "row": "shipped",
+            "training_steps": {"ppo": shipped_steps},
+            **check(spec, shipped, args.check_seeds, before.failures),
+        }
+    )
+    for epochs in [settings.epochs, *args.epochs] if "D" in args.rows else []:
+        add(
+            row_d(
+                spec,
+                env,
+                shipped,
+                before,
+                dataclasses.replace(settings, epochs=epochs),
+                args.iterations,
+                shipped_steps,
+                args.check_seeds,
+            )
+        )
+    starts_of = {"A": nominal, "B": failure_starts, "C": mixed}
+    for seed in args.train_seeds:
+        for name in [r for r in ("plain", "A", "B", "C") if r in args.rows]:
+            started = time.perf_counter()
+            if name == "B":
+                env_b = StartsBeforeSaddle(failure_starts, settings.beta, settings.window)
+                model, steps = train_subpolicy(env_b, args.pi_c_steps, seed), args.pi_c_steps
+            elif name == "plain":
+                model, steps = train_plain_ppo(recipe, seed), recipe["steps"]
+            else:
+                model, steps = train_recipe_ppo(recipe, starts_of[name], settings, seed), recipe["steps"]
+            wall = time.perf_counter() - started
+            add(
+                {
+                    "row": name,
+                    "train_seed": seed,
+                    "training_steps": {"ppo": steps},
+                    "train_wall_s": wall,
+                    **check(spec, as_policy(model), args.check_seeds, before.failures),
+                }
+            )
+    return entry
+
+
+def steps_text(steps: dict[str, int]) -> str:
+    if "ppo" in steps:
+        return f"{steps['ppo']:,}"
+    return (
+        f"{steps['shipped_policy']:,} + {steps['pi_c']:,} (pi_c) + "
+        f"{steps['update_samples_x_epochs']:,} (update samples x epochs)"
+    )
+
+
+def table(env: str, entry: dict) -> str:
+    lines = [
+        f"| {env} row | train seed | failing, median (per check seed) | distinct, median "
+        "| shipped policy's counterexamples still failing | nominal return | training steps | train wall s |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in entry["rows"]:
+        label = r["row"] if r["row"] != "D" else f"D ({r['epochs']} correction epochs)"
+        per_seed = ", ".join(str(s["failing"]) for s in r["searches"])
+        wall = f"{r['train_wall_s']:.0f}" if "train_wall_s" in r else "-"
+        lines.append(
+            f"| {label} | {r.get('train_seed', '-')} | {r['failing_median']:g} ({per_seed}) | "
+            f"{r['distinct_median']:g} | {r['shipped_counterexamples_still_failing']} of "
+            f"{r['shipped_counterexamples']} | {r['nominal_reward']:.1f} | "
+            f"{steps_text(r['training_steps'])} | {wall} |"
+        )
+    return "\n".join(lines)
+
+
+def save(files: tuple, env: str, command: str, started: float, entry: dict, complete: bool = False) -> None:
+    """Write ``entry`` (rows so far) into the results and failures files ``files``: (results path,
+    failures path, results dict, failures dict); failing parameters go to the failures file only."""
+    results, failures_path, out, failures = files
+    rows = [{**r, "searches": [dict(x) for x in r["searches"]]} for r in entry["rows"]]
+    failures[env] = [
+        {
+            "row": r["row"],
+            "train_seed": r.get("train_seed"),
+            "epochs": r.get("epochs"),
+            "seed": search["seed"],
+            "failing_params": search.pop("failing_params"),
+        }
+        for r in rows
+        for search in r["searches"]
+    ]
+    out[env] = {
+        **entry,
+        "rows": rows,
+        "command": command,
+        "saved": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "wall_s": time.perf_counter() - started,
+        "complete": complete,
+    }
+    results.write_text(json.dumps(out, indent=1) + "\n")
+    failures_path.write_text(json.dumps(failures) + "\n")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("envs", nargs="+", choices=["cartpole", "pendulum"])
+    parser.add_argument(
+        "--rows", nargs="+", default=["A", "B", "C", "D"], choices=["plain", "A", "B", "C", "D"]
+    )
+    parser.add_argument("--train-seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--check-seeds", type=int, nargs="+", default=[5000, 6000, 7000])
+    parser.add_argument("--steps", type=int, default=None, help="A and C steps (default: train.py's)")
+    parser.add_argument("--pi-c-steps", type=int, default=RefineSettings.subpolicy_steps)
+    parser.add_argument("--beta", type=float, default=RefineSettings.beta)
+    parser.add_argument("--iterations", type=int, default=3)
+    parser.add_argument("--epochs", type=int, nargs="*", default=[], help="extra D rows with these epochs")
+    parser.add_argument("--out", default="table2.json", help="results file in benchmarks/results/")
+    args = parser.parse_args()
+    command = "python benchmarks/table2.py " + " ".join(
+        [
+            *args.envs,
+            f"--rows {' '.join(args.rows)}",
+            f"--train-seeds {' '.join(map(str, args.train_seeds))}",
+            f"--check-seeds {' '.join(map(str, args.check_seeds))}",
+            *([f"--steps {args.steps}"] if args.steps is not None else []),
+            f"--pi-c-steps {args.pi_c_steps}",
+            f"--beta {args.beta:g}",
+            f"--iterations {args.iterations}",
+            *([f"--epochs {' '.join(map(str, args.epochs))}"] if args.epochs else []),
+            f"--out {args.out}",
+        ]
+    )
+    results = RESULTS / args.out
+    failures_path = results.with_name(results.stem + "_failures.json")  # failing parameters per search
+    out = json.loads(results.read_text()) if results.exists() else {}
+    failures = json.loads(failures_path.read_text()) if failures_path.exists() else {}
+    for env in args.envs:
+        started = time.perf_counter()
+        files = (results, failures_path, out, failures)
+        keep = functools.partial(save, files, env, command, started)
+        entry = run(env, args, keep)
+        keep(entry, complete=True)
+        print(table(env, out[env]), flush=True)
+
+
+if __name__ == "__main__":
+    main()
