@@ -28,6 +28,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 import time
 from datetime import date
 
@@ -207,10 +208,10 @@ def recoverable_prefixes(spec, vfs: dict[float, ValueFunction], max_speeds: list
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--max-speeds", type=float, nargs="+", default=[7.0, 7.5, 8.0, 8.5, 9.0])
+    parser.add_argument("--max-speeds", type=float, nargs="+", default=[7.0, 8.0, 9.0])
     parser.add_argument("--grid", type=int, nargs=2, default=[400, 241], help="theta and theta_dot points")
     parser.add_argument("--actions", type=int, default=41)
-    parser.add_argument("--starts", type=int, default=181, help="theta starts per (theta_dot, max_speed)")
+    parser.add_argument("--starts", type=int, default=91, help="theta starts per (theta_dot, max_speed)")
     parser.add_argument("--polish", type=int, default=200, help="gradient steps on failing starts")
     args = parser.parse_args()
     torch.set_num_threads(1)
@@ -220,7 +221,7 @@ def main() -> None:
     fine = np.linspace(-MAX_TORQUE, MAX_TORQUE, 4 * (args.actions - 1) + 1)
     out = {
         "date": date.today().isoformat(),
-        "command": "python benchmarks/pendulum_bound.py",
+        "command": " ".join(["python benchmarks/pendulum_bound.py", *sys.argv[1:]]),
         "settings": vars(args),
         "box": [],
     }
