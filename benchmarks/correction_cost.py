@@ -1,9 +1,10 @@
 """What one minibatch of refinement's correction step costs, with and without its retention term.
 
-``correct`` evaluates the retention KL on every retention state (pi_old's states from 10 nominal
-rollouts: 5,000 for a CartPole policy that balances for 500 steps) in every minibatch of 256
-samples. This times one epoch of 200 minibatches on CartPole-shaped data (the shipped policy's
-network, random states and actions), retention weight 1 and 0, alternating, three times each.
+The retention states are pi_old's states from 10 nominal rollouts: 5,000 for a CartPole policy
+that balances for 500 steps. Until 2026-12-16 ``correct`` evaluated the retention KL on all of
+them in every minibatch of 256 samples; it now draws 256 of them per minibatch. This times one
+epoch of 200 minibatches on CartPole-shaped data (the shipped policy's network, random states and
+actions), retention weight 1 and 0, alternating, three times each.
 
     python benchmarks/correction_cost.py
 

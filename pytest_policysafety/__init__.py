@@ -98,11 +98,16 @@ __all__ = [
 
 
 def __getattr__(name: str) -> Any:
+    """Import the export's module on first use and keep every export of that module.
+
+    Keeping them all matters for ``certify``: importing the submodule ``certify`` binds the
+    package attribute ``certify`` to the module, which would otherwise hide the function.
+    """
     if name not in _EXPORTS:
         raise AttributeError(f"module 'pytest_policysafety' has no attribute {name!r}")
-    value = getattr(importlib.import_module(f".{_EXPORTS[name]}", __name__), name)
-    globals()[name] = value
-    return value
+    module = importlib.import_module(f".{_EXPORTS[name]}", __name__)
+    globals().update({n: getattr(module, n) for n, m in _EXPORTS.items() if m == _EXPORTS[name]})
+    return globals()[name]
 
 
 def __dir__() -> list[str]:

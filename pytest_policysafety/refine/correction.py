@@ -12,7 +12,9 @@ retention term on pi_old's own states ``S_old``, weighted by ``lambda``::
     maximise  L_clip(theta) - lambda * E_{s in S_old}[ KL(pi_old(. | s) || pi_theta(. | s)) ]
 
 (for Gaussian policies with pi_old's fixed std ``sigma`` the KL is
-``sum_j (mu_old_j - mu_theta_j)^2 / (2 sigma_j^2)``).
+``sum_j (mu_old_j - mu_theta_j)^2 / (2 sigma_j^2)``). Each minibatch estimates the expectation on
+``batch_size`` states of ``S_old`` drawn afresh: the whole set (5,000 states) per minibatch made
+the retention term three quarters of the correction's time (``benchmarks/correction_cost.py``).
 """
 
 from __future__ import annotations
@@ -63,7 +65,12 @@ def correct(
     retention: float = 1.0,
     seed: int = 0,
 ) -> dict[str, float]:
-    """Update ``network`` (starting at pi_old) in place; returns the final objective values."""
+    """Update ``network`` (starting at pi_old) in place; returns the final objective values.
+
+    ``epochs`` passes over ``data`` in minibatches of ``batch_size``; each minibatch's retention
+    term is the mean KL over ``batch_size`` retention states drawn without replacement (all of
+    them when there are fewer). Deterministic for a given ``seed``.
+    """
     generator = torch.Generator().manual_seed(seed)
     states = torch.as_tensor(data.states, dtype=torch.float32)
     actions = torch.as_tensor(data.actions)
@@ -72,7 +79,7 @@ def correct(
     with torch.no_grad():
         kept_reference = network(kept)
     optimiser = torch.optim.Adam(network.parameters(), lr=learning_rate)
-    n = states.shape[0]
+    n, m = states.shape[0], kept.shape[0]
     objective = kl = torch.tensor(0.0)
     for _ in range(epochs):
         order = torch.randperm(n, generator=generator)
@@ -81,7 +88,11 @@ def correct(
             objective = clipped_objective(
                 network.log_prob(states[batch], actions[batch]), reference_log_prob[batch], clip
             )
-            kl = retention_kl(network, kept, kept_reference) if retention else torch.tensor(0.0)
+            if retention:
+                rows = torch.randperm(m, generator=generator)[:batch_size] if m > batch_size else slice(None)
+                kl = retention_kl(network, kept[rows], kept_reference[rows])
+            else:
+                kl = torch.tensor(0.0)
             loss = -objective + retention * kl
             optimiser.zero_grad()
             loss.backward()
