@@ -151,9 +151,9 @@ class MlpPolicy:
         """
         _check_spaces(self, self.obs_dim, self.out_dim, observation_space, action_space)
         act = _ACTIVATIONS[self.activation]
-        # (W, b, output buffer, whether the activation follows): the same operations in the same
-        # order as ``forward``, with the per-step Python work cut to one loop (this runs every step).
-        # ``w.dot`` bound once: the same BLAS product as ``np.dot``, 0.1 us cheaper per call.
+        # (W.dot, b, output buffer, whether the activation follows): this runs every step, so the
+        # per-layer Python work is one loop iteration; ``w.dot`` is bound once (the same BLAS
+        # product as ``np.dot(w, h, out)``, 0.1 us cheaper per call).
         plan = [
             (w.dot, b, np.empty(w.shape[0], dtype=np.float32), i < len(self.layers) - 1)
             for i, (w, b) in enumerate(self.layers)
@@ -170,9 +170,6 @@ class MlpPolicy:
                 h = out
             return h
 
-        if isinstance(action_space, gym.spaces.Discrete):
-            start = int(action_space.start)
-            return lambda observation: int(forward(observation).argmax()) + start
         decode = _action_decoder(action_space)
         return lambda observation: decode(forward(observation))
 

@@ -218,3 +218,4 @@ class Simulator:
         if self._env is not None:
             self._env.close()
             self._env = None
+            self._step = None
