@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -37,6 +38,27 @@ class Options:
     refine_clip: float = 0.2
     refine_lr: float = 1e-3
     refine_epochs: int = 30
+    #: Key prefix of the actor's layers in a state_dict or .safetensors policy.
+    policy_prefix: str = ""
+    #: Activation (``policies.ACTIVATION_NAMES`` value) between a state_dict policy's layers.
+    policy_activation: str = "Tanh"
+    #: Observation statistics applied before the policy (docs/policies.md).
+    policy_normalization: str | None = None
+    policy_max_members: int = 10_000
+    policy_max_member_mb: float = 512.0
+
+    def policy_load_kwargs(self) -> dict[str, Any]:
+        """The keyword arguments of ``load_policy`` these options ask for (besides the path)."""
+        from .archives import MIB, ArchiveLimits
+
+        limits = ArchiveLimits(self.policy_max_members, int(self.policy_max_member_mb * MIB))
+        return {
+            "trust": self.policy_trust,
+            "prefix": self.policy_prefix,
+            "activation": self.policy_activation,
+            "normalization": self.policy_normalization,
+            "limits": limits,
+        }
 
 
 def _number(
@@ -101,6 +123,25 @@ def _workers(config: pytest.Config) -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
+#: ``--policy-activation`` names; kept in step with ``policies.ACTIVATION_NAMES`` (a test checks),
+#: here so that reading options imports neither numpy nor gymnasium.
+ACTIVATIONS = {
+    "tanh": "Tanh",
+    "relu": "ReLU",
+    "elu": "ELU",
+    "leaky_relu": "LeakyReLU",
+    "sigmoid": "Sigmoid",
+    "identity": "Identity",
+}
+
+
+def _activation(config: pytest.Config) -> str:
+    given = (config.getoption("policy_activation") or config.getini("policy_activation") or "tanh").strip()
+    if given.lower() not in ACTIVATIONS:
+        raise pytest.UsageError(f"--policy-activation must be one of {list(ACTIVATIONS)}, got {given!r}")
+    return ACTIVATIONS[given.lower()]
+
+
 def read_options(config: pytest.Config) -> Options:
     """Validated options; raises ``pytest.UsageError`` on a bad value."""
     search = config.getoption("safety_search") or config.getini("safety_search") or "bo"
@@ -132,4 +173,9 @@ def read_options(config: pytest.Config) -> Options:
         refine_clip=given("refine_clip", 1e-6, 0.2, float),
         refine_lr=given("refine_lr", 1e-9, 1e-3, float),
         refine_epochs=given("refine_epochs", 1, 30),
+        policy_prefix=config.getoption("policy_prefix") or config.getini("policy_prefix") or "",
+        policy_activation=_activation(config),
+        policy_normalization=_path(config, "policy_normalization", "policy_normalization"),
+        policy_max_members=given("policy_max_members", 1, 10_000),
+        policy_max_member_mb=given("policy_max_member_mb", 1e-6, 512.0, float),
     )

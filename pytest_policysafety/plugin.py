@@ -12,7 +12,46 @@ from .search import SEARCH_NAMES
 
 # (flag, ini key, metavar, help); each option's dest is its flag without dashes, with underscores.
 _OPTIONS = [
-    ("--policy", "safety_policy", "PATH", "policy file to test: Stable-Baselines3 .zip or TorchScript .pt"),
+    (
+        "--policy",
+        "safety_policy",
+        "PATH",
+        "policy file to test: Stable-Baselines3 .zip, torch.save state_dict, .safetensors, "
+        "or TorchScript .pt with --policy-trust",
+    ),
+    (
+        "--policy-prefix",
+        "policy_prefix",
+        "PREFIX",
+        "a state_dict or .safetensors policy's actor layers are the keys starting with PREFIX (e.g. actor.)",
+    ),
+    (
+        "--policy-activation",
+        "policy_activation",
+        "NAME",
+        "activation between a state_dict or .safetensors policy's layers: tanh (default), relu, elu, "
+        "leaky_relu, sigmoid, identity",
+    ),
+    (
+        "--policy-normalization",
+        "policy_normalization",
+        "PATH",
+        "observation statistics (.npz or .json; SB3's vecnormalize.pkl with --policy-trust) applied "
+        "before the policy",
+    ),
+    (
+        "--policy-max-members",
+        "policy_max_members",
+        "N",
+        "refuse a policy zip with more members than N (default 10000), checked before reading",
+    ),
+    (
+        "--policy-max-member-mb",
+        "policy_max_member_mb",
+        "MB",
+        "refuse a policy zip with a member that inflates to more than MB MiB (default 512), checked "
+        "before reading",
+    ),
     ("--safety-budget", "safety_budget", "N", "rollouts per spec, overriding every spec's budget"),
     ("--safety-seed", "safety_seed", "N", "seed for every spec, overriding the specs' own"),
     ("--safety-search", "safety_search", None, f"falsifier: {', '.join(SEARCH_NAMES)} (default bo)"),
@@ -73,7 +112,8 @@ _FLAGS = [
     (
         "--policy-trust",
         "policy_trust",
-        "load Stable-Baselines3 files with SB3's own loader, which unpickles (runs code from the file)",
+        "run code from policy files: TorchScript modules, SB3's own loader (which unpickles), "
+        "a pickled vecnormalize.pkl",
     ),
     ("--safety-render", "safety_render", "with --safety-artifacts, also write a GIF of each counterexample"),
 ]
@@ -115,19 +155,31 @@ def pytest_configure(config: pytest.Config) -> None:
 
 @pytest.fixture(scope="session")
 def safety_policy(pytestconfig: pytest.Config) -> Any:
-    """The policy under test, loaded once per session from ``--policy``."""
+    """The policy under test, loaded once per session from ``--policy``. Override it in a
+    conftest.py to return a policy made in code: any ``observation -> action`` callable, an
+    object with ``predict(observation)`` (an SB3 model), or a ``load_policy`` result."""
     from .errors import PolicyError
     from .options import read_options
     from .policies import load_policy
 
     __tracebackhide__ = True
     options = read_options(pytestconfig)
-    if options.policy is None:
-        pytest.skip("no policy to test: run with --policy=PATH (or set safety_policy in the ini file)")
     try:
-        return load_policy(options.policy, trust=options.policy_trust)
+        if options.policy is None:  # collection stops a session of specs without one; a direct request
+            raise PolicyError(
+                "no policy to test: run with --policy=PATH (or set safety_policy in the ini file)"
+            )
+        return load_policy(options.policy, **options.policy_load_kwargs())
     except PolicyError as exc:  # the message names the file and the problem; the loader's frames do not help
         raise exc.with_traceback(None) from None
+
+
+def pytest_collection_finish(session: pytest.Session) -> None:
+    if session.config.option.collectonly:
+        return
+    from .policy_fixture import check_policy_given
+
+    check_policy_given(session.config, session.items)
 
 
 @pytest.fixture(scope="session")
@@ -146,12 +198,15 @@ def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo) -> Any:
         result = item.stash.get(RESULT_KEY, None)
         if result is not None:
             from .result import spec_record
+            from .spec_test import ORIGIN_KEY
             from .store import STORE_KEY, store_summary
 
             store = item.stash.get(STORE_KEY, None)
             record = spec_record(item.nodeid, result)
             record["summary"] += store_summary(store)
             record["store"] = store
+            origin = item.stash.get(ORIGIN_KEY, None)
+            record["policy"] = {"fixture": origin} if origin is not None else None  # None: --policy
             report.policysafety = record  # travels to the xdist controller with the report
         plot = item.stash.get(PLOT_KEY, None)
         if plot is not None and item.config.getoption("htmlpath", None):  # pytest-html writes a report

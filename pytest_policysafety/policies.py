@@ -1,30 +1,37 @@
-"""Load trained policies and run them deterministically, without running code from the file.
+"""Load trained policies and run them deterministically; without ``trust``, no code from the file runs.
 
-Two formats:
+Formats read without running code from the file (docs/policies.md has the command that writes each):
 
-* Stable-Baselines3 ``.zip`` (PPO, A2C; ``MlpPolicy`` on vector observations, discrete or
-  continuous actions). Read without unpickling anything: the weights come from ``policy.pth``
-  via ``torch.load(weights_only=True)`` and the activation from the readable part of ``data``.
-  The network runs as a numpy forward pass, which costs less per step than the simulators.
-  Any other SB3 file (SAC, TD3, DQN, custom or non-MLP policies) needs SB3's own loader, which
-  unpickles parts of ``data`` and so runs code stored in the file: only with ``trust=True``
-  (``--policy-trust``).
-* TorchScript ``.pt``: ``forward`` maps a batch of observations ``(B, obs_dim)`` to logits
-  (discrete actions) or action means (continuous); an optional ``log_std`` parameter is kept for
-  refinement. Deterministic actions are ``argmax`` of the logits, or the means clipped to the
-  action space. TorchScript's loader reads no pickled Python objects; pickled torch files
-  (``torch.save(model)``) are refused.
+* Stable-Baselines3 ``.zip`` of PPO, A2C, SAC, TD3 and DQN (``MlpPolicy`` on vector
+  observations): the weights come from ``policy.pth`` via ``torch.load(weights_only=True)`` and the
+  activation from the readable JSON of ``data``; nothing is unpickled. The actor runs as a numpy
+  forward pass, which costs less per step than the simulators: PPO/A2C ``mlp_extractor.policy_net``
+  then ``action_net`` (argmax, or the means clipped to the action space); SAC ``actor.latent_pi``
+  then ``actor.mu``, TD3 ``actor.mu``, both squashed by tanh and scaled to the action space's bounds
+  as SB3 does; DQN ``q_net.q_net``, argmax of the Q-values.
+* ``torch.save(model.state_dict())`` (zip or legacy format, read with ``weights_only=True``) and
+  ``.safetensors``: a plain MLP, its ``Linear`` layers in key order (``nn.Sequential`` keys such
+  as ``0.weight``, optionally under a ``prefix`` such as ``actor.``), ``activation`` between them.
+  Discrete actions are the argmax of the logits, Box actions the means clipped to the bounds.
+
+Every zip is opened only after its directory passes :class:`~.archives.ArchiveLimits`, and every
+weight must be finite. Only with ``trust=True`` (``--policy-trust``): TorchScript ``.pt`` (a
+program: its ``forward`` may write files or never return), and SB3 files the readers above cannot
+rebuild (gSDE, custom or non-MLP policies), through SB3's own loader, which unpickles.
+
+Observation statistics (:mod:`.normalization`) wrap any of them in :class:`NormalizedPolicy`; a
+policy given in code (the ``safety_policy`` fixture) becomes a :class:`CallablePolicy`.
 """
 
 from __future__ import annotations
 
+import inspect
 import io
 import json
 import pickle
 import re
 import warnings
 import zipfile
-import zlib
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -33,7 +40,9 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from .archives import ArchiveLimits, open_archive, read_member
 from .errors import PolicyError
+from .normalization import ObservationNormalization, load_normalization
 
 Actor = Callable[[np.ndarray], Any]
 
@@ -59,32 +68,49 @@ _ACTIVATIONS: dict[str, Callable[[np.ndarray], np.ndarray]] = {
     "Identity": lambda h: h,
 }
 
+#: ``--policy-activation`` names (torch's, lower case) -> the activation.
+ACTIVATION_NAMES = {
+    "tanh": "Tanh",
+    "relu": "ReLU",
+    "elu": "ELU",
+    "leaky_relu": "LeakyReLU",
+    "sigmoid": "Sigmoid",
+    "identity": "Identity",
+}
+
 
 def _flat_dim(space: gym.Space) -> int:
     return int(np.prod(space.shape)) if space.shape else 1
 
 
-def _action_decoder(space: gym.Space) -> Callable[[np.ndarray], Any]:
+def _action_decoder(space: gym.Space, squash: bool = False) -> Callable[[np.ndarray], Any]:
     """Network output (out_dim,) -> deterministic action: argmax (an ``int``) for Discrete
-    spaces, the means clipped to the bounds (a new array) for Box spaces."""
+    spaces; for Box spaces the means clipped to the bounds, or with ``squash``
+    ``low + (tanh(out) + 1) / 2 * (high - low)`` (SB3's ``unscale_action``); a new array."""
     if isinstance(space, gym.spaces.Discrete):
         start = int(space.start)
         return lambda out: int(out.argmax()) + start
     low, high, shape, dtype = space.low, space.high, space.shape, space.dtype
+    if squash:
+        return lambda out: (low + (0.5 * (np.tanh(out.reshape(shape)) + 1.0) * (high - low))).astype(dtype)
     return lambda out: np.clip(out.reshape(shape), low, high).astype(dtype)
 
 
 def sb3_actor_layers(state: Mapping[str, Any]) -> list[str]:
     """Names of the actor's linear layers in an SB3 ``ActorCriticPolicy`` state dict, input first:
     ``mlp_extractor.policy_net.<i>`` for each hidden layer, then ``action_net``."""
-    hidden = sorted(
-        int(m.group(1)) for k in state if (m := re.fullmatch(r"mlp_extractor\.policy_net\.(\d+)\.weight", k))
-    )
-    return [f"mlp_extractor.policy_net.{i}" for i in hidden] + ["action_net"]
+    return _numbered(state, "mlp_extractor.policy_net") + ["action_net"]
+
+
+def _numbered(state: Mapping[str, Any], module: str) -> list[str]:
+    """``<module>.<i>`` for each ``<module>.<i>.weight`` in ``state``, by ``i``."""
+    pattern = re.compile(re.escape(module) + r"\.(\d+)\.weight")
+    indices = sorted(int(m.group(1)) for k in state if (m := pattern.fullmatch(k)))
+    return [f"{module}.{i}" for i in indices]
 
 
 def _check_spaces(
-    policy: Policy, obs_dim: int, out_dim: int, observation_space: gym.Space, action_space: gym.Space
+    policy: Any, obs_dim: int, out_dim: int, observation_space: gym.Space, action_space: gym.Space
 ) -> None:
     if not isinstance(observation_space, gym.spaces.Box):
         raise PolicyError(
@@ -117,6 +143,8 @@ class MlpPolicy:
 
     ``layers``: [(W (out, in), b (out,)), ...], the activation after every layer but the last.
     ``log_std``: (act_dim,) for Gaussian policies, None for categorical ones.
+    ``squash``: Box actions are ``tanh`` of the output scaled to the action space's bounds (SAC,
+    TD3), instead of the output clipped to them.
     """
 
     path: str
@@ -124,6 +152,7 @@ class MlpPolicy:
     layers: list[tuple[np.ndarray, np.ndarray]]
     activation: str
     log_std: np.ndarray | None = None
+    squash: bool = False
 
     @property
     def obs_dim(self) -> int:
@@ -134,7 +163,8 @@ class MlpPolicy:
         return int(self.layers[-1][0].shape[0])
 
     def forward(self, observations: np.ndarray) -> np.ndarray:
-        """Logits or action means: observations (B, obs_dim) -> (B, out_dim), float32."""
+        """Logits, action means or Q-values (before any squashing): observations (B, obs_dim) ->
+        (B, out_dim), float32."""
         h = np.asarray(observations, dtype=np.float32)
         act = _ACTIVATIONS[self.activation]
         for i, (w, b) in enumerate(self.layers):
@@ -150,6 +180,15 @@ class MlpPolicy:
         fresh action each call: an ``int`` for Discrete spaces, an array for Box spaces.
         """
         _check_spaces(self, self.obs_dim, self.out_dim, observation_space, action_space)
+        if self.squash and not (
+            isinstance(action_space, gym.spaces.Box)
+            and np.isfinite(action_space.low).all()
+            and np.isfinite(action_space.high).all()
+        ):
+            raise PolicyError(
+                f"{self.path}: a {self.format} policy scales its tanh output to the action space's "
+                f"bounds, which must be a bounded Box; the environment has {action_space}"
+            )
         act = _ACTIVATIONS[self.activation]
         # (W.dot, b, output buffer, whether the activation follows): this runs every step, so the
         # per-layer Python work is one loop iteration; ``w.dot`` is bound once (the same BLAS
@@ -170,13 +209,15 @@ class MlpPolicy:
                 h = out
             return h
 
-        decode = _action_decoder(action_space)
+        decode = _action_decoder(action_space, self.squash)
         return lambda observation: decode(forward(observation))
 
 
 @dataclass(eq=False)
 class TorchScriptPolicy:
-    """A TorchScript module: (B, obs_dim) -> logits or means (B, out_dim)."""
+    """A TorchScript module (loaded only with ``--policy-trust``): (B, obs_dim) -> logits or
+    means (B, out_dim). A module returning a tuple, such as ``(mean, std)`` or a distribution's
+    parameters, has its first element used as the logits or means."""
 
     path: str
     module: Any
@@ -187,12 +228,21 @@ class TorchScriptPolicy:
 
         with torch.inference_mode():
             out = self.module(torch.as_tensor(np.asarray(observations, dtype=np.float32)))
+        if isinstance(out, (tuple, list)) and out:
+            out = out[0]
+        if not isinstance(out, torch.Tensor):
+            raise PolicyError(
+                f"{self.path}: forward returned {type(out).__name__}; it must return a tensor of logits "
+                "or means, or a tuple whose first element is one"
+            )
         return out.detach().cpu().numpy().reshape(len(observations), -1)
 
     def bind(self, observation_space: gym.Space, action_space: gym.Space) -> Actor:
         obs_dim = _flat_dim(observation_space)
         try:
             out_dim = self.forward(np.zeros((1, obs_dim), dtype=np.float32)).shape[1]
+        except PolicyError:
+            raise
         except Exception as exc:  # the module's own error says what it expected
             raise PolicyError(
                 f"{self.path}: the module fails on a batch of observations of shape (1, {obs_dim}) "
@@ -228,7 +278,151 @@ class TrustedSB3Policy:
         return lambda observation: predict(observation, deterministic=True)[0].reshape(shape).astype(dtype)
 
 
-Policy = MlpPolicy | TorchScriptPolicy | TrustedSB3Policy
+@dataclass(eq=False)
+class NormalizedPolicy:
+    """``policy`` run on observations normalised by ``normalization`` (a policy trained behind
+    SB3's ``VecNormalize``): the actor is ``policy``'s applied to ``normalization``'s output."""
+
+    policy: MlpPolicy | TorchScriptPolicy | TrustedSB3Policy
+    normalization: ObservationNormalization
+
+    @property
+    def path(self) -> str:
+        return self.policy.path
+
+    @property
+    def format(self) -> str:
+        return f"{self.policy.format}+normalized"
+
+    def bind(self, observation_space: gym.Space, action_space: gym.Space) -> Actor:
+        actor = self.policy.bind(observation_space, action_space)
+        if self.normalization.obs_dim != _flat_dim(observation_space):
+            raise PolicyError(
+                f"{self.normalization.path}: observation statistics of size {self.normalization.obs_dim}, "
+                f"the environment's observation space is {observation_space}"
+            )
+        normalize = self.normalization.normalizer(observation_space.shape)
+        return lambda observation: actor(normalize(observation))
+
+
+@dataclass(eq=False)
+class CallablePolicy:
+    """A policy given in code (the ``safety_policy`` fixture): ``act(observation) -> action``.
+
+    ``path`` names where it came from (``conftest.py::safety_policy``). Its actions are taken as
+    given: a Discrete action must be one integer, a Box action is reshaped to the space's shape
+    and cast to its dtype, not clipped.
+    """
+
+    path: str
+    act: Callable[[np.ndarray], Any]
+    format: str = "callable"
+
+    def bind(self, observation_space: gym.Space, action_space: gym.Space) -> Actor:
+        act, path = self.act, self.path
+        if isinstance(action_space, gym.spaces.Discrete):
+
+            def discrete(observation: np.ndarray) -> int:
+                action = np.asarray(act(observation))
+                if action.size != 1:
+                    raise PolicyError(
+                        f"{path}: returned an action of shape {action.shape}; "
+                        f"{action_space} needs one integer"
+                    )
+                return int(action.reshape(-1)[0])
+
+            return discrete
+        if isinstance(action_space, gym.spaces.Box):
+            shape, dtype, size = action_space.shape, action_space.dtype, _flat_dim(action_space)
+
+            def box(observation: np.ndarray) -> np.ndarray:
+                action = np.asarray(act(observation))
+                if action.size != size:
+                    raise PolicyError(
+                        f"{path}: returned an action of shape {action.shape}; "
+                        f"{action_space} needs {size} values"
+                    )
+                return action.reshape(shape).astype(dtype)
+
+            return box
+        return act
+
+
+Policy = MlpPolicy | TorchScriptPolicy | TrustedSB3Policy | NormalizedPolicy | CallablePolicy
+
+
+def as_policy(value: Any, origin: str) -> Any:
+    """What the ``safety_policy`` fixture returned, as a policy: a loaded policy (anything with
+    ``bind``) as is; an object with ``predict(obs)`` (SB3-style; called with
+    ``deterministic=True`` when it takes that keyword; the first element of a returned tuple is
+    the action) or an ``obs -> action`` callable as a :class:`CallablePolicy` named ``origin``."""
+    if hasattr(value, "bind"):
+        return value
+    predict = getattr(value, "predict", None)
+    if callable(predict):
+        try:
+            parameters = inspect.signature(predict).parameters.values()
+        except (TypeError, ValueError):
+            parameters = []
+        deterministic = any(
+            p.name == "deterministic" or p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters
+        )
+
+        def act(observation: np.ndarray) -> Any:
+            out = predict(observation, deterministic=True) if deterministic else predict(observation)
+            return out[0] if isinstance(out, tuple) else out
+
+        return CallablePolicy(origin, act)
+    if callable(value):
+        return CallablePolicy(origin, value)
+    raise PolicyError(
+        f"{origin} returned {type(value).__name__}: it must return a policy (load_policy(path)), an "
+        "observation -> action callable, or an object with predict(observation)"
+    )
+
+
+def _to_numpy(what: str, name: str, tensor: Any) -> np.ndarray:
+    """``tensor`` (torch or numpy) as a float32 array; :class:`PolicyError` unless it is a finite
+    floating-point tensor (NaN weights are the policy's fault, not the environment's)."""
+    import torch
+
+    if isinstance(tensor, torch.Tensor):
+        if not tensor.is_floating_point():
+            raise PolicyError(f"{what}: tensor {name!r} is {tensor.dtype}, not floating point")
+        array = tensor.detach().to(torch.float32).cpu().numpy()
+    else:
+        array = np.asarray(tensor)
+        if array.dtype.kind != "f":
+            raise PolicyError(f"{what}: tensor {name!r} is {array.dtype}, not floating point")
+        array = array.astype(np.float32)
+    if not np.isfinite(array).all():
+        raise PolicyError(f"{what}: tensor {name!r} holds NaN or infinite values")
+    return np.ascontiguousarray(array)
+
+
+def _linear_layers(
+    what: str, state: Mapping[str, Any], names: list[str]
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The ``(W (out, in), b (out,))`` of each layer ``name`` (``name.weight``, ``name.bias`` in
+    ``state``), checked: present, finite, and each layer's input the previous layer's output."""
+    layers: list[tuple[np.ndarray, np.ndarray]] = []
+    for i, name in enumerate(names):
+        for part in ("weight", "bias"):
+            if f"{name}.{part}" not in state:
+                raise PolicyError(f"{what}: layer {name!r} has no {name}.{part} (Linear layers need both)")
+        w = _to_numpy(what, f"{name}.weight", state[f"{name}.weight"])
+        b = _to_numpy(what, f"{name}.bias", state[f"{name}.bias"])
+        if w.ndim != 2 or b.shape != (w.shape[0],):
+            raise PolicyError(
+                f"{what}: {name!r} is not a Linear layer (weight {tuple(w.shape)}, bias {tuple(b.shape)})"
+            )
+        if i and w.shape[1] != layers[-1][0].shape[0]:
+            raise PolicyError(
+                f"{what}: layer {name!r} takes {w.shape[1]} inputs, but the layer before it, "
+                f"{names[i - 1]!r}, gives {layers[-1][0].shape[0]}"
+            )
+        layers.append((w, b))
+    return layers
 
 
 class _NeedsSB3Loader(Exception):
@@ -240,11 +434,11 @@ class _NeedsSB3Loader(Exception):
         self.data = data
 
 
-def _readable_activation(data: dict[str, Any]) -> str:
+def _readable_activation(data: dict[str, Any], default: str) -> str:
     kwargs = data.get("policy_kwargs") or {}
     text = kwargs.get("activation_fn") if isinstance(kwargs, dict) else None
     if text is None:
-        return "Tanh"  # ActorCriticPolicy's default
+        return default
     match = re.search(r"\.(\w+)'>$", str(text))
     name = match.group(1) if match else str(text)
     if name not in _ACTIVATIONS:
@@ -252,48 +446,50 @@ def _readable_activation(data: dict[str, Any]) -> str:
     return name
 
 
-def _load_sb3(path: Path) -> MlpPolicy:
-    """The actor of an SB3 archive, from ``policy.pth`` (weights only) and the JSON of ``data``;
-    raises :class:`_NeedsSB3Loader` for a readable archive it cannot rebuild."""
+def _weights_only(what: str, source: str | io.BytesIO) -> Any:
+    """``torch.load(source, weights_only=True)``: tensors and plain containers only, never code
+    (the floor torch>=2.6 is CVE-2025-32434's fix); :class:`PolicyError` for anything else."""
     import torch
 
     try:
-        with zipfile.ZipFile(path) as archive:
-            names = set(archive.namelist())
-            if "data" not in names or "policy.pth" not in names:
-                raise PolicyError(f"{path}: not a Stable-Baselines3 archive (no 'data' or 'policy.pth')")
-            data = json.loads(archive.read("data"))
-            weights = archive.read("policy.pth")
-    except (zipfile.BadZipFile, zlib.error, EOFError, json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise PolicyError(f"{path}: unreadable Stable-Baselines3 archive: {exc}") from exc
-    try:
-        state = torch.load(io.BytesIO(weights), map_location="cpu", weights_only=True)
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message="Detected pickle protocol", category=UserWarning)
+            return torch.load(source, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
-        # SB3's own loader reads policy.pth with weights_only=True too: trust would not help.
-        detail = re.search(r"WeightsUnpickler error: ([^.]*)", str(exc))
+        found = re.search(r"WeightsUnpickler error: ([^.\n]*)", str(exc))
+        detail = found.group(1) if found else "not a weights-only file"
         raise PolicyError(
-            f"{path}: policy.pth holds objects other than tensors, which would run code when "
-            f"loaded, so it is refused ({detail.group(1) if detail else 'not a weights-only file'})"
-        ) from exc
-    except (RuntimeError, EOFError) as exc:
-        raise PolicyError(f"{path}: unreadable Stable-Baselines3 archive: policy.pth: {exc}") from exc
+            f"{what}: holds objects other than tensors ({detail}); "
+            "loading it would unpickle, which runs code stored in it, so it is refused. "
+            "Save the weights instead: torch.save(model.state_dict(), path)"
+        ) from None
+    except (RuntimeError, EOFError, ValueError, OSError, RecursionError, zipfile.BadZipFile) as exc:
+        detail = " ".join(str(exc).split())[:200]
+        raise PolicyError(f"{what}: unreadable torch file: {type(exc).__name__}: {detail}") from None
+
+
+def _read_sb3(path: Path, limits: ArchiveLimits) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The JSON of ``data`` and the weights of ``policy.pth`` of an SB3 archive, within ``limits``."""
+    with open_archive(path, limits, str(path)) as archive:
+        names = set(archive.namelist())
+        if "data" not in names or "policy.pth" not in names:
+            raise PolicyError(f"{path}: not a Stable-Baselines3 archive (no 'data' or 'policy.pth')")
+        text, weights = read_member(archive, "data", str(path)), read_member(archive, "policy.pth", str(path))
+    try:
+        data = json.loads(text)
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise PolicyError(
+            f"{path}: unreadable Stable-Baselines3 archive: 'data' is not JSON: {exc}"
+        ) from None
+    except RecursionError:
+        raise PolicyError(
+            f"{path}: unreadable Stable-Baselines3 archive: 'data' is nested too deeply"
+        ) from None
+    open_archive(weights, limits, f"{path}: policy.pth").close()  # policy.pth is a zip of its own
+    state = _weights_only(f"{path}: policy.pth", io.BytesIO(weights))
     if not isinstance(data, dict) or not isinstance(state, dict):
         raise PolicyError(f"{path}: unreadable Stable-Baselines3 archive: unexpected 'data' or policy.pth")
-    if data.get("use_sde"):
-        raise _NeedsSB3Loader("it was trained with gSDE (use_sde=True)", data)
-    extractor = [k for k in state if "features_extractor" in k]
-    if extractor or "action_net.weight" not in state:
-        raise _NeedsSB3Loader(
-            "it is not an actor-critic MlpPolicy (PPO, A2C) on vector observations (its first "
-            f"parameters: {', '.join(sorted(state)[:3])})",
-            data,
-        )
-    to_np = lambda t: t.detach().cpu().numpy().astype(np.float32)  # noqa: E731
-    layers = [
-        (to_np(state[f"{name}.weight"]), to_np(state[f"{name}.bias"])) for name in sb3_actor_layers(state)
-    ]
-    log_std = to_np(state["log_std"]) if "log_std" in state else None
-    return MlpPolicy(str(path), "sb3", layers, _readable_activation(data), log_std)
+    return data, state
 
 
 # A key of ``data`` that only one SB3 algorithm saves, in the order checked.
@@ -306,12 +502,50 @@ _ALGORITHM_KEYS = (
 )
 
 
-def _load_sb3_trusted(path: Path, data: dict[str, Any]) -> TrustedSB3Policy:
-    """Load with SB3's ``<Algorithm>.load``, the algorithm told by the keys of ``data``. Runs code
-    stored in the file: call only when the user trusts it."""
+def _algorithm(data: dict[str, Any]) -> str | None:
     name = next((algorithm for key, algorithm in _ALGORITHM_KEYS if key in data), None)
     if name == "TD3" and data.get("policy_delay") == 1 and data.get("target_noise_clip") == 0.0:
         name = "DDPG"
+    return name
+
+
+def _sb3_actor(path: Path, data: dict[str, Any], state: dict[str, Any]) -> MlpPolicy:
+    """The deterministic actor of an SB3 archive, by the layers its ``policy.pth`` holds; raises
+    :class:`_NeedsSB3Loader` for one only SB3's own loader can rebuild."""
+    if data.get("use_sde"):
+        raise _NeedsSB3Loader("it was trained with gSDE (use_sde=True)", data)
+    if any("features_extractor" in k for k in state):
+        raise _NeedsSB3Loader(
+            "its features extractor has parameters (not an MlpPolicy on vector observations)", data
+        )
+    what, name = f"{path}: policy.pth", _algorithm(data)
+    if "action_net.weight" in state:  # ActorCriticPolicy: PPO, A2C
+        layers = _linear_layers(what, state, sb3_actor_layers(state))
+        log_std = _to_numpy(what, "log_std", state["log_std"]) if "log_std" in state else None
+        return MlpPolicy(str(path), "sb3", layers, _readable_activation(data, "Tanh"), log_std)
+    if "actor.mu.weight" in state:  # SAC: latent_pi (activation after each layer), then mu
+        names = _numbered(state, "actor.latent_pi") + ["actor.mu"]
+        squash = True
+    elif "actor.mu.0.weight" in state:  # TD3, DDPG: mu ends in Tanh
+        names, squash = _numbered(state, "actor.mu"), True
+    elif "q_net.q_net.0.weight" in state:  # DQN: argmax of the Q-values
+        names, squash = _numbered(state, "q_net.q_net"), False
+    else:
+        raise _NeedsSB3Loader(
+            "it is not an MlpPolicy of PPO, A2C, SAC, TD3 or DQN on vector observations (its first "
+            f"parameters: {', '.join(sorted(state)[:3])})",
+            data,
+        )
+    layers = _linear_layers(what, state, names)
+    return MlpPolicy(
+        str(path), f"sb3:{name or 'unknown'}", layers, _readable_activation(data, "ReLU"), squash=squash
+    )
+
+
+def _load_sb3_trusted(path: Path, data: dict[str, Any]) -> TrustedSB3Policy:
+    """Load with SB3's ``<Algorithm>.load``, the algorithm told by the keys of ``data``. Runs code
+    stored in the file: call only when the user trusts it."""
+    name = _algorithm(data)
     if name is None:
         raise PolicyError(f"{path}: cannot tell which Stable-Baselines3 algorithm saved this file")
     try:
@@ -329,9 +563,91 @@ def _load_sb3_trusted(path: Path, data: dict[str, Any]) -> TrustedSB3Policy:
     return TrustedSB3Policy(str(path), model, f"sb3-trusted:{name}")
 
 
+def _natural(key: str) -> list[Any]:
+    """Sort key putting ``2.weight`` before ``10.weight``."""
+    return [int(part) if part.isdigit() else part for part in re.split(r"(\d+)", key)]
+
+
+def _flatten(what: str, state: Mapping[str, Any]) -> dict[str, Any]:
+    """A nested mapping of tensors (a checkpoint such as ``{"model": state_dict, ...}``) as one
+    mapping with ``.``-joined keys, in order; non-tensor leaves are dropped."""
+    import torch
+
+    flat: dict[str, Any] = {}
+    stack: list[tuple[str, Mapping[str, Any]]] = [("", state)]
+    while stack:
+        prefix, mapping = stack.pop()
+        for key, value in mapping.items():
+            if isinstance(value, Mapping):
+                stack.append((f"{prefix}{key}.", value))
+            elif isinstance(value, torch.Tensor):
+                flat[f"{prefix}{key}"] = value
+    return flat
+
+
+def _mlp_from_state(
+    path: Path, format: str, state: Mapping[str, Any], prefix: str, activation: str
+) -> MlpPolicy:
+    """A plain MLP from a state dict: the ``Linear`` layers (``<name>.weight`` and ``<name>.bias``)
+    whose keys start with ``prefix``, in key order, ``activation`` between them."""
+    what = str(path)
+    keys = [k for k in state if k.startswith(prefix)]
+    names = [k[: -len(".weight")] for k in keys if k.endswith(".weight")]
+    tops = sorted({k.split(".")[0] + "." for k in state if "." in k})
+    if not names:
+        found = (
+            f"; its keys start with {', '.join(tops)}"
+            if tops
+            else f"; its keys: {', '.join(list(state)[:5])}"
+        )
+        raise PolicyError(
+            f"{what}: no Linear layers ('<name>.weight' and '<name>.bias') under prefix {prefix!r}{found} "
+            "(--policy-prefix chooses the actor's)"
+        )
+    try:
+        layers = _linear_layers(what, state, names)
+    except PolicyError as exc:
+        if prefix or len(tops) < 2:
+            raise
+        raise PolicyError(
+            f"{exc}; pass --policy-prefix to choose the actor's layers ({', '.join(tops)})"
+        ) from None
+    return MlpPolicy(str(path), format, layers, activation)
+
+
+def _load_state_dict(path: Path, prefix: str, activation: str) -> MlpPolicy:
+    """``torch.save(model.state_dict(), path)``: read with ``weights_only=True``."""
+    state = _weights_only(str(path), str(path))
+    if not isinstance(state, Mapping):
+        raise PolicyError(
+            f"{path}: holds a {type(state).__name__}, not a state_dict (a mapping of names to tensors)"
+        )
+    return _mlp_from_state(path, "state_dict", _flatten(str(path), state), prefix, activation)
+
+
+def _is_safetensors(head: bytes, size: int) -> bool:
+    """safetensors: an 8-byte little-endian header length, then the JSON header."""
+    return len(head) >= 9 and head[8:9] == b"{" and 0 < int.from_bytes(head[:8], "little") <= size - 8
+
+
+def _load_safetensors(path: Path, prefix: str, activation: str) -> MlpPolicy:
+    """A ``.safetensors`` file (a JSON header and raw tensors: no code); keys sorted naturally
+    (the format keeps no order), so ``2.weight`` comes before ``10.weight``."""
+    try:
+        from safetensors.numpy import load_file
+    except ImportError:
+        raise PolicyError(f"{path}: reading .safetensors needs the safetensors package") from None
+    try:
+        tensors = load_file(str(path))
+    except Exception as exc:  # safetensors raises its own SafetensorError for a corrupt file
+        raise PolicyError(f"{path}: unreadable .safetensors file: {type(exc).__name__}: {exc}") from None
+    state = {k: tensors[k] for k in sorted(tensors, key=_natural)}
+    return _mlp_from_state(path, "safetensors", state, prefix, activation)
+
+
 def jit_load(source: str | io.BytesIO) -> Any:
-    """``torch.jit.load`` on the CPU, without its deprecation warning: TorchScript is one of the
-    contract's policy formats, and loading it runs no pickled Python code."""
+    """``torch.jit.load`` on the CPU, without its deprecation warning. TorchScript is a program:
+    call only on files the user trusts (``--policy-trust``), or on modules this package wrote."""
     import torch
 
     with warnings.catch_warnings():
@@ -348,54 +664,91 @@ def _load_torchscript(path: Path) -> TorchScriptPolicy:
         detail = " ".join(str(exc).split())  # torch's message spans lines
         raise PolicyError(f"{path}: not a loadable TorchScript module: {detail}") from exc
     module.eval()
+    for name, tensor in module.state_dict().items():
+        if tensor.is_floating_point():
+            _to_numpy(str(path), name, tensor)
     return TorchScriptPolicy(str(path), module)
 
 
-_PICKLED_TORCH = (
-    "loading it would unpickle, which runs code stored in it, so it is refused. "
-    "Save the policy as TorchScript: torch.jit.script(model).save(path)"
+_TORCHSCRIPT_REFUSED = (
+    "a TorchScript module, which is a program: its forward runs whatever the file holds (it can "
+    "write files, or never return), so it is loaded only with --policy-trust. Or save the weights: "
+    "torch.save(model.state_dict(), path)"
 )
 
 
-def load_policy(path: str | Path, *, trust: bool = False) -> Policy:
-    """Load a policy file; without ``trust``, no code stored in the file runs.
+def load_policy(
+    path: str | Path,
+    *,
+    trust: bool = False,
+    prefix: str = "",
+    activation: str = "Tanh",
+    normalization: str | Path | None = None,
+    limits: ArchiveLimits | None = None,
+) -> Policy:
+    """Load a policy file; without ``trust``, no code stored in the file (or in
+    ``normalization``) runs.
 
-    Raises :class:`PolicyError` for a missing, empty, truncated, pickled or unknown file, and,
-    without ``trust``, for an SB3 file that only SB3's own (unpickling) loader can read.
+    ``prefix`` and ``activation`` (a name of ``ACTIVATION_NAMES``' values, such as ``"Tanh"``)
+    describe a ``torch.save(state_dict)`` or ``.safetensors`` MLP; ``normalization`` is a file of
+    observation statistics (:func:`~.normalization.load_normalization`); ``limits`` cap every
+    zip read without trust. Raises :class:`PolicyError` for a missing, empty, truncated, pickled,
+    oversized or unknown file, for non-finite weights, and, without ``trust``, for TorchScript and
+    for an SB3 file that only SB3's own (unpickling) loader can read.
     """
     path = Path(path)
+    if activation not in _ACTIVATIONS:
+        raise PolicyError(f"activation {activation!r} is not one of {sorted(_ACTIVATIONS)}")
+    policy = _load_file(path, trust, prefix, activation, limits or ArchiveLimits())
+    if normalization is None:
+        return policy
+    return NormalizedPolicy(policy, load_normalization(normalization, trust=trust))  # type: ignore[arg-type]
+
+
+def _load_file(
+    path: Path, trust: bool, prefix: str, activation: str, limits: ArchiveLimits
+) -> MlpPolicy | TorchScriptPolicy | TrustedSB3Policy:
+    if path.is_dir():
+        raise PolicyError(f"{path}: a directory, not a policy file")
     if not path.is_file():
         raise PolicyError(f"{path}: no such policy file")
+    with path.open("rb") as f:
+        head = f.read(16)
+    size = path.stat().st_size
     if not zipfile.is_zipfile(path):
-        with path.open("rb") as f:
-            head = f.read(4)
         if not head:
-            problem = "the file is empty"
-        elif head.startswith(b"PK"):
-            problem = "truncated or corrupt zip archive (SB3 .zip and TorchScript .pt files are zip archives)"
-        elif head.startswith(b"\x80"):
-            problem = f"a pickle file (legacy torch.save format); {_PICKLED_TORCH}"
-        else:
-            problem = "unknown policy format: expected a Stable-Baselines3 .zip or a TorchScript .pt"
-        raise PolicyError(f"{path}: {problem}")
-    try:
-        with zipfile.ZipFile(path) as archive:
-            names = archive.namelist()
-    except zipfile.BadZipFile as exc:
-        raise PolicyError(f"{path}: corrupt zip archive: {exc}") from exc
+            raise PolicyError(f"{path}: the file is empty")
+        if head.startswith(b"PK"):
+            raise PolicyError(
+                f"{path}: truncated or corrupt zip archive (SB3 .zip, torch.save and TorchScript .pt files "
+                "are zip archives)"
+            )
+        if head.startswith(b"\x80"):  # a pickle: the legacy torch.save format, read weights-only
+            return _load_state_dict(path, prefix, activation)
+        if _is_safetensors(head, size):
+            return _load_safetensors(path, prefix, activation)
+        raise PolicyError(
+            f"{path}: unknown policy format: expected a Stable-Baselines3 .zip, a torch.save state_dict, "
+            "a .safetensors file or (with --policy-trust) a TorchScript .pt"
+        )
+    with open_archive(path, limits, str(path)) as archive:
+        names = archive.namelist()
     if "data" not in names:
         if any(n.endswith("/constants.pkl") or "/code/" in n for n in names):
+            if not trust:
+                raise PolicyError(f"{path}: {_TORCHSCRIPT_REFUSED}")
             return _load_torchscript(path)
         if any(n.endswith("data.pkl") for n in names):
-            raise PolicyError(f"{path}: a pickled torch file (torch.save); {_PICKLED_TORCH}")
+            return _load_state_dict(path, prefix, activation)
+    data, state = _read_sb3(path, limits)
     try:
-        return _load_sb3(path)
-    except _NeedsSB3Loader as exc:
-        needs = exc
-    if trust:
-        return _load_sb3_trusted(path, needs.data)
+        return _sb3_actor(path, data, state)
+    except _NeedsSB3Loader as needs:
+        if trust:
+            return _load_sb3_trusted(path, needs.data)
+        reason = needs.reason
     raise PolicyError(
-        f"{path}: cannot be read without unpickling: {needs.reason}. Only Stable-Baselines3's own "
+        f"{path}: cannot be read without unpickling: {reason}. Only Stable-Baselines3's own "
         "loader reads it, and it unpickles parts of the file, which runs code stored in it: "
         "pass --policy-trust if you trust this file"
     )

@@ -13,12 +13,22 @@ def write_report(
     path: Path, options: Any, records: Iterable[dict[str, Any]], refinement: dict[str, Any] | None = None
 ) -> None:
     """Write ``{"policy", "seed", "search", "specs": [...]}`` to ``path`` atomically, with a
-    ``refinement`` section under ``--refine``.
+    ``refinement`` section under ``--refine``. ``policy`` is the ``--policy`` path, or
+    ``{"fixture": "<file>::safety_policy"}`` when every spec ran that fixture override's policy
+    (each spec's ``policy`` says which it ran: null for ``--policy``).
 
     Specs are sorted by node id, so serial and ``pytest -n`` runs write the same file.
     """
+    records = list(records)
+    # the policy every spec ran: the --policy path, or the one fixture override they all used
+    fixtures = [r.get("policy") for r in records]
+    policy = (
+        fixtures[0]
+        if fixtures and None not in fixtures and fixtures.count(fixtures[0]) == len(fixtures)
+        else options.policy
+    )
     report = {
-        "policy": options.policy,
+        "policy": policy,
         "seed": options.seed,
         "search": options.search,
         "specs": sorted(records, key=lambda r: r["nodeid"]),

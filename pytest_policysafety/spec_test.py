@@ -14,10 +14,11 @@ import pytest
 from .errors import PolicyError, SpecError
 from .falsify import SafetySpecFailure, SearchInterrupted, find_counterexamples
 from .options import read_options
-from .policies import Policy
+from .policies import Policy, as_policy
+from .policy_fixture import policy_origin
 from .progress import live_progress
 from .result import SpecResult, failure_message, failure_notes, spec_record
-from .spec import SafetySpec
+from .spec import POLICY_FIXTURE, SafetySpec
 from .store import STORE_KEY, CounterexampleStore
 
 RESULT_KEY = pytest.StashKey[SpecResult]()
@@ -25,6 +26,8 @@ RESULT_KEY = pytest.StashKey[SpecResult]()
 RUN_KEY = pytest.StashKey[tuple]()
 #: The PNG plot of a failing spec under ``--safety-artifacts``, for pytest-html.
 PLOT_KEY = pytest.StashKey[Path]()
+#: ``<file>::safety_policy`` when the spec's policy came from a fixture override, else None.
+ORIGIN_KEY = pytest.StashKey[str | None]()
 
 
 def run_spec_test(
@@ -38,6 +41,14 @@ def run_spec_test(
     the result on the item, fail with notes."""
     __tracebackhide__ = True
     options = read_options(request.config)
+    origin = policy_origin(request.node)
+    request.node.stash[ORIGIN_KEY] = origin
+    try:
+        policy = as_policy(policy, origin or POLICY_FIXTURE)
+    except PolicyError as exc:
+        raise exc.with_traceback(None) from None
+    # the store's provenance: the --policy file, or the fixture (the file never ran)
+    policy_id = options.policy if origin is None else {"fixture": origin}
     budget = options.budget if options.budget is not None else spec.budget
     seed = options.seed if options.seed is not None else spec.seed
     store = known = None
@@ -67,7 +78,7 @@ def run_spec_test(
                 )
         except SearchInterrupted as interrupt:  # keep what was found, then let pytest stop
             if store is not None:
-                store.record(known, interrupt.result, spec, options.policy)
+                store.record(known, interrupt.result, spec, policy_id)
             reporter = request.config.pluginmanager.getplugin("policysafety-reporter")
             if reporter is not None:
                 record = spec_record(request.node.nodeid, interrupt.result)
@@ -79,7 +90,7 @@ def run_spec_test(
         except Exception as exc:  # an error of the spec: its traceback from the user's code on
             raise exc.with_traceback(_from_user_code(exc.__traceback__, spec)) from exc.__cause__
     if store is not None:
-        store.record(known, result, spec, options.policy)
+        store.record(known, result, spec, policy_id)
     request.node.stash[STORE_KEY] = known.summary() if known is not None else None
     request.node.stash[RESULT_KEY] = result
     request.node.stash[RUN_KEY] = (spec, dict(fixtures), budget, seed)
@@ -102,7 +113,7 @@ def run_spec_test(
     policy_arg = options.policy
     if policy_arg and Path(policy_arg).is_relative_to(invocation_dir):
         policy_arg = str(Path(policy_arg).relative_to(invocation_dir))
-    parts = ["pytest", f"--policy={policy_arg}", f"--safety-seed={seed}"]
+    parts = ["pytest", *([f"--policy={policy_arg}"] if origin is None else []), f"--safety-seed={seed}"]
     if options.search != "bo":
         parts.append(f"--safety-search={options.search}")
     if options.budget is not None:

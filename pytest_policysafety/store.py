@@ -282,10 +282,14 @@ def _provenance(entry: Mapping[str, Any]) -> str:
     found = entry.get("found_by") or {}
     policy = entry.get("policy") or {}
     digest = str(policy.get("sha256", ""))[:12]
+    source = (
+        f"the fixture {policy['fixture']}"
+        if "fixture" in policy
+        else f"{policy.get('file')} (sha256 {digest}...)"
+    )
     return (
         f"first seen {entry.get('first_seen')}, last seen {entry.get('last_seen')}, found by "
-        f"{found.get('search')} search with seed {found.get('seed')} on policy "
-        f"{policy.get('file')} (sha256 {digest}...)"
+        f"{found.get('search')} search with seed {found.get('seed')} on policy {source}"
     )
 
 
@@ -378,7 +382,11 @@ class CounterexampleStore:
         return known
 
     def record(
-        self, known: KnownCounterexamples, result: SpecResult, spec: SafetySpec, policy_path: str | None
+        self,
+        known: KnownCounterexamples,
+        result: SpecResult,
+        spec: SafetySpec,
+        policy_path: str | dict[str, Any] | None,
     ) -> None:
         """Keep what this run found: the stored entries that still fail are marked seen now; else
         the search's distinct and shrunk counterexamples are added (``known.added`` counts the new
@@ -491,7 +499,10 @@ def _entry(
     }
 
 
-def _policy_identity(path: str | None) -> dict[str, Any]:
+def _policy_identity(path: str | dict[str, Any] | None) -> dict[str, Any]:
+    """``{"file", "sha256"}`` of the ``--policy`` file, or the ``{"fixture": ...}`` given."""
+    if isinstance(path, dict):
+        return dict(path)
     if path is None:
         return {"file": None, "sha256": None}
     stat = os.stat(path)

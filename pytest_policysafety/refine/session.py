@@ -9,7 +9,7 @@ import pytest
 
 from ..options import Options
 from ..policies import TrustedSB3Policy, load_policy
-from ..spec_test import RESULT_KEY, RUN_KEY
+from ..spec_test import ORIGIN_KEY, RESULT_KEY, RUN_KEY
 from .algorithm import RefineSettings, SpecRun, refine_until_safe
 from .network import save
 
@@ -48,14 +48,28 @@ def refine_session(session: pytest.Session, options: Options) -> dict[str, Any] 
         "passed": False,
         "settings": {k: getattr(settings, k) for k in settings.__dataclass_fields__},
     }
+    fixture = next(
+        (item.stash[ORIGIN_KEY] for item in session.items if item.stash.get(ORIGIN_KEY, None)), None
+    )
+    if fixture is not None:
+        section.update(
+            message=f"refinement skipped: the specs ran the policy of the fixture {fixture}, not a file"
+        )
+        return section
     if not any(run.result.failures for run in runs):
         section.update(passed=True, message="every spec passed: nothing to refine")
         return section
-    policy = load_policy(options.policy, trust=options.policy_trust)
+    policy = load_policy(options.policy, **options.policy_load_kwargs())
     if isinstance(policy, TrustedSB3Policy):
         section.update(
             message=f"refinement skipped: it rebuilds MlpPolicy (PPO, A2C) and TorchScript networks; "
             f"{options.policy} is a {policy.format} model read by SB3's own loader (--policy-trust)"
+        )
+        return section
+    if policy.format not in ("sb3", "torchscript"):  # squashed, Q-value, state_dict or normalised
+        section.update(
+            message=f"refinement skipped: it rebuilds MlpPolicy (PPO, A2C) and TorchScript networks; "
+            f"{options.policy} is read as {policy.format}"
         )
         return section
     outcome = refine_until_safe(policy, runs, settings, options.refine_iterations)
