@@ -46,8 +46,8 @@ def _member_problem(archive: zipfile.ZipFile, limits: ArchiveLimits) -> str | No
     for info in infos:
         if info.file_size > limits.max_member_bytes:
             return (
-                f"member {info.filename!r} inflates to {info.file_size / MIB:.1f} MiB, more than the cap of "
-                f"{limits.max_member_bytes / MIB:g} MiB (--policy-max-member-mb)"
+                f"member {info.filename!r} inflates to {info.file_size / MIB:.4g} MiB, more than the cap of "
+                f"{limits.max_member_bytes / MIB:.4g} MiB (--policy-max-member-mb)"
             )
     if infos and min(i.header_offset for i in infos) != 0:
         # The directory found is not the archive's own: a zip cut short whose last complete

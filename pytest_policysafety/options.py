@@ -51,7 +51,7 @@ class Options:
         """The keyword arguments of ``load_policy`` these options ask for (besides the path)."""
         from .archives import MIB, ArchiveLimits
 
-        limits = ArchiveLimits(self.policy_max_members, int(self.policy_max_member_mb * MIB))
+        limits = ArchiveLimits(self.policy_max_members, round(self.policy_max_member_mb * MIB))
         return {
             "trust": self.policy_trust,
             "prefix": self.policy_prefix,

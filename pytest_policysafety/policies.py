@@ -456,7 +456,7 @@ def _weights_only(what: str, source: str | io.BytesIO) -> Any:
             warnings.filterwarnings("ignore", message="Detected pickle protocol", category=UserWarning)
             return torch.load(source, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
-        found = re.search(r"WeightsUnpickler error: ([^.\n]*)", str(exc))
+        found = re.search(r"WeightsUnpickler error: (.*?)(?:\. |\.?\n|\.?$)", str(exc))
         detail = found.group(1) if found else "not a weights-only file"
         raise PolicyError(
             f"{what}: holds objects other than tensors ({detail}); "

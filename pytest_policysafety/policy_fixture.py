@@ -81,8 +81,9 @@ def check_policy_given(config: pytest.Config, items: Sequence[pytest.Item]) -> N
         if given is not None
         else "no policy to test (no --policy, and the ini key safety_policy is unset or empty)"
     )
+    specs = f"{len(needing)} safety specs need one" if len(needing) > 1 else "a safety spec needs one"
     more = f" and {len(needing) - 1} more" if len(needing) > 1 else ""
     raise pytest.UsageError(
-        f"{what}: {len(needing)} safety spec(s) need one ({needing[0]}{more}); pass --policy=PATH, "
-        "set safety_policy in the ini file, or override the safety_policy fixture"
+        f"{what}: {specs} ({needing[0]}{more}); pass --policy=PATH, set safety_policy in the ini "
+        "file, or override the safety_policy fixture"
     )

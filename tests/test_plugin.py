@@ -152,10 +152,10 @@ def test_ini_keys_mirror_the_options(specs, cartpole_policy_path, tmp_path):
     assert spec["evaluations"] == 9 and spec["search"] == "random"
 
 
-def test_without_a_policy_specs_are_skipped_with_the_reason(specs):
-    result = specs.runpytest("-rs")
-    result.assert_outcomes(skipped=2)
-    result.stdout.fnmatch_lines(["*no policy to test: run with --policy=PATH*"])
+def test_without_a_policy_the_session_stops_with_a_usage_error_naming_the_option(specs):
+    result = specs.runpytest()
+    assert result.ret == pytest.ExitCode.USAGE_ERROR  # never a skip, which a CI gate would pass
+    result.stderr.fnmatch_lines(["ERROR: no policy to test (no --policy, *): 2 safety specs need one*"])
 
 
 @pytest.mark.parametrize("option", ["--safety-budget=0", "--safety-budget=many", "--safety-seed=-1"])

@@ -60,7 +60,7 @@ def test_torchscript_policy_gives_the_same_actions_as_the_sb3_weights(cartpole_p
     torch.jit.trace(module, torch.zeros(1, 4)).save(str(path))
 
     env = gym.make("CartPole-v1")
-    scripted = load_policy(path)
+    scripted = load_policy(path, trust=True)  # TorchScript is a program: only with trust
     assert scripted.format == "torchscript"
     a = scripted.bind(env.observation_space, env.action_space)
     b = cartpole_policy.bind(env.observation_space, env.action_space)

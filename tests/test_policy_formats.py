@@ -293,7 +293,7 @@ def test_zip_limits_are_checked_from_the_directory_and_name_the_member_and_the_c
     with pytest.raises(PolicyError) as info:
         load_policy(bomb, limits=ArchiveLimits(max_member_bytes=4 * MIB))
     assert str(info.value) == (
-        f"{bomb}: member 'data' inflates to 8.0 MiB, more than the cap of 4 MiB (--policy-max-member-mb)"
+        f"{bomb}: member 'data' inflates to 8 MiB, more than the cap of 4 MiB (--policy-max-member-mb)"
     )
     with pytest.raises(
         PolicyError, match=r"it has 6 members, more than the cap of 5 \(--policy-max-members\)"
@@ -307,7 +307,7 @@ def test_zip_limits_are_checked_from_the_directory_and_name_the_member_and_the_c
     rewrite(inner, inner, {"archive/data/0": b" " * (8 * MIB)})
     nested = rewrite(cartpole_policy_path, tmp_path / "nested.zip", {"policy.pth": inner.read_bytes()})
     with pytest.raises(
-        PolicyError, match=r"nested.zip: policy.pth: member 'archive/data/0' inflates to 8.0 MiB"
+        PolicyError, match=r"nested.zip: policy.pth: member 'archive/data/0' inflates to 8 MiB"
     ):
         load_policy(nested, limits=ArchiveLimits(max_member_bytes=4 * MIB))
 

@@ -111,10 +111,10 @@ def test_torchscript_policy_is_saved_back_as_torchscript(cartpole_policy, tmp_pa
     module = to_network(cartpole_policy, env.action_space).body
     path = tmp_path / "policy.pt"
     torch.jit.trace(module, torch.zeros(1, 4)).save(str(path))
-    scripted = load_policy(path)
+    scripted = load_policy(path, trust=True)
     network = to_network(scripted, env.action_space)
     out = save(export(network, scripted), path, tmp_path / "policy.refined.pt")
-    again = load_policy(out)
+    again = load_policy(out, trust=True)
     assert again.format == "torchscript"
     observations = np.random.default_rng(1).uniform(-1, 1, size=(50, 4)).astype(np.float32)
     np.testing.assert_allclose(again.forward(observations), scripted.forward(observations), atol=1e-6)

@@ -136,8 +136,10 @@ def test_malformed_specs_are_errors_naming_the_spec_and_the_module_s_other_specs
 
 def test_malformed_specs_error_even_without_a_policy(pytester):
     pytester.makepyfile(test_specs=MALFORMED)
-    result = pytester.runpytest()
-    result.assert_outcomes(errors=len(MALFORMED_MESSAGES), skipped=2)  # the typo'd id needs a run to show
+    # the typo'd id needs a run to show, and a policy: without one, specs that need it stop the session
+    result = pytester.runpytest("-k", "not good and not typo")
+    result.assert_outcomes(errors=len(MALFORMED_MESSAGES))
+    assert pytester.runpytest().ret == pytest.ExitCode.USAGE_ERROR
 
 
 RETURNS = """
@@ -221,7 +223,8 @@ def test_bad_return_values_and_raising_specs_are_errors_of_the_spec_not_countere
         (
             "policy.onnx",
             b"\x08\x07onnx",
-            "unknown policy format: expected a Stable-Baselines3 .zip or a TorchScript .pt",
+            "unknown policy format: expected a Stable-Baselines3 .zip, a torch.save state_dict, "
+            "a .safetensors file or (with --policy-trust) a TorchScript .pt",
         ),
         ("empty.zip", b"", "the file is empty"),
     ],

@@ -59,11 +59,14 @@ def with_payload_in_data(source, out, marker, *, in_policy_class=True):
 
 @pytest.fixture(scope="module")
 def sac_path(tmp_path_factory):
-    """A SAC policy (not actor-critic MlpPolicy: our unpickling-free loader cannot rebuild it)."""
+    """A SAC policy with gSDE (its actor is not a plain MLP: our unpickling-free loader cannot
+    rebuild it, only SB3's own can)."""
     from stable_baselines3 import SAC
 
     torch.set_num_threads(1)
-    model = SAC("MlpPolicy", "Pendulum-v1", seed=0, device="cpu", policy_kwargs={"net_arch": [16, 16]})
+    model = SAC(
+        "MlpPolicy", "Pendulum-v1", seed=0, device="cpu", use_sde=True, policy_kwargs={"net_arch": [16, 16]}
+    )
     path = tmp_path_factory.mktemp("sac") / "sac.zip"
     model.save(path)
     return path
@@ -132,7 +135,7 @@ def test_a_pickled_object_in_policy_pth_is_refused_with_or_without_trust(
     torch.save({"action_net.weight": torch.zeros(2, 64), "payload": Payload(marker)}, weights)
     crafted = rewrite(cartpole_policy_path, tmp_path / "pth.zip", {"policy.pth": weights.getvalue()})
     for trust in (False, True):
-        with pytest.raises(PolicyError, match="policy.pth holds objects other than tensors"):
+        with pytest.raises(PolicyError, match="policy.pth: holds objects other than tensors"):
             load_policy(crafted, trust=trust)
     assert not marker.exists()
 
@@ -144,29 +147,133 @@ def test_a_pickled_torch_model_is_refused_with_a_clear_message(tmp_path, marker)
     torch.save({"policy": Payload(marker)}, payload_path)
     legacy_path = tmp_path / "legacy.pt"
     torch.save({"policy": Payload(marker)}, legacy_path, _use_new_zipfile_serialization=False)
-    for path, kind in (
-        (model_path, "pickled torch file"),
-        (payload_path, "pickled torch file"),
-        (legacy_path, "a pickle file"),
+    for path, unsupported in (
+        (model_path, "torch.nn.modules.linear.Linear"),
+        (payload_path, "getattr"),
+        (legacy_path, "getattr"),
     ):
         with pytest.raises(PolicyError) as info:
-            load_policy(path, trust=True)  # trust is for SB3 files only: torch files must be TorchScript
+            load_policy(path, trust=True)  # torch.save files are read weights-only, trusted or not
         message = str(info.value)
-        assert kind in message and "runs code" in message and "torch.jit.script(model).save(path)" in message
+        assert message.startswith(f"{path}: holds objects other than tensors (")
+        assert unsupported in message and "runs code" in message
+        assert "torch.save(model.state_dict(), path)" in message and "\n" not in message
     assert not marker.exists()
+
+
+def scripted(module, path):
+    torch.jit.script(module).save(str(path))
+    return path
+
+
+class WritesAFile(torch.nn.Module):
+    """A policy whose forward creates (or overwrites) a file of the attacker's choosing."""
+
+    def __init__(self, target: str):
+        super().__init__()
+        self.target = target
+        self.linear = torch.nn.Linear(4, 2)
+
+    def forward(self, x):
+        written = torch.from_file(self.target, True, 64, dtype=torch.uint8)  # shared=True: creates it
+        return self.linear(x) + written[0].float() * 0.0  # used, so that the compiler keeps it
+
+
+class LoopsForever(torch.nn.Module):
+    """A policy whose forward never returns on bind's batch of zeros (and ignores Ctrl-C)."""
+
+    def __init__(self):
+        super().__init__()
+        self.linear = torch.nn.Linear(4, 2)
+
+    def forward(self, x):
+        while bool(x.sum() == 0.0):
+            x = x * 1.0
+        return self.linear(x)
+
+
+@pytest.mark.filterwarnings("ignore:`torch.jit:DeprecationWarning")
+def test_torchscript_runs_only_with_trust_a_file_writing_payload_never_without(tmp_path, marker):
+    path = scripted(WritesAFile(str(marker)), tmp_path / "writes.pt")
+    env = gym.make("CartPole-v1")
+    with pytest.raises(PolicyError) as info:
+        load_policy(path).bind(env.observation_space, env.action_space)
+    assert str(info.value) == (
+        f"{path}: a TorchScript module, which is a program: its forward runs whatever the file holds "
+        "(it can write files, or never return), so it is loaded only with --policy-trust. Or save the "
+        "weights: torch.save(model.state_dict(), path)"
+    )
+    assert not marker.exists()
+    load_policy(path, trust=True).bind(env.observation_space, env.action_space)
+    assert marker.exists()  # the payload is real: what --policy-trust lets run
+
+
+LOOP = """
+import sys
+from pytest_policysafety import load_policy
+import gymnasium as gym
+policy = load_policy(sys.argv[1], trust=True)
+print("loaded", flush=True)
+env = gym.make("CartPole-v1")
+policy.bind(env.observation_space, env.action_space)
+print("returned", flush=True)
+"""
+
+
+@pytest.mark.filterwarnings("ignore:`torch.jit:DeprecationWarning")
+def test_a_torchscript_module_that_never_returns_is_refused_without_trust(tmp_path):
+    import subprocess
+    import sys
+
+    path = scripted(LoopsForever(), tmp_path / "loops.pt")
+    with pytest.raises(PolicyError, match="loaded only with --policy-trust"):
+        load_policy(path)  # returns at once: the module is never loaded, let alone run
+    # the payload is real: with trust, bind runs forward on zeros and never returns
+    child = subprocess.Popen([sys.executable, "-c", LOOP, str(path)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert child.stdout.readline().strip() == "loaded"
+        with pytest.raises(subprocess.TimeoutExpired):
+            child.wait(timeout=1.0)
+    finally:
+        child.kill()
+        child.wait()
+        child.stdout.close()
+
+
+class MeanAndStd(torch.nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.mean = torch.nn.Linear(3, 1)
+        self.log_std = torch.nn.Parameter(torch.zeros(1))
+
+    def forward(self, x):
+        return self.mean(x), self.log_std.exp().expand(x.shape[0], 1)
+
+
+@pytest.mark.filterwarnings("ignore:`torch.jit:DeprecationWarning")
+def test_trusted_torchscript_returning_mean_and_std_acts_on_the_mean(tmp_path):
+    torch.manual_seed(0)
+    module = MeanAndStd()
+    path = scripted(module, tmp_path / "gaussian.pt")
+    env = gym.make("Pendulum-v1")
+    actor = load_policy(path, trust=True).bind(env.observation_space, env.action_space)
+    observations = np.random.default_rng(2).uniform(-1, 1, size=(100, 3)).astype(np.float32)
+    with torch.no_grad():
+        expected = np.clip(module(torch.from_numpy(observations))[0].numpy(), -2.0, 2.0)
+    np.testing.assert_allclose(np.stack([actor(o) for o in observations]), expected, rtol=0, atol=1e-6)
 
 
 @pytest.mark.filterwarnings("ignore:`torch.jit:DeprecationWarning")
 def test_a_torchscript_file_with_a_pickled_payload_is_refused(tmp_path, marker):
-    scripted = tmp_path / "scripted.pt"
-    torch.jit.script(torch.nn.Linear(4, 2)).save(str(scripted))
-    with zipfile.ZipFile(scripted) as archive:
+    path = tmp_path / "scripted.pt"
+    torch.jit.script(torch.nn.Linear(4, 2)).save(str(path))
+    with zipfile.ZipFile(path) as archive:
         data_pkl = next(n for n in archive.namelist() if n.endswith("/data.pkl"))
-    crafted = rewrite(
-        scripted, tmp_path / "crafted.pt", {data_pkl: pickle.dumps(Payload(marker), protocol=2)}
-    )
-    with pytest.raises(PolicyError, match="not a loadable TorchScript module"):
+    crafted = rewrite(path, tmp_path / "crafted.pt", {data_pkl: pickle.dumps(Payload(marker), protocol=2)})
+    with pytest.raises(PolicyError, match="loaded only with --policy-trust"):
         load_policy(crafted)
+    with pytest.raises(PolicyError, match="not a loadable TorchScript module"):
+        load_policy(crafted, trust=True)  # TorchScript's loader reads no pickled Python objects
     assert not marker.exists()
 
 
