@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 from scipy.stats import beta
 
+from .errors import EnvironmentFault
 from .result import Counterexample, SpecResult
 from .search.regions import FailureRegions
 from .spec import SafetySpec
@@ -151,14 +152,21 @@ def certify_search(
     for each, in order (in parallel where the search's rollouts are).
     Every failing certification rollout joins ``result.failures`` (and ``result.counterexamples``
     when it lies in a new region of ``regions``), so the spec fails and the failure is shrunk and
-    reported like one the search found.
+    reported like one the search found. An :class:`EnvironmentFault` propagates with its
+    ``phase`` ("certification") and ``evaluation`` (the 1-based certification rollout) set.
     """
     started = time.perf_counter()
 
     def rollouts(points: np.ndarray) -> list[dict[str, float]]:
         scores = []
         xs = list(points)
-        for i, (x, (trajectory, robustness)) in enumerate(zip(xs, run(xs), strict=True), start=1):
+        outcomes = run(xs)
+        for i, x in enumerate(xs, start=1):
+            try:
+                trajectory, robustness = next(outcomes)
+            except EnvironmentFault as fault:
+                fault.phase, fault.evaluation = "certification", i
+                raise
             if min(robustness.values()) < 0:
                 region, new = regions.add(spec.space.to_unit(x))
                 failure = Counterexample(

@@ -28,26 +28,30 @@ class PolicyError(ValueError):
 
 
 class EnvironmentFault(Exception):
-    """The environment raised, or returned NaN, during a rollout: a finding about the parameters.
+    """The environment raised, returned NaN or inf, or overran the rollout timeout during a
+    rollout: a finding about the parameters.
 
-    ``step`` is the number of ``env.step`` calls made when it happened (0: in ``reset``), so a NaN
-    in ``observations[t]`` is reported at step ``t``. ``problem`` says what went wrong; for an
-    exception it is also the ``__cause__``. ``evaluation`` is the 1-based search rollout, when
-    the fault happened during a search.
+    ``step`` is the number of ``env.step`` calls made when it happened (0: in ``reset``; None: not
+    known, for a rollout stopped from outside its process), so a NaN in ``observations[t]`` is
+    reported at step ``t``. ``problem`` says what went wrong; for an exception it is also the
+    ``__cause__``. ``phase`` is the part of the run that met it (``"search"``,
+    ``"certification"``, ``"shrinking"``, ``"store replay"``) and ``evaluation`` the 1-based
+    rollout within that phase, once known.
     """
 
     __module__ = "pytest_policysafety"
 
-    def __init__(self, spec_name: str, params: dict, seed: int, step: int, problem: str) -> None:
+    def __init__(self, spec_name: str, params: dict, seed: int, step: int | None, problem: str) -> None:
         self.spec_name = spec_name
         self.params = params
         self.seed = seed
         self.step = step
         self.problem = problem
         self.evaluation: int | None = None
-        where = "in reset" if step == 0 else f"at step {step}"
+        self.phase = "search"
+        where = "during" if step is None else "in reset of" if step == 0 else f"at step {step} of"
         super().__init__(
-            f"safety spec {spec_name!r}: the environment failed {where} of the rollout with params "
+            f"safety spec {spec_name!r}: the environment failed {where} the rollout with params "
             f"{params} (seed {seed}): {problem}"
         )
 
@@ -62,4 +66,13 @@ class EnvironmentFault(Exception):
             "step": self.step,
             "problem": self.problem,
             "evaluation": self.evaluation,
+            "phase": self.phase,
         }
+
+
+class RolloutTimeout(EnvironmentFault):
+    """A rollout ran longer than the rollout timeout (``--safety-rollout-timeout``) and was stopped:
+    by its own check between steps (``step`` known) or, stuck inside one call, by killing its
+    worker process (``step`` None)."""
+
+    __module__ = "pytest_policysafety"

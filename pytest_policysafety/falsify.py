@@ -38,7 +38,8 @@ class SafetySpecFailure(AssertionError):
 
 
 class SearchInterrupted(KeyboardInterrupt):
-    """Ctrl-C during a search: ``result`` holds every rollout and failure found before it.
+    """Ctrl-C (or SIGTERM, under the plugin) at any phase of a spec's run: ``result`` holds every
+    rollout and failure found before it, and ``result.phase`` the phase it stopped in.
 
     A ``KeyboardInterrupt``, so pytest still stops the session; the plugin first keeps the
     partial result (JSON report, counterexample store).
@@ -47,13 +48,19 @@ class SearchInterrupted(KeyboardInterrupt):
     __module__ = "pytest_policysafety"
 
     def __init__(self, result: SpecResult) -> None:
-        super().__init__(f"search of {result.spec!r} interrupted after {len(result.evaluations)} rollouts")
+        during = "" if result.phase == "search" else f" during {result.phase}"
+        super().__init__(
+            f"search of {result.spec!r} interrupted{during} after {len(result.evaluations)} rollouts"
+        )
         self.result = result
 
 
-def job_for(spec: SafetySpec, policy: Policy) -> RolloutJob:
-    """The picklable description of ``spec``'s rollouts of ``policy``, for any worker."""
-    return RolloutJob(spec.name, spec.env, spec.space, spec.env_kwargs, spec.setup, spec.horizon, policy)
+def job_for(spec: SafetySpec, policy: Policy, timeout: float | None = None) -> RolloutJob:
+    """The picklable description of ``spec``'s rollouts of ``policy``, for any worker;
+    ``timeout``: seconds one rollout may take."""
+    return RolloutJob(
+        spec.name, spec.env, spec.space, spec.env_kwargs, spec.setup, spec.horizon, policy, timeout
+    )
 
 
 def find_counterexamples(
@@ -71,6 +78,7 @@ def find_counterexamples(
     batch: int = 4,
     certify: float | None = None,
     confidence: float = 0.95,
+    rollout_timeout: float | None = None,
 ) -> SpecResult:
     """Search ``spec``'s bounds for rollouts of ``policy`` that violate it.
 
@@ -82,12 +90,22 @@ def find_counterexamples(
     search seed. ``progress(done, budget, lowest)`` is called after every search rollout with the
     lowest robustness seen so far. Rollouts run in ``workers`` processes (1: this one), or on
     ``executor``; BO proposes ``batch`` points at a time (part of the search: it changes the
-    points, the workers do not). An :class:`EnvironmentFault` (the environment raised or returned
-    NaN) ends the search: it is kept as ``result.fault`` with every rollout before it; the
-    failures found before it are kept but not shrunk. ``certify``: after a search that finds
-    nothing, certify that the failure rate under the spec's uncertainty model is below this rate
-    at ``confidence`` (:mod:`.certify`); a failing certification rollout is a counterexample, and
-    ``result.certificate`` holds the claim.
+    points, the workers do not). ``certify``: after a search that finds nothing, certify that the
+    failure rate under the spec's uncertainty model is below this rate at ``confidence``
+    (:mod:`.certify`); a failing certification rollout is a counterexample, and
+    ``result.certificate`` holds the claim. ``rollout_timeout``: seconds one rollout may take; a
+    slower one is stopped and is an :class:`EnvironmentFault` (a
+    :class:`~pytest_policysafety.errors.RolloutTimeout`).
+
+    Faults, one rule for every phase: an :class:`EnvironmentFault` (the environment raised,
+    returned NaN or inf, overran the timeout, or killed its worker twice) is a finding about its
+    params, recorded in ``result.faults`` with its phase, and nothing found before it is lost. In
+    the search or certification it ends that phase and is ``result.fault``; the failures found
+    before it are kept (with saddle steps) but not shrunk. In shrinking a faulting candidate
+    counts as "does not fail there": the shrinker goes on, and its answer is the best failing
+    point it saw. Ctrl-C at any phase raises :class:`SearchInterrupted` carrying the result so far
+    (``interrupted`` set, ``phase`` the phase it stopped in, the shrunk counterexample the best
+    one so far), after the worker processes are terminated.
 
     BLAS runs single-threaded in this process for the whole call: the search's matrices (a few
     hundred rows) gain nothing from threads, and threaded BLAS made a CartPole search 110 times
@@ -99,9 +117,10 @@ def find_counterexamples(
     budget = spec.budget if budget is None else int(budget)
     seed = spec.seed if seed is None else int(seed)
     episode_seed = seed if episode_seed is None else int(episode_seed)
+    job = job_for(spec, policy, rollout_timeout)
     with (
         threadpool_limits(limits=1, user_api="blas"),
-        Rollouts(job_for(spec, policy), episode_seed, workers=workers, executor=executor) as rollouts,
+        Rollouts(job, episode_seed, workers=workers, executor=executor) as rollouts,
     ):
         simulator, _ = rollouts.local()  # makes the environment and binds the policy, or fails here
         result = SpecResult(
@@ -113,7 +132,12 @@ def find_counterexamples(
             spec.distinct_radius,
             episode_seed=episode_seed,
         )
-        _search(spec, rollouts, result, search, batch, fixtures, progress, certify, confidence)
+        try:
+            _search(spec, rollouts, result, search, batch, fixtures, progress, certify, confidence)
+        except KeyboardInterrupt:  # leaving the block terminates the workers, without waiting
+            result.interrupted = True
+            result.worker_faults = rollouts.faults
+            raise SearchInterrupted(result) from None
         result.worker_faults = rollouts.faults
     return result
 
@@ -130,7 +154,7 @@ def _search(
     confidence: float,
 ) -> None:
     """Run the search into ``result``, certify a clean one (when asked), then find saddle steps
-    and shrink the most severe failure."""
+    and shrink the most severe failure; ``result.phase`` names the phase running."""
     space = spec.space
     regions = FailureRegions(space.dim, spec.distinct_radius)
     budget = result.budget
@@ -154,8 +178,7 @@ def _search(
             try:
                 trajectory = next(outcomes)
             except EnvironmentFault as fault:  # a finding: kept with every rollout before it
-                fault.evaluation = len(result.evaluations) + 1
-                result.fault = fault
+                result.record_fault(fault, "search", len(result.evaluations) + 1)
                 raise
             finally:
                 result.timing["rollout_s"] += time.perf_counter() - started
@@ -186,9 +209,6 @@ def _search(
         searcher.run(evaluate, regions, budget, result.seed)
     except EnvironmentFault:  # recorded in result.fault by evaluate
         pass
-    except KeyboardInterrupt:
-        result.interrupted = True
-        raise SearchInterrupted(result) from None
     finally:
         total = time.perf_counter() - search_started
         result.timing.setdefault("rollout_s", 0.0)
@@ -197,49 +217,78 @@ def _search(
     if certify is not None and not result.failures and result.fault is None:
         from .certify import certify_search
 
+        result.phase = "certification"
         try:
             certify_search(spec, run, result, regions, certify, confidence)
         except EnvironmentFault as fault:  # a finding, like one in the search
-            result.fault = fault
+            result.record_fault(fault)
 
     if result.failures:
-        with_saddle = lambda c: dataclasses.replace(  # noqa: E731
-            c, saddle_step=spec.saddle_step(c.trajectory, fixtures)
-        )
-        result.counterexamples = [with_saddle(c) for c in result.counterexamples]
+        result.phase = "saddle steps"
+        result.counterexamples = [_with_saddle(spec, c, fixtures) for c in result.counterexamples]
         severe = min(result.failures, key=lambda c: min(c.robustness.values()))
-        result.most_severe = with_saddle(severe)
-        if result.fault is None:
-            result.shrunk, result.shrink_tries, result.timing["shrink_s"] = _shrink(
-                spec, result.most_severe, lambda x: next(run([x])), fixtures
-            )
+        result.most_severe = _with_saddle(spec, severe, fixtures)
+        if result.fault is None:  # after a fault, shrinking would run the faulty simulator again
+            result.phase = "shrinking"
+            _shrink(spec, result, lambda x: next(run([x])), fixtures)
+    result.phase = "done"
 
 
-def _shrink(spec, severe: Counterexample, run, fixtures) -> tuple[Counterexample, int, float]:
+def _with_saddle(spec: SafetySpec, c: Counterexample, fixtures: Mapping[str, Any] | None) -> Counterexample:
+    return dataclasses.replace(c, saddle_step=spec.saddle_step(c.trajectory, fixtures))
+
+
+def _shrink(spec: SafetySpec, result: SpecResult, run, fixtures) -> None:
+    """Shrink ``result.most_severe`` into ``result.shrunk`` (with ``shrink_tries`` and
+    ``timing["shrink_s"]``).
+
+    A candidate whose rollout is an :class:`EnvironmentFault` is recorded in ``result.faults``
+    (phase ``"shrinking"``) and counts as not failing, so shrinking goes on around it. On Ctrl-C
+    ``result.shrunk`` is the best failing point found so far (saddle step not computed), or
+    None when no candidate had failed yet; the interrupt propagates.
+    """
     started = time.perf_counter()
+    severe = result.most_severe
+    assert severe is not None
     space = spec.space
     predicate = min(severe.robustness, key=severe.robustness.get)
     trajectories: dict[bytes, Trajectory] = {}
+    best: list[Any] = []  # (x, robustness, trajectory) of the last failing candidate
+    tries = 0
 
     def still_fails(x: np.ndarray) -> tuple[bool, dict[str, float]]:
-        trajectory, robustness = run(x)
+        nonlocal tries
+        tries += 1
+        try:
+            trajectory, robustness = run(x)
+        except EnvironmentFault as fault:  # a finding about x; the shrinker looks elsewhere
+            result.record_fault(fault, "shrinking", tries)
+            return False, {}
         trajectories[x.tobytes()] = trajectory
-        return robustness[predicate] < 0, robustness
+        fails = robustness[predicate] < 0
+        if fails:
+            best[:] = [x.copy(), robustness, trajectory]
+        return fails, robustness
+
+    def counterexample(x: np.ndarray, robustness: dict[str, float], trajectory, saddle) -> Counterexample:
+        return Counterexample(space.to_params(x), robustness, saddle, trajectory, severe.region, None)
 
     start = space.to_vector(severe.params)
-    shrunk = shrink(
-        still_fails, start, severe.robustness, spec.nominal, space.low, space.high, spec.shrink_budget
-    )
+    try:
+        shrunk = shrink(
+            still_fails, start, severe.robustness, spec.nominal, space.low, space.high, spec.shrink_budget
+        )
+    except KeyboardInterrupt:
+        if best:
+            result.shrunk = counterexample(*best, None)
+        result.shrink_tries = tries
+        result.timing["shrink_s"] = time.perf_counter() - started
+        raise
     trajectory = trajectories.get(shrunk.x.tobytes(), severe.trajectory)
-    counterexample = Counterexample(
-        space.to_params(shrunk.x),
-        shrunk.robustness,
-        spec.saddle_step(trajectory, fixtures),
-        trajectory,
-        severe.region,
-        None,
-    )
-    return counterexample, shrunk.tries, time.perf_counter() - started
+    saddle = spec.saddle_step(trajectory, fixtures)
+    result.shrunk = counterexample(shrunk.x, shrunk.robustness, trajectory, saddle)
+    result.shrink_tries = shrunk.tries
+    result.timing["shrink_s"] = time.perf_counter() - started
 
 
 def replay(
@@ -248,16 +297,18 @@ def replay(
     params: Mapping[str, Any],
     seed: int | None = None,
     fixtures: Mapping[str, Any] | None = None,
+    timeout: float | None = None,
 ) -> tuple[Trajectory, dict[str, float]]:
     """Re-run one rollout of ``spec`` (a spec or a decorated test) under ``params``.
 
     Returns the trajectory and its robustness; with a reported counterexample's params and seed
-    it reproduces that counterexample bit for bit.
+    it reproduces that counterexample bit for bit (and a reported fault's, its
+    :class:`EnvironmentFault`). ``timeout``: seconds the rollout may take.
     """
     spec = spec_of(spec)
     x = spec.space.to_vector(params)
     if not spec.space.contains(x):
         raise SpecError(spec.name, f"params {dict(params)} lie outside the bounds")
-    with Rollouts(job_for(spec, policy), spec.seed if seed is None else int(seed)) as rollouts:
+    with Rollouts(job_for(spec, policy, timeout), spec.seed if seed is None else int(seed)) as rollouts:
         trajectory = next(rollouts.map([x]))
     return trajectory, spec.robustness(trajectory, fixtures)

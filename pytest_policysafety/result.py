@@ -79,7 +79,11 @@ class SpecResult:
     ``counterexamples``: the first failure of each distinct region, in order of discovery.
     ``failures``: every failing rollout of the search, then of certification, with its trajectory.
     ``shrunk``: the shrunk form of the most severe failure, or None when nothing failed.
-    ``fault``: the environment fault that ended the search early (a finding), or None.
+    ``fault``: the environment fault that ended the search, certification or store replay early
+    (a finding), or None. ``faults``: every environment fault of the run, in order, each with its
+    ``phase`` (``fault`` first when there is one; shrinking's come after the search's end).
+    ``phase``: the phase running (``"store replay"``, ``"search"``, ``"certification"``,
+    ``"saddle steps"``, ``"shrinking"``), ``"done"`` once the run is complete.
     ``certificate``: the failure-rate certificate (``--safety-certify``), None when none was drawn.
     """
 
@@ -98,10 +102,12 @@ class SpecResult:
     episode_seed: int | None = None
     #: Rollouts whose worker process died (each retried once): params, seed, error, retried.
     worker_faults: list[dict[str, Any]] = field(default_factory=list)
-    #: True when Ctrl-C stopped the search: what is here is what was found before it.
+    #: True when Ctrl-C (or SIGTERM) stopped the run: what is here is what was found before it.
     interrupted: bool = False
-    #: The environment's failure (exception or NaN) that ended the search, if one did.
+    #: The environment's failure (exception, NaN, inf, timeout) that ended a phase, if one did.
     fault: EnvironmentFault | None = None
+    faults: list[EnvironmentFault] = field(default_factory=list)
+    phase: str = "search"
     certificate: Certificate | None = None
     timing: dict[str, float] = field(
         default_factory=lambda: {"rollout_s": 0.0, "search_s": 0.0, "shrink_s": 0.0}
@@ -112,6 +118,19 @@ class SpecResult:
         return (
             not self.failures and self.fault is None and (self.certificate is None or self.certificate.holds)
         )
+
+    def record_fault(
+        self, fault: EnvironmentFault, phase: str | None = None, evaluation: int | None = None
+    ) -> None:
+        """Keep ``fault`` as a finding of ``phase`` (default: the fault's own), at its 1-based
+        ``evaluation`` within that phase; the first fault outside shrinking becomes ``fault``."""
+        if phase is not None:
+            fault.phase = phase
+        if evaluation is not None:
+            fault.evaluation = evaluation
+        self.faults.append(fault)
+        if fault.phase != "shrinking" and self.fault is None:
+            self.fault = fault
 
     @property
     def failing_evaluations(self) -> int:
@@ -144,9 +163,11 @@ class SpecResult:
             "most_severe": self.most_severe.to_json() if self.most_severe else None,
             "shrunk": ({**self.shrunk.to_json(), "tries": self.shrink_tries} if self.shrunk else None),
             "environment_fault": self.fault.to_json() if self.fault else None,
+            "environment_faults": [f.to_json() for f in self.faults],
             "history": [e.to_json() for e in self.evaluations],
             "worker_faults": self.worker_faults,
             "interrupted": self.interrupted,
+            "interrupted_phase": self.phase if self.interrupted else None,
             "certificate": self.certificate.to_json() if self.certificate else None,
             "timing": {k: round(v, 6) for k, v in self.timing.items()},
         }
@@ -187,11 +208,22 @@ def violated_predicates(result: SpecResult) -> str:
     return ", ".join(f"{k!r} ({worst.robustness[k]:.6g})" for k in worst.violated)
 
 
+def fault_where(fault: EnvironmentFault) -> str:
+    """Which rollout met ``fault``: "rollout 25 of the search", "certification rollout 3", ..."""
+    n = fault.evaluation
+    return {
+        "search": f"rollout {n} of the search",
+        "certification": f"certification rollout {n}",
+        "shrinking": f"shrinking rollout {n}",
+        "store replay": f"stored counterexample {n}",
+    }.get(fault.phase, fault.phase)
+
+
 def failure_message(result: SpecResult) -> str:
     """The one-line assertion message of a failed spec."""
     if result.fault is not None:
         return (
-            f"{result.fault} (rollout {result.fault.evaluation} of the search); "
+            f"{result.fault} ({fault_where(result.fault)}); "
             f"{len(result.failures)} failing rollouts of {len(result.evaluations)} before it"
         )
     return (
@@ -213,8 +245,9 @@ def failure_notes(result: SpecResult, reproduce: str | None) -> list[str]:
     notes: list[str] = []
     if result.fault is not None:
         cause = result.fault.__cause__
+        phase = "The search" if result.fault.phase == "search" else result.fault.phase.capitalize()
         notes.append(
-            "The search stopped at this environment fault: a finding about these parameters, "
+            f"{phase} stopped at this environment fault: a finding about these parameters, "
             f"kept with the {len(result.evaluations)} rollouts before it"
             + (f" (traceback of the {type(cause).__name__} above)" if cause is not None else "")
             + f":\n    params = {format_params(result.fault.params)}\n    seed = {result.fault.seed}"
@@ -223,6 +256,15 @@ def failure_notes(result: SpecResult, reproduce: str | None) -> list[str]:
         notes.append(
             f"Shrunk counterexample ({result.shrink_tries} shrinking rollouts):\n"
             + "\n".join(_describe(result.shrunk))
+        )
+    shrinking = [f for f in result.faults if f.phase == "shrinking"]
+    if shrinking:
+        notes.append(
+            f"{len(shrinking)} shrinking rollout(s) met an environment fault, a finding too; each "
+            "counted as not failing, so the shrunk counterexample is the best failing point seen:\n"
+            + "\n".join(
+                f"    params = {format_params(f.params)}, seed {f.seed}: {f.problem}" for f in shrinking
+            )
         )
     severe = result.most_severe
     if severe is not None:

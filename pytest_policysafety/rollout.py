@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable, Mapping
 from typing import Any
 
@@ -9,7 +10,7 @@ import gymnasium as gym
 import numpy as np
 
 from .adapters import EnvAdapter, adapter_for
-from .errors import EnvironmentFault, SpecError
+from .errors import EnvironmentFault, RolloutTimeout, SpecError
 from .space import ParameterSpace, Params
 from .trajectory import Trajectory
 
@@ -43,8 +44,9 @@ class Simulator:
     Guarantees: ``rollout(actor, params, seed)`` is a function of its arguments, bit for bit —
     the environment is reset with ``seed`` and every parameter is written after each reset, so
     nothing carries over from an earlier episode. An exception from ``env.reset`` or
-    ``env.step``, or a NaN observation or reward, raises :class:`EnvironmentFault` with the params,
-    seed and step (the earliest fault of the episode).
+    ``env.step``, a NaN or infinite observation or reward, or an episode still running after
+    ``timeout`` seconds raises :class:`EnvironmentFault` with the params, seed and step (the
+    earliest fault of the episode).
     """
 
     def __init__(
@@ -99,9 +101,13 @@ class Simulator:
                 kwargs["max_episode_steps"] = self.requested_horizon
             try:
                 env = gym.make(self.env_source, **kwargs)
-            except gym.error.Error as exc:
+            except Exception as exc:  # unknown id or module, bad env_kwargs: the spec's to fix
+                detail = str(exc) if isinstance(exc, gym.error.Error) else f"{type(exc).__name__}: {exc}"
                 raise SpecError(
-                    self.spec_name, f"cannot make environment {self.env_source!r}: {exc}"
+                    self.spec_name,
+                    f"cannot make environment {self.env_source!r} with env_kwargs {self.env_kwargs}: {detail}"
+                    if self.env_kwargs
+                    else f"cannot make environment {self.env_source!r}: {detail}",
                 ) from exc
         else:
             env = self.env_source()
@@ -151,10 +157,16 @@ class Simulator:
                 obs = applied
         return obs
 
-    def rollout(self, actor: Actor, params: Params, seed: int) -> Trajectory:
-        """One episode of at most ``horizon`` steps with the deterministic ``actor``."""
+    def rollout(self, actor: Actor, params: Params, seed: int, timeout: float | None = None) -> Trajectory:
+        """One episode of at most ``horizon`` steps with the deterministic ``actor``.
+
+        ``timeout``: seconds the episode may take, checked after reset and after every step (a
+        ``time.monotonic`` call, about 0.05 us); a single call that never returns (a hung C
+        extension) is not stopped here, only by running the rollout in a worker process.
+        """
         env = self.env
         step_env = self._step
+        deadline = None if timeout is None else time.monotonic() + timeout
         obs = self.reset(params, seed)
         observations = [np.array(obs)]
         actions, rewards = [], []
@@ -177,6 +189,15 @@ class Simulator:
                 extras.append(record(env))
             if terminated or truncated:
                 break
+            if deadline is not None and time.monotonic() > deadline:
+                self._check_nan(params, seed, np.stack(observations), np.asarray(rewards, dtype=float))
+                raise RolloutTimeout(
+                    self.spec_name,
+                    params,
+                    seed,
+                    step,
+                    f"the rollout ran longer than the rollout timeout of {timeout:g} s; stopped",
+                )
         else:
             truncated = True
         space = env.action_space
@@ -197,21 +218,27 @@ class Simulator:
 
     def _check_nan(self, params: Params, seed: int, observations: np.ndarray, rewards: np.ndarray) -> None:
         """Raise :class:`EnvironmentFault` at the first step whose observation (of ``observations``,
-        (T + 1, ...)) or reward (of ``rewards``, (T,)) is NaN. Checked once per episode, as a check
-        per step would slow the fastest simulators noticeably (docs/reliability.md)."""
+        (T + 1, ...)) or reward (of ``rewards``, (T,)) is NaN or infinite. Checked once per episode,
+        as a check per step would slow the fastest simulators noticeably (docs/reliability.md).
+
+        Infinite values are the environment's fault too (gymnasium's own checker warns on them):
+        a spec scoring them would return an infinite robustness, wrongly blamed on the spec."""
         flat = observations.reshape(len(observations), -1)
-        nan_obs = np.isnan(flat).any(axis=1) if flat.dtype.kind in "fc" else np.zeros(len(flat), bool)
-        nan_rewards = np.isnan(rewards)
-        obs_step = int(nan_obs.argmax()) if nan_obs.any() else None
-        reward_step = int(nan_rewards.argmax()) + 1 if nan_rewards.any() else None
+        bad_obs = ~np.isfinite(flat).all(axis=1) if flat.dtype.kind in "fc" else np.zeros(len(flat), bool)
+        bad_rewards = ~np.isfinite(rewards)
+        obs_step = int(bad_obs.argmax()) if bad_obs.any() else None
+        reward_step = int(bad_rewards.argmax()) + 1 if bad_rewards.any() else None
         if reward_step is not None and (obs_step is None or reward_step < obs_step):
+            value = rewards[reward_step - 1]
+            what = "NaN" if np.isnan(value) else f"{float(value)} (not finite)"
             raise EnvironmentFault(
-                self.spec_name, params, seed, reward_step, f"the reward of step {reward_step} is NaN"
+                self.spec_name, params, seed, reward_step, f"the reward of step {reward_step} is {what}"
             )
         if obs_step is not None:
             values = observations[obs_step].tolist()
+            what = "NaN" if np.isnan(flat[obs_step]).any() else "inf"
             raise EnvironmentFault(
-                self.spec_name, params, seed, obs_step, f"observation {obs_step} contains NaN: {values}"
+                self.spec_name, params, seed, obs_step, f"observation {obs_step} contains {what}: {values}"
             )
 
     def close(self) -> None:

@@ -10,29 +10,40 @@ With ``workers > 1`` the rollouts go to a pool of worker processes, started with
 the platform has it, so environments given as callables (lambdas in a test module) need no
 pickling; each worker makes the environment once and reuses it. A worker that dies mid-rollout
 (a crashing physics engine, the OOM killer) is replaced and its rollouts are retried once each;
-:attr:`Rollouts.faults` says what happened. Any ``concurrent.futures.Executor`` can stand in for
-the pool (a Dask ``Client.get_executor()``, say): then the job is pickled with every task, so the
-environment must be a gymnasium id or a callable the executor's workers can unpickle.
+:attr:`Rollouts.faults` says what happened. A rollout that overruns the job's ``timeout`` is
+stopped by its own check between steps, or, stuck inside one call, by killing the pool (its
+worker cannot be stopped otherwise); either way it comes back as a
+:class:`~pytest_policysafety.errors.RolloutTimeout`. Leaving the context manager on an exception
+(Ctrl-C, SIGTERM, a fault) terminates the workers instead of waiting for them, and workers die
+with the process that started them (Linux), so none outlives the run. Any
+``concurrent.futures.Executor`` can stand in for the pool (a Dask ``Client.get_executor()``,
+say): then the job is pickled with every task, so the environment must be a gymnasium id or a
+callable the executor's workers can unpickle.
 """
 
 from __future__ import annotations
 
+import ctypes
 import dataclasses
 import multiprocessing
+import os
 import signal
+import sys
 import threading
+import time
 import traceback
 import uuid
 from collections import OrderedDict
 from collections.abc import Iterator, Mapping, Sequence
 from concurrent.futures import Executor, Future, ProcessPoolExecutor
+from concurrent.futures import TimeoutError as FutureTimeout
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from .errors import PolicyError, SpecError
+from .errors import PolicyError, RolloutTimeout, SpecError
 from .policies import Policy
 from .rollout import Actor, EnvSource, Setup, Simulator
 from .space import ParameterSpace
@@ -50,6 +61,8 @@ class RolloutJob:
     setup: Setup | None
     horizon: int | None
     policy: Policy
+    #: Seconds one rollout may take (None: no limit).
+    timeout: float | None = None
     token: str = field(default_factory=lambda: uuid.uuid4().hex)
 
     def bound(self) -> tuple[Simulator, Actor]:
@@ -103,7 +116,7 @@ def run_rollout(job: RolloutJob, x: np.ndarray, seed: int) -> Trajectory | _Rais
     """
     try:
         simulator, actor = _simulator(job)
-        trajectory = simulator.rollout(actor, job.space.to_params(x), seed)
+        trajectory = simulator.rollout(actor, job.space.to_params(x), seed, job.timeout)
         # channels may hold functions that do not pickle; the caller has the same ones
         return dataclasses.replace(trajectory, channels={})
     except Exception as exc:  # noqa: BLE001 - carried back to the caller, which re-raises it
@@ -111,11 +124,21 @@ def run_rollout(job: RolloutJob, x: np.ndarray, seed: int) -> Trajectory | _Rais
         return _Raised(exc)
 
 
-def _install(job: RolloutJob) -> None:
-    """Pool initialiser: keep the job (sent once, not with every task); Ctrl-C is the parent's."""
+def _install(job: RolloutJob, parent: int) -> None:
+    """Pool initialiser: keep the job (sent once, not with every task). Ctrl-C is the parent's;
+    SIGTERM (the parent's way to stop a worker) gets its default action back, since the parent's
+    Python handler, inherited through fork, would wait for a hung call to return; and the
+    worker dies with its parent (``PR_SET_PDEATHSIG``, Linux), so a parent killed outright
+    (SIGKILL, xdist's teardown) leaves no worker behind."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    import sys
-
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    if sys.platform.startswith("linux"):
+        try:
+            ctypes.CDLL(None).prctl(1, signal.SIGKILL)  # 1: PR_SET_PDEATHSIG
+        except (OSError, AttributeError):  # no prctl in this libc: the parent still terminates us
+            pass
+    if os.getppid() != parent:  # the parent died before prctl took effect
+        os._exit(1)
     if "torch" in sys.modules:  # a forked child must not use the parent's OpenMP pool
         sys.modules["torch"].set_num_threads(1)
     _INSTALLED[job.token] = job
@@ -135,8 +158,8 @@ class Rollouts:
 
     Guarantees: :meth:`map` yields one trajectory per point, in order, equal bit for bit to an
     in-process rollout of the same point; an exception raised by a rollout is re-raised when its
-    turn comes, after the earlier points' results. Use as a context manager (the pool is shut
-    down on exit).
+    turn comes, after the earlier points' results. Use as a context manager: the pool is shut
+    down on exit, and terminated at once when the block exits on an exception.
     """
 
     def __init__(
@@ -166,11 +189,15 @@ class Rollouts:
     def __enter__(self) -> Rollouts:
         return self
 
-    def __exit__(self, *exc_info: Any) -> None:
-        self.close()
+    def __exit__(self, exc_type: Any, *exc_info: Any) -> None:
+        self.close(terminate=exc_type is not None)
 
-    def close(self) -> None:
-        if self._pool is not None:
+    def close(self, terminate: bool = False) -> None:
+        """Shut the pool down: wait for its workers, or with ``terminate`` stop them at once (an
+        interrupted run must not wait on a rollout that may never end)."""
+        if terminate:
+            self._kill_pool()
+        elif self._pool is not None:
             self._pool.shutdown(wait=True, cancel_futures=True)
             self._pool = None
         if self._local is not None:
@@ -183,7 +210,7 @@ class Rollouts:
             return self.executor.submit(run_rollout, self.job, x, self.seed), self.executor
         if self._pool is None:
             self._pool = ProcessPoolExecutor(
-                self.workers, mp_context=_context(), initializer=_install, initargs=(self.job,)
+                self.workers, mp_context=_context(), initializer=_install, initargs=(self.job, os.getpid())
             )
         return self._pool.submit(_run_installed, self.job.token, x, self.seed), self._pool
 
@@ -192,6 +219,57 @@ class Rollouts:
         if pool is self._pool and self._pool is not None:
             self._pool.shutdown(wait=False, cancel_futures=True)
             self._pool = None
+
+    def _kill_pool(self) -> None:
+        """Terminate our pool's workers (SIGTERM, then SIGKILL after a second) without waiting for
+        their rollouts, and forget the pool."""
+        pool, self._pool = self._pool, None
+        if pool is None:
+            return
+        # The executor has no public handle on its processes; _processes is the one it keeps.
+        processes = list((getattr(pool, "_processes", None) or {}).values())
+        for process in processes:
+            process.terminate()
+        pool.shutdown(wait=False, cancel_futures=True)
+        for process in processes:
+            process.join(timeout=1.0)
+            if process.is_alive():
+                process.kill()
+                process.join(timeout=1.0)
+
+    def _result(self, future: Future, pool: Any, x: np.ndarray, since: float) -> Any:
+        """The outcome of ``future``: a trajectory, a :class:`_Raised`, or the exception of a
+        worker that died. With a timeout, a rollout that has run ``timeout`` seconds plus a grace
+        (for its own check between steps to report first) without coming back is stuck inside
+        one call: our pool is killed (the next submit starts a fresh one) and the rollout comes
+        back as a :class:`RolloutTimeout` with no step. ``since``: when the previous point's
+        outcome arrived; points run in order, so this one was running by then.
+        """
+        timeout = self.job.timeout
+        try:
+            if timeout is None:
+                return future.result()
+            return future.result(timeout=max(0.0, since + timeout * 1.1 + 2.0 - time.monotonic()))
+        except FutureTimeout:
+            stopped = "its worker process was killed and replaced"
+            if pool is self._pool:
+                self._kill_pool()
+            else:  # another executor's task cannot be stopped from here
+                future.cancel()
+                stopped = "its task on the executor could not be stopped"
+            params = self.job.space.to_params(x)
+            return _Raised(
+                RolloutTimeout(
+                    self.job.spec_name,
+                    params,
+                    self.seed,
+                    None,
+                    f"the rollout ran longer than the rollout timeout of {timeout:g} s inside one "
+                    f"call of the environment or policy; {stopped}",
+                )
+            )
+        except Exception as exc:  # noqa: BLE001 - the worker died, not the rollout
+            return exc
 
     def _retry(self, x: np.ndarray, error: BaseException, pool: Any) -> Trajectory | _Raised:
         """Run ``x`` once more after its worker died; raise :class:`SpecError` if it dies again.
@@ -211,9 +289,9 @@ class Rollouts:
         if isinstance(error, BrokenProcessPool):
             self._discard(pool)
         future, pool = self._submit(x)
-        try:
-            outcome = future.result()
-        except Exception as again:  # noqa: BLE001 - the worker died again
+        outcome = self._result(future, pool, x, time.monotonic())
+        if isinstance(outcome, BaseException):  # the worker died again
+            again = outcome
             fault["retried"] = "died again"
             if isinstance(again, BrokenProcessPool):
                 self._discard(pool)
@@ -228,9 +306,11 @@ class Rollouts:
     def _raise_here(self, x: np.ndarray, raised: _Raised) -> None:
         """Re-raise a worker's exception, from a rerun in this process when the rerun raises too
         (rollouts are deterministic), so its traceback points into the user's code."""
+        if isinstance(raised.error, RolloutTimeout):  # a rerun here could hang this process
+            raise raised.error
         simulator, actor = self.local()
         try:
-            simulator.rollout(actor, self.job.space.to_params(x), self.seed)
+            simulator.rollout(actor, self.job.space.to_params(x), self.seed, self.job.timeout)
         except type(raised.error) as here:
             raise here from here.__cause__
         raise raised.error
@@ -240,18 +320,19 @@ class Rollouts:
         if not self.parallel:
             simulator, actor = self.local()
             for x in points:
-                yield simulator.rollout(actor, self.job.space.to_params(x), self.seed)
+                yield simulator.rollout(actor, self.job.space.to_params(x), self.seed, self.job.timeout)
             return
         xs = [np.asarray(x, dtype=float) for x in points]
         submitted = [self._submit(x) for x in xs]
         try:
             outcomes: list[Trajectory | _Raised | BaseException] = []
-            for future, _ in submitted:
-                try:
-                    outcomes.append(future.result())
-                except Exception as exc:  # noqa: BLE001 - the worker died, not the rollout
-                    outcomes.append(exc)
-            for x, (_, pool), outcome in zip(xs, submitted, outcomes, strict=True):
+            since = time.monotonic()
+            for x, (future, pool) in zip(xs, submitted, strict=True):
+                outcomes.append(self._result(future, pool, x, since))
+                since = time.monotonic()
+                if isinstance(outcomes[-1], _Raised) and isinstance(outcomes[-1].error, RolloutTimeout):
+                    break  # raised in its turn, so the points after it are never asked for
+            for x, (_, pool), outcome in zip(xs, submitted, outcomes, strict=False):
                 if isinstance(outcome, BaseException):
                     outcome = self._retry(x, outcome, pool)
                 if isinstance(outcome, _Raised):

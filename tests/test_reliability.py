@@ -344,6 +344,7 @@ def test_an_environment_fault_stops_the_search_and_keeps_every_rollout_before_it
         "step": 12,
         "problem": fault.problem,
         "evaluation": fault.evaluation,
+        "phase": "search",
     }
     with pytest.raises(EnvironmentFault) as replayed:  # the finding reproduces
         replay(glitchy_spec("raise", 0.9), cartpole_policy, fault.params, seed=3)
