@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,6 +31,8 @@ class Options:
     workers: int = 1
     certify: float | None = None
     confidence: float = 0.95
+    #: Seconds one rollout may take before it is stopped as a fault; None: no limit.
+    rollout_timeout: float | None = 600.0
     refine_out: str | None = None
     refine_iterations: int = 3
     refine_steps: int = 20_000
@@ -55,6 +58,8 @@ def _number(
     except ValueError:
         what = "a whole number" if kind is int else "a number"
         raise pytest.UsageError(f"{option} takes {what}, got {value!r}") from None
+    if not math.isfinite(number):
+        raise pytest.UsageError(f"{option} takes a finite number, got {value!r}")
     if number < minimum:
         raise pytest.UsageError(f"{option} must be at least {minimum}, got {number}")
     return number
@@ -79,7 +84,41 @@ def _store(config: pytest.Config) -> str | None:
     given = config.getoption("safety_store") or config.getini("safety_store") or ""
     if given.strip().lower() == "none":
         return None
-    return _path(config, "safety_store", "safety_store") or str(config.rootpath / ".policysafety")
+    store = _path(config, "safety_store", "safety_store") or str(config.rootpath / ".policysafety")
+    blocked = _file_on_the_way(Path(store))
+    if blocked is not None:
+        raise pytest.UsageError(
+            f"--safety-store must be a directory (it is created if missing), but {blocked} is a file"
+        )
+    return store
+
+
+def _report(config: pytest.Config) -> str | None:
+    report = _path(config, "safety_report", "safety_report")
+    if report is None:
+        return None
+    if Path(report).is_dir():
+        raise pytest.UsageError(f"--safety-report must be a file path, but {report} is a directory")
+    blocked = _file_on_the_way(Path(report).parent)
+    if blocked is not None:
+        raise pytest.UsageError(f"--safety-report {report} cannot be written: {blocked} is a file")
+    return report
+
+
+def _file_on_the_way(directory: Path) -> Path | None:
+    """The first existing non-directory among ``directory`` and its ancestors, or None."""
+    for path in (directory, *directory.parents):
+        if path.exists():
+            return None if path.is_dir() else path
+    return None
+
+
+def _timeout(config: pytest.Config) -> float | None:
+    """``--safety-rollout-timeout`` in seconds (default 600); 0 turns the limit off (None)."""
+    value = _number(config, "safety_rollout_timeout", "safety_rollout_timeout", 0.0, float)
+    if value is None:
+        return Options.rollout_timeout
+    return None if value == 0 else float(value)
 
 
 def _fraction(config: pytest.Config, name: str, default: float | None) -> float | None:
@@ -116,7 +155,7 @@ def read_options(config: pytest.Config) -> Options:
         budget=_number(config, "safety_budget", "safety_budget", 1),
         seed=_number(config, "safety_seed", "safety_seed", 0),
         search=search,
-        report=_path(config, "safety_report", "safety_report"),
+        report=_report(config),
         refine=_flag(config, "refine"),
         store=_store(config),
         artifacts=_path(config, "safety_artifacts", "safety_artifacts"),
@@ -125,6 +164,7 @@ def read_options(config: pytest.Config) -> Options:
         workers=_workers(config),
         certify=_fraction(config, "safety_certify", None),
         confidence=_fraction(config, "safety_confidence", 0.95),
+        rollout_timeout=_timeout(config),
         refine_out=_path(config, "refine_out", "refine_out"),
         refine_iterations=given("refine_iterations", 1, 3),
         refine_steps=given("refine_steps", 1, 20_000),

@@ -44,6 +44,12 @@ _OPTIONS = [
     ),
     ("--safety-confidence", "safety_confidence", "C", "confidence of --safety-certify (default 0.95)"),
     (
+        "--safety-rollout-timeout",
+        "safety_rollout_timeout",
+        "SECONDS",
+        "stop a rollout that runs longer and report it as an environment fault (default 600; 0: no limit)",
+    ),
+    (
         "--refine-out",
         "refine_out",
         "PATH",
@@ -110,7 +116,12 @@ def pytest_configure(config: pytest.Config) -> None:
         )
     if options.refine and (config.getoption("numprocesses", None) or hasattr(config, "workerinput")):
         raise pytest.UsageError("--refine runs in one process (it needs every failure trajectory): drop -n")
-    config.pluginmanager.register(_Reporter(config, options), "policysafety-reporter")
+    from .interrupts import Spool, register_worker, sigterm_as_interrupt
+
+    reporter = _Reporter(config, options, Spool())
+    config.pluginmanager.register(reporter, "policysafety-reporter")
+    sigterm_as_interrupt(config, forward=reporter.spool.signal_workers)
+    register_worker(config)
 
 
 @pytest.fixture(scope="session")
@@ -201,9 +212,10 @@ def _junit_xml(config: pytest.Config) -> Any:
 class _Reporter:
     """Collects every spec's record (from workers too, under xdist) for the report and summary."""
 
-    def __init__(self, config: pytest.Config, options: Any) -> None:
+    def __init__(self, config: pytest.Config, options: Any, spool: Any) -> None:
         self.config = config
         self.options = options
+        self.spool = spool  # interrupted records of xdist workers (interrupts.Spool)
         self.records: list[dict[str, Any]] = []
         self.refinement: dict[str, Any] | None = None
 
@@ -227,8 +239,16 @@ class _Reporter:
         return result
 
     def add(self, record: dict[str, Any]) -> None:
-        """Keep the record of a spec whose test never got a report (interrupted by Ctrl-C)."""
-        self.records.append(record)
+        """Keep the record of a spec whose test never got a report (interrupted by Ctrl-C or
+        SIGTERM); in an xdist worker it goes to the controller's spool."""
+        from .interrupts import spool_record
+
+        if not spool_record(self.config, record):
+            self.records.append(record)
+
+    @pytest.hookimpl(optionalhook=True)
+    def pytest_configure_node(self, node: Any) -> None:  # xdist, in the controller
+        self.spool.workerinput(node)
 
     def pytest_runtest_logreport(self, report: pytest.TestReport) -> None:
         record = getattr(report, "policysafety", None)
@@ -241,9 +261,12 @@ class _Reporter:
                 for name, value in junit_properties(record):
                     junit.add_global_property(name, value)
 
+    @pytest.hookimpl(trylast=True)  # after xdist has brought its workers down
     def pytest_sessionfinish(self, session: pytest.Session) -> None:
         if hasattr(self.config, "workerinput"):
             return
+        known = {r["nodeid"] for r in self.records}
+        self.records += [r for r in self.spool.collect() if r["nodeid"] not in known]
         if self.refinement is not None:
             from .refine.session import exit_status
 

@@ -27,8 +27,12 @@ def write_report(
         report["refinement"] = refinement
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(report, indent=1) + "\n")
-    tmp.replace(path)
+    try:
+        tmp.write_text(json.dumps(report, indent=1) + "\n")
+        tmp.replace(path)
+    except BaseException:  # no stray temporary file, whatever stopped the write
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def spec_figures(record: dict[str, Any]) -> dict[str, str | int | float | None]:

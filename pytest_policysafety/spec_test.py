@@ -18,7 +18,7 @@ from .policies import Policy
 from .progress import live_progress
 from .result import SpecResult, failure_message, failure_notes, spec_record
 from .spec import SafetySpec
-from .store import STORE_KEY, CounterexampleStore
+from .store import STORE_KEY, CounterexampleStore, ReplayInterrupted
 
 RESULT_KEY = pytest.StashKey[SpecResult]()
 #: The spec and the fixture values it ran with, for ``--refine``.
@@ -35,7 +35,12 @@ def run_spec_test(
     executor: Executor | None = None,
 ) -> None:
     """The body of a ``@safety_spec`` test: replay the stored counterexamples, else search; keep
-    the result on the item, fail with notes."""
+    the result on the item, fail with notes.
+
+    Ctrl-C (or SIGTERM, which the plugin turns into it) at any phase keeps what was found: the
+    store gets the counterexamples, the report the record (``interrupted``), then the interrupt
+    goes on to stop the session.
+    """
     __tracebackhide__ = True
     options = read_options(request.config)
     budget = options.budget if options.budget is not None else spec.budget
@@ -43,41 +48,47 @@ def run_spec_test(
     store = known = None
     if options.store is not None:
         store = CounterexampleStore(options.store, request.node.nodeid, request.config.invocation_params.dir)
+    try:
         try:
-            known = store.replay(spec, policy, fixtures)
-        except (SpecError, PolicyError) as exc:  # bad input: the message says it all
-            raise exc.with_traceback(None) from None
-    if known is not None and known.still_failing:
-        result = known.as_result(spec, search=options.search, seed=seed, budget=budget, fixtures=fixtures)
-    else:
-        try:
-            with live_progress(request.config, request.node.nodeid) as progress:
-                result = find_counterexamples(
-                    spec,
-                    policy,
-                    budget=budget,
-                    seed=seed,
-                    search=options.search,
-                    fixtures=fixtures,
-                    workers=options.workers,
-                    executor=executor,
-                    progress=progress,
-                    certify=options.certify,
-                    confidence=options.confidence,
-                )
-        except SearchInterrupted as interrupt:  # keep what was found, then let pytest stop
             if store is not None:
-                store.record(known, interrupt.result, spec, options.policy)
-            reporter = request.config.pluginmanager.getplugin("policysafety-reporter")
-            if reporter is not None:
-                record = spec_record(request.node.nodeid, interrupt.result)
-                record["store"] = known.summary() if known is not None else None
-                reporter.add(record)
-            raise
-        except (SpecError, PolicyError) as exc:  # bad input: the message says it all, not the engine's frames
-            raise exc.with_traceback(None) from None
-        except Exception as exc:  # an error of the spec: its traceback from the user's code on
-            raise exc.with_traceback(_from_user_code(exc.__traceback__, spec)) from exc.__cause__
+                known = store.replay(spec, policy, fixtures, timeout=options.rollout_timeout)
+            if known is not None and known.findings:
+                result = known.as_result(
+                    spec, search=options.search, seed=seed, budget=budget, fixtures=fixtures
+                )
+            else:
+                with live_progress(request.config, request.node.nodeid) as progress:
+                    result = find_counterexamples(
+                        spec,
+                        policy,
+                        budget=budget,
+                        seed=seed,
+                        search=options.search,
+                        fixtures=fixtures,
+                        workers=options.workers,
+                        executor=executor,
+                        progress=progress,
+                        certify=options.certify,
+                        confidence=options.confidence,
+                        rollout_timeout=options.rollout_timeout,
+                    )
+        except ReplayInterrupted as interrupt:
+            known = interrupt.known
+            partial = known.as_result(spec, search=options.search, seed=seed, budget=budget, fixtures=None)
+            raise SearchInterrupted(partial) from None
+    except SearchInterrupted as interrupt:  # keep what was found, then let pytest stop
+        if store is not None and known is not None:
+            store.record(known, interrupt.result, spec, options.policy)
+        reporter = request.config.pluginmanager.getplugin("policysafety-reporter")
+        if reporter is not None:
+            record = spec_record(request.node.nodeid, interrupt.result)
+            record["store"] = known.summary() if known is not None else None
+            reporter.add(record)
+        raise
+    except (SpecError, PolicyError) as exc:  # bad input: the message says it all, not the engine's frames
+        raise exc.with_traceback(None) from None
+    except Exception as exc:  # an error of the spec: its traceback from the user's code on
+        raise exc.with_traceback(_from_user_code(exc.__traceback__, spec)) from exc.__cause__
     if store is not None:
         store.record(known, result, spec, options.policy)
     request.node.stash[STORE_KEY] = known.summary() if known is not None else None
@@ -112,7 +123,7 @@ def run_spec_test(
         if options.confidence != 0.95:
             parts.append(f"--safety-confidence={options.confidence:g}")
     parts.append(f"'{request.node.nodeid}'")
-    if known is not None and known.still_failing:
+    if known is not None and known.findings:
         error = SafetySpecFailure(known.failure_message(result), result)
         notes = known.failure_notes(result, " ".join(parts))
     else:

@@ -37,7 +37,7 @@ from typing import Any
 
 import pytest
 
-from .errors import PolicyError, SpecError
+from .errors import EnvironmentFault, PolicyError, SpecError
 from .policies import Policy
 from .result import Counterexample, Evaluation, SpecResult, format_params, violated_predicates
 from .search.regions import FailureRegions
@@ -55,6 +55,16 @@ STORE_KEY = pytest.StashKey[dict | None]()
 #: Kept out of version control by the ``.gitignore`` the store writes into its directory.
 _IGNORED = (".lock", "*.tmp")
 _UNSAFE = re.compile(r"[^A-Za-z0-9_.-]")
+
+
+class ReplayInterrupted(KeyboardInterrupt):
+    """Ctrl-C (or SIGTERM) during store replay; ``known`` holds the replays done before it."""
+
+    def __init__(self, known: KnownCounterexamples) -> None:
+        super().__init__(
+            f"store replay of {known.shown_path} interrupted after {len(known.replayed)} entries"
+        )
+        self.known = known
 
 
 class StoreWarning(UserWarning):
@@ -108,7 +118,10 @@ class KnownCounterexamples:
     """What replaying one spec's stored counterexamples gave, before any search.
 
     ``replayed``: every entry that fits the current bounds, in file order, run once each with its
-    stored episode seed. ``out_of_bounds``: (entry, reason) of the others, kept in the file.
+    stored episode seed, except those in ``faults``: (entry, fault) of the entries whose rollout
+    was an :class:`EnvironmentFault` now (phase ``"store replay"``, ``evaluation`` the entry's
+    1-based position in the file), a finding like a still-failing entry. ``out_of_bounds``:
+    (entry, reason) of the others, kept in the file. ``interrupted``: Ctrl-C stopped the replay.
     """
 
     path: Path
@@ -119,10 +132,17 @@ class KnownCounterexamples:
     horizon: int = 0
     added: int = 0
     write_error: str | None = None
+    faults: list[tuple[dict[str, Any], EnvironmentFault]] = field(default_factory=list)
+    interrupted: bool = False
 
     @property
     def still_failing(self) -> list[Replayed]:
         return [r for r in self.replayed if r.failed]
+
+    @property
+    def findings(self) -> bool:
+        """True when a stored entry still fails or faults: the spec fails, and no search runs."""
+        return bool(self.still_failing or self.faults)
 
     def summary(self) -> dict[str, Any]:
         """The report's ``store`` section: counts, the file, and the entries that did not fit."""
@@ -135,6 +155,11 @@ class KnownCounterexamples:
             "out_of_bounds_entries": [
                 {"params": entry.get("params"), "episode_seed": entry.get("episode_seed"), "reason": reason}
                 for entry, reason in self.out_of_bounds
+            ],
+            "faults": len(self.faults),
+            "fault_entries": [
+                {"params": entry.get("params"), "episode_seed": entry.get("episode_seed"), **fault.to_json()}
+                for entry, fault in self.faults
             ],
             "added": self.added,
             "replay_s": round(self.replay_s, 6),
@@ -185,14 +210,16 @@ class KnownCounterexamples:
         budget: int,
         fixtures: Mapping[str, Any] | None,
     ) -> SpecResult:
-        """The spec's result when a stored counterexample still fails: no search was run.
+        """The spec's result from the replays alone (no search was run): when a stored
+        counterexample still fails or faults, or the replay was interrupted.
 
         ``evaluations`` are the replays (one per replayed entry), ``failures`` the still-failing
         ones, ``counterexamples`` the distinct among them, ``shrunk`` the first still-failing
-        entry stored as shrunk (or None), ``most_severe`` the lowest; saddle steps recomputed.
+        entry stored as shrunk (or None), ``most_severe`` the lowest (None when none fails);
+        saddle steps recomputed. ``faults`` (and ``fault``, the first) are the replays' faults.
         """
         failing = self.still_failing
-        assert failing, "as_result needs a stored counterexample that still fails"
+        seeds = [r.trajectory.seed for r in failing] + [f.seed for _, f in self.faults]
         result = SpecResult(
             spec.name,
             search,
@@ -200,8 +227,12 @@ class KnownCounterexamples:
             budget,
             self.horizon,
             spec.distinct_radius,
-            episode_seed=failing[0].trajectory.seed,
+            episode_seed=seeds[0] if seeds else None,
         )
+        result.phase = "store replay"
+        result.interrupted = self.interrupted
+        for _, fault in self.faults:
+            result.record_fault(fault)
         result.timing["rollout_s"] = self.replay_s
         regions = FailureRegions(spec.space.dim, spec.distinct_radius)
         saddled: dict[int, Counterexample] = {}
@@ -228,6 +259,8 @@ class KnownCounterexamples:
             result.failures.append(failure)
             if new:
                 result.counterexamples.append(with_saddle(failure))
+        if not result.failures:
+            return result
         severe = min(result.failures, key=lambda c: min(c.robustness.values()))
         result.most_severe = with_saddle(severe)
         shrunk = next((r for r in failing if r.entry.get("kind") == "shrunk"), None)
@@ -237,11 +270,19 @@ class KnownCounterexamples:
         return result
 
     def failure_message(self, result: SpecResult) -> str:
-        """The assertion message of a spec failed by a stored counterexample."""
+        """The assertion message of a spec failed by a stored counterexample (one that still
+        fails, or else one whose replay met an environment fault)."""
+        replayed = len(self.replayed) + len(self.faults)
+        counts = f"{len(self.still_failing)} of {replayed} stored counterexamples still fail"
+        if self.faults:
+            counts += f", {len(self.faults)} met an environment fault"
+        if not self.still_failing:
+            fault = self.faults[0][1]
+            where = f"stored counterexample {fault.evaluation} in {self.shown_path}"
+            return f"{fault} ({where}); {counts}; no search was run"
         return (
             f"safety spec {result.spec!r} violated by a KNOWN counterexample from the store "
-            f"({self.shown_path}): {violated_predicates(result)}; {len(self.still_failing)} of "
-            f"{len(self.replayed)} stored counterexamples still fail; no search was run"
+            f"({self.shown_path}): {violated_predicates(result)}; {counts}; no search was run"
         )
 
     def failure_notes(self, result: SpecResult, reproduce: str | None) -> list[str]:
@@ -253,6 +294,13 @@ class KnownCounterexamples:
         for title, c in shown:
             entry = self.replayed[c.evaluation - 1].entry
             notes.append(f"{title} ({_provenance(entry)}):\n" + "\n".join(_describe(c)))
+        for entry, fault in self.faults:
+            notes.append(
+                f"Stored counterexample {fault.evaluation} met an environment fault when replayed, a "
+                f"finding (it stays in the store) ({_provenance(entry)}):\n"
+                f"    params = {format_params(fault.params)}\n    episode seed: {fault.seed}\n"
+                f"    problem: {fault.problem}"
+            )
         notes += self.notes()
         notes.append(
             "Stored counterexamples are replayed before any search; to search afresh without "
@@ -339,21 +387,27 @@ class CounterexampleStore:
         return entries
 
     def replay(
-        self, spec: SafetySpec, policy: Policy, fixtures: Mapping[str, Any] | None = None
+        self,
+        spec: SafetySpec,
+        policy: Policy,
+        fixtures: Mapping[str, Any] | None = None,
+        timeout: float | None = None,
     ) -> KnownCounterexamples:
         """Run every stored entry that fits ``spec``'s current bounds once, with its episode seed.
 
         Guarantees: one rollout per fitting entry, in file order, with the stored params written
         exactly (so the same policy reproduces the stored robustness bit for bit); entries that
         name other parameters or lie outside the bounds are returned in ``out_of_bounds`` with the
-        reason. The file is not changed.
+        reason; an entry whose rollout is an :class:`EnvironmentFault` (``timeout``: seconds a
+        rollout may take) is returned in ``faults`` and the replay goes on. The file is not
+        changed. Ctrl-C raises :class:`ReplayInterrupted` with the replays done so far.
         """
         known = KnownCounterexamples(self.path, self.shown_path)
         fitting = []
-        for entry in self.entries(spec.name):
+        for position, entry in enumerate(self.entries(spec.name), start=1):
             reason = _misfit(spec, entry["params"])
             if reason is None:
-                fitting.append(entry)
+                fitting.append((position, entry))
             else:
                 known.out_of_bounds.append((entry, reason))
         if not fitting:
@@ -367,11 +421,20 @@ class CounterexampleStore:
             except PolicyError as exc:
                 raise SpecError(spec.name, str(exc)) from exc
             known.horizon = simulator.horizon
-            for entry in fitting:
+            for position, entry in fitting:
                 params = spec.space.to_params(spec.space.to_vector(entry["params"]))
-                trajectory = simulator.rollout(actor, params, entry["episode_seed"])
+                try:
+                    trajectory = simulator.rollout(actor, params, entry["episode_seed"], timeout)
+                except EnvironmentFault as fault:  # a finding about this entry; the others still run
+                    fault.phase, fault.evaluation = "store replay", position
+                    known.faults.append((entry, fault))
+                    continue
                 robustness = spec.robustness(trajectory, fixtures)
                 known.replayed.append(Replayed(entry, trajectory, robustness, time.perf_counter() - started))
+        except KeyboardInterrupt:
+            known.interrupted = True
+            known.replay_s = time.perf_counter() - started
+            raise ReplayInterrupted(known) from None
         finally:
             simulator.close()
         known.replay_s = time.perf_counter() - started
@@ -388,8 +451,9 @@ class CounterexampleStore:
         if result.passed:
             return
         now = datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
-        if known.still_failing:
-            seen, new = {_key(r.entry) for r in known.still_failing}, []
+        if known.findings:
+            seen = {_key(r.entry) for r in known.still_failing} | {_key(e) for e, _ in known.faults}
+            new = []
         else:
             found = [(c, "distinct") for c in result.counterexamples]
             if result.shrunk is not None:
