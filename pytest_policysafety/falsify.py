@@ -256,19 +256,26 @@ def _shrink(spec: SafetySpec, result: SpecResult, run, fixtures) -> None:
     best: list[Any] = []  # (x, robustness, trajectory) of the last failing candidate
     tries = 0
 
+    seen: dict[bytes, tuple[bool, dict[str, float]]] = {}  # rollouts are deterministic: run each x once
+
     def still_fails(x: np.ndarray) -> tuple[bool, dict[str, float]]:
         nonlocal tries
+        key = x.tobytes()
+        if key in seen:
+            return seen[key]
         tries += 1
         try:
             trajectory, robustness = run(x)
         except EnvironmentFault as fault:  # a finding about x; the shrinker looks elsewhere
             result.record_fault(fault, "shrinking", tries)
-            return False, {}
-        trajectories[x.tobytes()] = trajectory
+            seen[key] = (False, {})
+            return seen[key]
+        trajectories[key] = trajectory
         fails = robustness[predicate] < 0
         if fails:
             best[:] = [x.copy(), robustness, trajectory]
-        return fails, robustness
+        seen[key] = (fails, robustness)
+        return seen[key]
 
     def counterexample(x: np.ndarray, robustness: dict[str, float], trajectory, saddle) -> Counterexample:
         return Counterexample(space.to_params(x), robustness, saddle, trajectory, severe.region, None)
@@ -287,7 +294,7 @@ def _shrink(spec: SafetySpec, result: SpecResult, run, fixtures) -> None:
     trajectory = trajectories.get(shrunk.x.tobytes(), severe.trajectory)
     saddle = spec.saddle_step(trajectory, fixtures)
     result.shrunk = counterexample(shrunk.x, shrunk.robustness, trajectory, saddle)
-    result.shrink_tries = shrunk.tries
+    result.shrink_tries = tries
     result.timing["shrink_s"] = time.perf_counter() - started
 
 

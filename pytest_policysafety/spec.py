@@ -36,7 +36,8 @@ class SafetySpec:
     """A safety specification: environment, parameter box, search settings and scoring function.
 
     ``robustness(trajectory)`` returns ``{predicate: value}`` with finite values and the same
-    predicate names on every call, or raises :class:`SpecError`.
+    predicate names, in the order of its first call, on every call (a mapping of the same names in
+    another order is the same predicates), or raises :class:`SpecError`.
     """
 
     def __init__(
@@ -124,6 +125,13 @@ class SafetySpec:
         middle = self.space.to_params((self.space.low + self.space.high) / 2)
         merged = {n: given.get(n, known.get(n, middle[n])) for n in self.space.names}
         point = self.space.to_vector(merged, what="nominal")
+        bad = [
+            f"{label}={v}"
+            for label, v in zip(self.space.labels(), point, strict=True)
+            if not math.isfinite(v)
+        ]
+        if bad:  # np.clip keeps NaN, and shrinking towards NaN never ends
+            raise SpecError(self.name, f"nominal values must be finite, got {', '.join(bad)}")
         return np.clip(point, self.space.low, self.space.high)
 
     def robustness(self, trajectory: Trajectory, fixtures: Mapping[str, Any] | None = None) -> Robustness:
@@ -145,10 +153,12 @@ class SafetySpec:
         if self.predicates is None:
             self.predicates = names
         elif names != self.predicates:
-            raise SpecError(
-                self.name,
-                f"returned predicates {list(names)}, but earlier calls returned {list(self.predicates)}",
-            )
+            if sorted(names) != sorted(self.predicates):
+                raise SpecError(
+                    self.name,
+                    f"returned predicates {list(names)}, but earlier calls returned {list(self.predicates)}",
+                )
+            scores = {name: scores[name] for name in self.predicates}  # same names, the first call's order
         return scores
 
     def _normalise(self, value: Any, trajectory: Trajectory, *, finite: bool = True) -> Robustness:

@@ -137,12 +137,31 @@ def run_spec_test(
 
 
 def _environment_cause(result: SpecResult) -> BaseException | None:
-    """The exception an environment raised in the fault that ended the search, with its traceback
-    from the environment's own frames on (shown above the failure); None for other failures."""
+    """The exception an environment raised in the fault that ended a phase, with its traceback
+    cut to the frames outside gymnasium and this package (shown above the failure; the frame
+    that raised when every frame is theirs); None for other failures."""
     cause = result.fault.__cause__ if result.fault is not None else None
     if cause is None or cause.__traceback__ is None:
         return cause
-    return cause.with_traceback(cause.__traceback__.tb_next or cause.__traceback__)
+    entries = []
+    tb: TracebackType | None = cause.__traceback__
+    while tb is not None:
+        entries.append(tb)
+        tb = tb.tb_next
+    keep = [e for e in entries if not _library_frame(e)] or entries[-1:]
+    trimmed = None
+    for entry in reversed(keep):
+        trimmed = TracebackType(trimmed, entry.tb_frame, entry.tb_lasti, entry.tb_lineno)
+    return cause.with_traceback(trimmed)
+
+
+def _library_frame(entry: TracebackType) -> bool:
+    """A frame of gymnasium's or this package's own code."""
+    import gymnasium
+
+    filename = entry.tb_frame.f_code.co_filename
+    roots = (Path(gymnasium.__file__).parent, Path(__file__).parent)
+    return any(Path(filename).is_relative_to(root) for root in roots)
 
 
 def _from_user_code(tb: TracebackType | None, spec: SafetySpec) -> TracebackType | None:

@@ -88,6 +88,10 @@ def test_setup_not_callable(trajectory):
 def test_radius_too_large(trajectory):
     return 1.0
 
+@safety_spec(env="CartPole-v1", bounds=OK, nominal={"masspole": math.nan})
+def test_nan_nominal(trajectory):
+    return 1.0
+
 @safety_spec(env="CartPol-v1", bounds=OK, budget=3)
 def test_env_id_typo(trajectory):
     return 1.0
@@ -115,6 +119,7 @@ MALFORMED_MESSAGES = [
     "*SpecError: safety spec 'test_env_kwargs_not_a_mapping': env_kwargs must be a mapping, got 3",
     "*SpecError: safety spec 'test_setup_not_callable': setup must be a callable setup(env, params), got 'wind'",
     "*SpecError: safety spec 'test_radius_too_large': distinct_radius must be in (0, 1], got 2.0",
+    "*SpecError: safety spec 'test_nan_nominal': nominal values must be finite, got masspole=nan",
 ]
 
 
@@ -275,7 +280,8 @@ def test_a_policy_for_other_spaces_is_an_error_naming_the_spec_and_both_spaces(
 
 class Glitchy(gym.Wrapper):
     """CartPole that breaks at step ``at`` when the parameter ``glitch`` exceeds ``threshold``:
-    ``mode`` "raise" raises, "nan" returns NaN observations, "nan-reward" a NaN reward,
+    ``mode`` "raise" raises, "nan" ("inf") returns NaN (inf) observations, "nan-reward"
+    ("inf-reward") a NaN (inf) reward,
     "nan-then-raise" returns NaN at ``at`` and raises 3 steps later; "reset" raises in a reset
     with seed 7 (``glitch`` is only set after reset)."""
 
@@ -298,6 +304,10 @@ class Glitchy(gym.Wrapper):
                 raise RuntimeError("simulator diverged")
             if self.steps == self.at and self.mode == "nan-reward":
                 reward = float("nan")
+            if self.steps == self.at and self.mode == "inf-reward":
+                reward = float("inf")
+            if self.steps >= self.at and self.mode == "inf":
+                obs = np.full_like(obs, np.inf)
             if self.steps >= self.at and self.mode in ("nan", "nan-then-raise"):
                 obs = np.full_like(obs, np.nan)
             if self.steps == self.at + 3 and self.mode == "nan-then-raise":
@@ -355,6 +365,8 @@ def test_an_environment_fault_stops_the_search_and_keeps_every_rollout_before_it
     "mode, step, problem",
     [
         ("nan", 12, "observation 12 contains NaN: [nan, nan, nan, nan]"),
+        ("inf", 12, "observation 12 contains inf: [inf, inf, inf, inf]"),
+        ("inf-reward", 12, "the reward of step 12 is inf (not finite)"),
         ("nan-reward", 12, "the reward of step 12 is NaN"),
         ("reset", 0, "env.reset raised ValueError: no valid initial state"),
         ("nan-then-raise", 12, "observation 12 contains NaN: [nan, nan, nan, nan]"),  # the earliest fault
@@ -473,3 +485,183 @@ def test_spec_errors_are_errors_under_xdist_too(pytester, cartpole_policy_path):
         ]
     )
     result.stdout.fnmatch_lines(["*ERROR at call of test_raises*", "E       KeyError: 'theta'"])
+
+
+# Faults after the search: shrinking, certification, store replay. One rule for every phase: a
+# fault is a finding recorded with its params and phase, and nothing found before it is lost.
+
+
+class RaisesAtNominalLength(gym.Wrapper):
+    """CartPole whose step raises when the pole has exactly its nominal length, 0.5: a value the
+    search never draws but the shrinker tries first."""
+
+    def __init__(self):
+        super().__init__(gym.make("CartPole-v1"))
+
+    def step(self, action):
+        if self.env.unwrapped.length == 0.5:
+            raise RuntimeError("diverged at the nominal length")
+        return self.env.step(action)
+
+
+class RaisesAtReset(gym.Wrapper):
+    """CartPole whose ``at``-th reset (counted per instance) raises."""
+
+    def __init__(self, at):
+        super().__init__(gym.make("CartPole-v1"))
+        self.at, self.resets = at, 0
+
+    def reset(self, **kwargs):
+        self.resets += 1
+        if self.resets == self.at:
+            raise RuntimeError(f"reset {self.at} failed")
+        return self.env.reset(**kwargs)
+
+
+def _angle(trajectory):
+    return {
+        "angle": 0.1 - np.abs(trajectory.observations[:, 2]).max(),
+        "position": 2.4 - np.abs(trajectory.observations[:, 0]).max(),
+    }
+
+
+def test_a_fault_while_shrinking_is_recorded_and_the_shrinker_keeps_its_best_failing_point(cartpole_policy):
+    bounds = {"masspole": (0.05, 0.25), "length": (0.4, 0.75)}
+    faulty = safety_spec(  # CartPole's own nominal values (a callable env has no adapter to tell them)
+        env=RaisesAtNominalLength,
+        bounds=bounds,
+        budget=16,
+        horizon=200,
+        nominal={"masspole": 0.1, "length": 0.5},
+    )(_angle).safety_spec
+    clean = safety_spec(env="CartPole-v1", bounds=bounds, budget=16, horizon=200)(_angle).safety_spec
+    result = find_counterexamples(faulty, cartpole_policy)
+    reference = find_counterexamples(clean, cartpole_policy)
+    # the search is untouched (the fault only happens where the shrinker looks)
+    assert [e.params for e in result.evaluations] == [e.params for e in reference.evaluations]
+    assert result.fault is None and result.failures
+    assert result.faults and {f.phase for f in result.faults} == {"shrinking"}
+    assert all(f.params["length"] == 0.5 for f in result.faults)
+    assert len({json.dumps(f.params) for f in result.faults}) == len(result.faults)  # each point run once
+    assert result.to_json()["environment_faults"][0]["phase"] == "shrinking"
+    shrunk = result.shrunk
+    assert shrunk is not None and shrunk.params["length"] != 0.5 and min(shrunk.robustness.values()) < 0
+    start = result.most_severe.params
+    assert abs(shrunk.params["masspole"] - 0.1) <= abs(start["masspole"] - 0.1)
+    _, again = replay(faulty, cartpole_policy, shrunk.params)
+    assert again == shrunk.robustness
+
+
+def test_a_fault_in_certification_is_a_finding_of_that_certification_rollout(cartpole_policy):
+    spec = safety_spec(
+        env=lambda: RaisesAtReset(at=7),
+        bounds={"masspole": (0.05, 0.15)},
+        budget=4,
+        horizon=50,
+        setup=lambda env, params: None,
+    )(lambda trajectory: 1.0)
+    result = find_counterexamples(spec.safety_spec, cartpole_policy, certify=0.05)
+    assert len(result.evaluations) == 4 and not result.passed and result.certificate is None
+    fault = result.fault
+    assert (fault.phase, fault.evaluation, fault.step) == ("certification", 3, 0)
+    assert "reset 7 failed" in fault.problem
+    assert result.to_json()["environment_fault"]["phase"] == "certification"
+
+
+STORE_FAULT_SPEC = """
+import numpy as np
+from pytest_policysafety import safety_spec
+
+@safety_spec(env="CartPole-v1", bounds={"masspole": (0.05, 0.25), "length": (0.4, 0.75)}, budget=8)
+def test_upright(trajectory):
+    return 0.2 - np.abs(trajectory.signal("theta")).max()
+"""
+
+
+def test_a_stored_entry_whose_replay_faults_is_a_finding_not_a_traceback(
+    pytester, cartpole_policy_path, tmp_path
+):
+    pytester.makepyfile(test_specs=STORE_FAULT_SPEC)
+    stored = pytester.path / ".policysafety" / "test_specs" / "test_upright.json"
+    stored.parent.mkdir(parents=True)
+    entries = [
+        {"params": {"masspole": 0.1, "length": 0.5}, "episode_seed": 0},
+        {"params": {"masspole": 0.2, "length": 0.7}, "episode_seed": -1},  # reset(seed=-1) raises
+    ]
+    stored.write_text(json.dumps({"format": 1, "counterexamples": entries}))
+    report = tmp_path / "report.json"
+    result = pytester.runpytest(f"--policy={cartpole_policy_path}", f"--safety-report={report}")
+    result.assert_outcomes(failed=1)
+    result.stdout.fnmatch_lines(
+        [
+            "E   *SafetySpecFailure: safety spec 'test_upright': the environment failed in reset of the rollout "
+            "with params {'masspole': 0.2, 'length': 0.7} (seed -1): env.reset raised Error: Seed must be "
+            "greater or equal to zero, actual value: -1 (stored counterexample 2 in .policysafety*); 0 of 2 "
+            "stored counterexamples still fail, 1 met an environment fault; no search was run",
+            "*Stored counterexample 2 met an environment fault when replayed, a finding (it stays in the store)*",
+        ]
+    )
+    out = result.stdout.str()
+    assert "store.py" not in out and "spec_test.py" not in out and "rollout.py" not in out
+    (record,) = json.loads(report.read_text())["specs"]
+    assert record["outcome"] == "failed" and record["environment_fault"]["phase"] == "store replay"
+    assert record["store"]["faults"] == 1 and record["store"]["replayed"] == 1
+    assert len(json.loads(stored.read_text())["counterexamples"]) == 2  # kept, and nothing was searched
+
+
+RUN_TIME_INPUT = """
+from pytest_policysafety import safety_spec
+
+OK = {"masspole": (0.05, 0.15)}
+calls = []
+
+@safety_spec(env="nosuchpkg:Foo-v0", bounds={"wind": (0.0, 1.0)}, setup=lambda env, params: None, budget=2)
+def test_no_such_package(trajectory):
+    return 1.0
+
+@safety_spec(env="CartPole-v1", bounds=OK, env_kwargs={"bogus": 1}, budget=2)
+def test_bad_env_kwargs(trajectory):
+    return 1.0
+
+@safety_spec(env="CartPole-v1", bounds=OK, budget=4, horizon=20)
+def test_predicates_in_another_order(trajectory):
+    calls.append(1)
+    scores = {"angle": 1.0, "position": 2.0}
+    return scores if len(calls) % 2 else dict(reversed(scores.items()))
+"""
+
+
+def test_an_unknown_env_module_and_bad_env_kwargs_are_one_line_spec_errors(pytester, cartpole_policy_path):
+    pytester.makepyfile(test_specs=RUN_TIME_INPUT)
+    result = pytester.runpytest(f"--policy={cartpole_policy_path}", "--safety-store=none")
+    result.assert_outcomes(passed=1, errors=2)
+    result.stdout.fnmatch_lines(
+        [
+            "E   *SpecError: safety spec 'test_no_such_package': cannot make environment 'nosuchpkg:Foo-v0': "
+            "ModuleNotFoundError: No module named 'nosuchpkg'*",
+            "E   *SpecError: safety spec 'test_bad_env_kwargs': cannot make environment 'CartPole-v1' with "
+            "env_kwargs {'bogus': 1}: TypeError: *unexpected keyword argument 'bogus'*",
+        ]
+    )
+    out = result.stdout.str()
+    assert "rollout.py" not in out and "gymnasium/envs/registration.py" not in out
+
+
+def test_a_report_path_that_is_a_directory_and_a_store_that_is_a_file_are_usage_errors(
+    pytester, cartpole_policy_path, tmp_path
+):
+    pytester.makepyfile(test_specs=STORE_FAULT_SPEC)
+    folder = tmp_path / "reports"
+    folder.mkdir()
+    result = pytester.runpytest(f"--policy={cartpole_policy_path}", f"--safety-report={folder}")
+    assert result.ret == pytest.ExitCode.USAGE_ERROR
+    result.stderr.fnmatch_lines([f"ERROR: --safety-report must be a file path, but {folder} is a directory"])
+    assert list(folder.iterdir()) == []  # no stray temporary file
+    afile = tmp_path / "store.json"
+    afile.write_text("{}")
+    for store in (afile, afile / "below"):
+        result = pytester.runpytest(f"--policy={cartpole_policy_path}", f"--safety-store={store}")
+        assert result.ret == pytest.ExitCode.USAGE_ERROR
+        result.stderr.fnmatch_lines(
+            [f"ERROR: --safety-store must be a directory (it is created if missing), but {afile} is a file"]
+        )
