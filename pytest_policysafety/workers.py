@@ -43,7 +43,7 @@ from typing import Any
 
 import numpy as np
 
-from .errors import PolicyError, RolloutTimeout, SpecError
+from .errors import EnvironmentFault, PolicyError, RolloutTimeout, SpecError
 from .policies import Policy
 from .rollout import Actor, EnvSource, Setup, Simulator
 from .space import ParameterSpace
@@ -272,7 +272,8 @@ class Rollouts:
             return exc
 
     def _retry(self, x: np.ndarray, error: BaseException, pool: Any) -> Trajectory | _Raised:
-        """Run ``x`` once more after its worker died; raise :class:`SpecError` if it dies again.
+        """Run ``x`` once more after its worker died; if it dies again, that is a finding about
+        ``x`` (the environment crashes its process there): an :class:`EnvironmentFault`.
 
         From our own pool only a broken pool is a death (any other error, such as a result that
         does not pickle, is raised at once); from another executor any error of the task is.
@@ -295,10 +296,12 @@ class Rollouts:
             fault["retried"] = "died again"
             if isinstance(again, BrokenProcessPool):
                 self._discard(pool)
-            raise SpecError(
+            raise EnvironmentFault(
                 self.job.spec_name,
-                f"a worker process died twice running the rollout of params {params} "
-                f"(seed {self.seed}): {type(again).__name__}: {again}",
+                params,
+                self.seed,
+                None,
+                f"its worker process died twice running it ({type(again).__name__}: {again})",
             ) from again
         fault["retried"] = "ok"
         return outcome

@@ -4,14 +4,17 @@ from __future__ import annotations
 
 import json
 import os
+import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
+import psutil
 import pytest
 
-from pytest_policysafety import SpecError, find_counterexamples, safety_spec
+from pytest_policysafety import EnvironmentFault, find_counterexamples, safety_spec
+from pytest_policysafety.errors import RolloutTimeout
 from pytest_policysafety.falsify import job_for
 from pytest_policysafety.workers import Rollouts
 
@@ -125,13 +128,16 @@ def test_a_worker_that_dies_is_replaced_and_its_rollout_retried_once(tmp_path, c
         assert np.array_equal(next(local.map([points[1]])).observations, trajectories[1].observations)
 
 
-def test_a_rollout_that_kills_its_worker_twice_is_reported_with_its_params(tmp_path, cartpole_policy):
+def test_a_rollout_that_kills_its_worker_twice_is_an_environment_fault_with_its_params(
+    tmp_path, cartpole_policy
+):
     spec = _dying_spec(tmp_path / "died", always=True)
     with Rollouts(job_for(spec, cartpole_policy), 0, workers=2) as rollouts:
         results = rollouts.map([np.array([0.2]), np.array([0.45])])
         assert next(results).params == {"length": 0.2}
-        with pytest.raises(SpecError, match=r"died twice .*'length': 0\.45"):
+        with pytest.raises(EnvironmentFault, match=r"'length': 0\.45.*its worker process died twice") as info:
             next(results)
+    assert info.value.params == {"length": 0.45} and info.value.step is None
 
 
 def test_an_exception_in_a_worker_is_raised_here_with_a_traceback_into_the_users_code(cartpole_policy):
@@ -213,3 +219,76 @@ def test_an_environment_fault_in_a_worker_is_the_same_finding_as_in_process(cart
     assert all(f is not None for f in faults)
     assert faults[0].to_json() == faults[1].to_json()
     assert comparable(results[0]) == comparable(results[1])
+
+
+class _Slow(gym.Wrapper):
+    """CartPole whose steps take ``delay`` seconds once the pole is longer than 0.3 (``hang``: the
+    step never returns, like a C extension stuck in a loop)."""
+
+    def __init__(self, delay: float, hang: bool = False) -> None:
+        super().__init__(gym.make("CartPole-v1"))
+        self.delay, self.hang = delay, hang
+
+    def step(self, action):
+        if self.env.unwrapped.length > 0.3:
+            time.sleep(3600 if self.hang else self.delay)
+        return self.env.step(action)
+
+
+def _slow_spec(delay: float, hang: bool = False):
+    @safety_spec(env=lambda: _Slow(delay, hang), bounds={"length": (0.1, 0.5)}, horizon=200)
+    def stays_up(trajectory):
+        return 0.2 - np.abs(trajectory.observations[:, 2]).max()
+
+    return stays_up.safety_spec
+
+
+def test_a_slow_rollout_in_process_is_stopped_between_steps_as_a_timeout_fault(cartpole_policy):
+    job = job_for(_slow_spec(0.05), cartpole_policy, timeout=0.5)
+    with Rollouts(job, 0) as rollouts:
+        results = rollouts.map([np.array([0.2]), np.array([0.45]), np.array([0.15])])
+        assert next(results).params == {"length": 0.2}
+        with pytest.raises(RolloutTimeout) as info:
+            next(results)
+        fault = info.value
+        assert isinstance(fault, EnvironmentFault) and fault.params == {"length": 0.45}
+        assert fault.step is not None and 0 < fault.step < 200
+        assert fault.problem == "the rollout ran longer than the rollout timeout of 0.5 s; stopped"
+        assert next(rollouts.map([np.array([0.15])])).params == {"length": 0.15}  # the env is still usable
+
+
+def _children() -> set[int]:
+    return {child.pid for child in psutil.Process().children(recursive=True)}
+
+
+def test_a_rollout_stuck_in_one_call_kills_and_replaces_its_worker(cartpole_policy):
+    before = _children()
+    job = job_for(_slow_spec(0.0, hang=True), cartpole_policy, timeout=1.0)
+    with Rollouts(job, 0, workers=2) as rollouts:
+        results = rollouts.map([np.array([0.2]), np.array([0.45])])
+        assert next(results).params == {"length": 0.2}
+        pool = _children() - before
+        with pytest.raises(RolloutTimeout) as info:
+            next(results)
+        assert info.value.params == {"length": 0.45} and info.value.step is None
+        assert "inside one call of the environment or policy; its worker process was killed and replaced" in (
+            info.value.problem
+        )
+        assert not pool & _children()  # the stuck worker and its pool are gone
+        assert [t.params for t in rollouts.map([np.array([0.15]), np.array([0.25])])] == [
+            {"length": 0.15},
+            {"length": 0.25},
+        ]  # a fresh pool
+    assert not (_children() - before)
+
+
+def test_leaving_rollouts_on_an_exception_terminates_a_worker_stuck_in_a_rollout(cartpole_policy):
+    before = _children()
+    job = job_for(_slow_spec(0.0, hang=True), cartpole_policy)  # no timeout: it would never return
+    with pytest.raises(RuntimeError, match="stop here"):
+        with Rollouts(job, 0, workers=2) as rollouts:
+            rollouts._submit(np.array([0.45]))  # a rollout that never ends, running in a worker
+            time.sleep(0.5)
+            assert _children() - before
+            raise RuntimeError("stop here")  # as Ctrl-C would, this exits without waiting for it
+    assert not (_children() - before)
