@@ -19,7 +19,7 @@ from .policy_fixture import policy_origin
 from .progress import live_progress
 from .result import SpecResult, failure_message, failure_notes, spec_record
 from .spec import POLICY_FIXTURE, SafetySpec
-from .store import STORE_KEY, CounterexampleStore
+from .store import STORE_KEY, CounterexampleStore, ReplayInterrupted
 
 RESULT_KEY = pytest.StashKey[SpecResult]()
 #: The spec and the fixture values it ran with, for ``--refine``.
@@ -38,7 +38,12 @@ def run_spec_test(
     executor: Executor | None = None,
 ) -> None:
     """The body of a ``@safety_spec`` test: replay the stored counterexamples, else search; keep
-    the result on the item, fail with notes."""
+    the result on the item, fail with notes.
+
+    Ctrl-C (or SIGTERM, which the plugin turns into it) at any phase keeps what was found: the
+    store gets the counterexamples, the report the record (``interrupted``), then the interrupt
+    goes on to stop the session.
+    """
     __tracebackhide__ = True
     options = read_options(request.config)
     origin = policy_origin(request.node)
@@ -54,41 +59,47 @@ def run_spec_test(
     store = known = None
     if options.store is not None:
         store = CounterexampleStore(options.store, request.node.nodeid, request.config.invocation_params.dir)
+    try:
         try:
-            known = store.replay(spec, policy, fixtures)
-        except (SpecError, PolicyError) as exc:  # bad input: the message says it all
-            raise exc.with_traceback(None) from None
-    if known is not None and known.still_failing:
-        result = known.as_result(spec, search=options.search, seed=seed, budget=budget, fixtures=fixtures)
-    else:
-        try:
-            with live_progress(request.config, request.node.nodeid) as progress:
-                result = find_counterexamples(
-                    spec,
-                    policy,
-                    budget=budget,
-                    seed=seed,
-                    search=options.search,
-                    fixtures=fixtures,
-                    workers=options.workers,
-                    executor=executor,
-                    progress=progress,
-                    certify=options.certify,
-                    confidence=options.confidence,
-                )
-        except SearchInterrupted as interrupt:  # keep what was found, then let pytest stop
             if store is not None:
-                store.record(known, interrupt.result, spec, policy_id)
-            reporter = request.config.pluginmanager.getplugin("policysafety-reporter")
-            if reporter is not None:
-                record = spec_record(request.node.nodeid, interrupt.result)
-                record["store"] = known.summary() if known is not None else None
-                reporter.add(record)
-            raise
-        except (SpecError, PolicyError) as exc:  # bad input: the message says it all, not the engine's frames
-            raise exc.with_traceback(None) from None
-        except Exception as exc:  # an error of the spec: its traceback from the user's code on
-            raise exc.with_traceback(_from_user_code(exc.__traceback__, spec)) from exc.__cause__
+                known = store.replay(spec, policy, fixtures, timeout=options.rollout_timeout)
+            if known is not None and known.findings:
+                result = known.as_result(
+                    spec, search=options.search, seed=seed, budget=budget, fixtures=fixtures
+                )
+            else:
+                with live_progress(request.config, request.node.nodeid) as progress:
+                    result = find_counterexamples(
+                        spec,
+                        policy,
+                        budget=budget,
+                        seed=seed,
+                        search=options.search,
+                        fixtures=fixtures,
+                        workers=options.workers,
+                        executor=executor,
+                        progress=progress,
+                        certify=options.certify,
+                        confidence=options.confidence,
+                        rollout_timeout=options.rollout_timeout,
+                    )
+        except ReplayInterrupted as interrupt:
+            known = interrupt.known
+            partial = known.as_result(spec, search=options.search, seed=seed, budget=budget, fixtures=None)
+            raise SearchInterrupted(partial) from None
+    except SearchInterrupted as interrupt:  # keep what was found, then let pytest stop
+        if store is not None and known is not None:
+            store.record(known, interrupt.result, spec, policy_id)
+        reporter = request.config.pluginmanager.getplugin("policysafety-reporter")
+        if reporter is not None:
+            record = spec_record(request.node.nodeid, interrupt.result)
+            record["store"] = known.summary() if known is not None else None
+            reporter.add(record)
+        raise
+    except (SpecError, PolicyError) as exc:  # bad input: the message says it all, not the engine's frames
+        raise exc.with_traceback(None) from None
+    except Exception as exc:  # an error of the spec: its traceback from the user's code on
+        raise exc.with_traceback(_from_user_code(exc.__traceback__, spec)) from exc.__cause__
     if store is not None:
         store.record(known, result, spec, policy_id)
     request.node.stash[STORE_KEY] = known.summary() if known is not None else None
@@ -123,7 +134,7 @@ def run_spec_test(
         if options.confidence != 0.95:
             parts.append(f"--safety-confidence={options.confidence:g}")
     parts.append(f"'{request.node.nodeid}'")
-    if known is not None and known.still_failing:
+    if known is not None and known.findings:
         error = SafetySpecFailure(known.failure_message(result), result)
         notes = known.failure_notes(result, " ".join(parts))
     else:
@@ -137,12 +148,31 @@ def run_spec_test(
 
 
 def _environment_cause(result: SpecResult) -> BaseException | None:
-    """The exception an environment raised in the fault that ended the search, with its traceback
-    from the environment's own frames on (shown above the failure); None for other failures."""
+    """The exception an environment raised in the fault that ended a phase, with its traceback
+    cut to the frames outside gymnasium and this package (shown above the failure; the frame
+    that raised when every frame is theirs); None for other failures."""
     cause = result.fault.__cause__ if result.fault is not None else None
     if cause is None or cause.__traceback__ is None:
         return cause
-    return cause.with_traceback(cause.__traceback__.tb_next or cause.__traceback__)
+    entries = []
+    tb: TracebackType | None = cause.__traceback__
+    while tb is not None:
+        entries.append(tb)
+        tb = tb.tb_next
+    keep = [e for e in entries if not _library_frame(e)] or entries[-1:]
+    trimmed = None
+    for entry in reversed(keep):
+        trimmed = TracebackType(trimmed, entry.tb_frame, entry.tb_lasti, entry.tb_lineno)
+    return cause.with_traceback(trimmed)
+
+
+def _library_frame(entry: TracebackType) -> bool:
+    """A frame of gymnasium's or this package's own code."""
+    import gymnasium
+
+    filename = entry.tb_frame.f_code.co_filename
+    roots = (Path(gymnasium.__file__).parent, Path(__file__).parent)
+    return any(Path(filename).is_relative_to(root) for root in roots)
 
 
 def _from_user_code(tb: TracebackType | None, spec: SafetySpec) -> TracebackType | None:
