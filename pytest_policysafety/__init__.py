@@ -54,6 +54,7 @@ _EXPORTS = {
     "Trajectory": "trajectory",
     "truncated_normal": "uncertainty",
     "UncertaintyModel": "uncertainty",
+    "until": "logic",
     "write_failure_map": "failure_map",
 }
 
@@ -93,6 +94,7 @@ __all__ = [
     "Trajectory",
     "truncated_normal",
     "UncertaintyModel",
+    "until",
     "write_failure_map",
 ]
 
@@ -120,7 +122,19 @@ if TYPE_CHECKING:
     from .errors import EnvironmentFault, PolicyError, SpecError
     from .failure_map import write_failure_map
     from .falsify import SafetySpecFailure, SearchInterrupted, find_counterexamples, replay
-    from .logic import Formula, Signal, always, and_, eventually, implies, not_, or_, signal, total_reward
+    from .logic import (
+        Formula,
+        Signal,
+        always,
+        and_,
+        eventually,
+        implies,
+        not_,
+        or_,
+        signal,
+        total_reward,
+        until,
+    )
     from .policies import load_policy
     from .result import Counterexample, Evaluation, SpecResult
     from .spec import SafetySpec, safety_spec

@@ -18,10 +18,10 @@ import numpy as np
 
 from .adapters import adapter_for
 from .errors import SpecError
-from .logic import Formula
+from .logic import Formula, empty_window
 from .rollout import EnvSource, Setup, Simulator
 from .space import ParameterSpace, Params
-from .trajectory import Trajectory
+from .trajectory import Trajectory, UnknownSignal
 from .uncertainty import UncertaintyModel
 
 Robustness = dict[str, float]
@@ -130,10 +130,13 @@ class SafetySpec:
         """Score ``trajectory``; values are finite floats keyed by predicate name.
 
         An exception from the spec function propagates with a note naming the spec and the
-        rollout's params and seed (an error of the spec, not a counterexample).
+        rollout's params and seed (an error of the spec, not a counterexample); an unknown signal
+        name is a :class:`SpecError`.
         """
         try:
             value = self.fn(trajectory=trajectory, **(fixtures or {}))
+        except UnknownSignal as exc:
+            raise self._unknown_signal(exc) from None
         except Exception as exc:
             exc.add_note(
                 f"raised by safety spec {self.name!r} scoring the rollout with params "
@@ -151,6 +154,16 @@ class SafetySpec:
             )
         return scores
 
+    def _unknown_signal(self, exc: UnknownSignal) -> SpecError:
+        env = f" of {self.env!r}" if isinstance(self.env, str) else ""
+        known = f"the known names{env} are {exc.known}" if exc.known else f"no names are known{env}"
+        index = f"signal(i) for observation component i (0-{exc.width - 1})" if exc.width else "signal(f)"
+        return SpecError(
+            self.name,
+            f"unknown signal {exc.name!r}: {known}; use {index}, or register an adapter that names "
+            "the channels (docs/writing-specs.md)",
+        )
+
     def _normalise(self, value: Any, trajectory: Trajectory, *, finite: bool = True) -> Robustness:
         if isinstance(value, Mapping):
             if not value:
@@ -161,8 +174,12 @@ class SafetySpec:
         scores: Robustness = {}
         for key, v in items:
             label = f"predicate {key!r}" if isinstance(value, Mapping) else "the spec"
-            if isinstance(v, Formula):
-                v = v.robustness(trajectory)
+            formula = v if isinstance(v, Formula) else None
+            if formula is not None:
+                try:
+                    v = formula.robustness(trajectory)
+                except UnknownSignal as exc:
+                    raise self._unknown_signal(exc) from None
             if isinstance(v, np.ndarray) and v.size == 1:
                 v = v.reshape(())[()]
             if isinstance(v, bool) or not isinstance(v, numbers.Real):
@@ -173,7 +190,14 @@ class SafetySpec:
                 )
             f = float(v)
             if math.isnan(f) or (finite and math.isinf(f)):
-                raise SpecError(self.name, f"{label} returned {f}; robustness must be finite")
+                why = empty_window(formula, len(trajectory)) if formula is not None else None
+                detail = (
+                    f": {why} (the episode has {len(trajectory)} steps; a window past its end is empty: "
+                    "always over it is +inf, eventually and until -inf; keep windows within the episode)"
+                    if why and math.isinf(f)
+                    else ""
+                )
+                raise SpecError(self.name, f"{label} returned {f}; robustness must be finite{detail}")
             scores[str(key)] = f
         return scores
 

@@ -10,6 +10,23 @@ import numpy as np
 from .space import Params
 
 
+class UnknownSignal(KeyError):
+    """``Trajectory.signal`` was given a name the trajectory does not know.
+
+    ``name``: the name asked for; ``known``: the names it knows (sorted); ``width``: how many
+    observation components ``signal(i)`` can index (0 for structured observations).
+    """
+
+    def __init__(self, name: str, known: list[str], width: int) -> None:
+        self.name, self.known, self.width = name, known, width
+        super().__init__(name)
+
+    def __str__(self) -> str:
+        known = f"known names: {self.known}" if self.known else "no names are known (no adapter names them)"
+        index = f"signal(i) reads observation component i (0-{self.width - 1})" if self.width else ""
+        return f"no signal {self.name!r} in this trajectory; {known}" + (f"; {index}" if index else "")
+
+
 @dataclass(frozen=True, eq=False)
 class Trajectory:
     """One episode of a policy under fixed parameters.
@@ -53,8 +70,8 @@ class Trajectory:
             if channel in self.extras:
                 return self.extras[channel]
             if channel not in self.channels:
-                known = sorted([*self.channels, *self.extras])
-                raise KeyError(f"no signal {channel!r} in this trajectory; known: {known}")
+                width = self.observations.shape[1] if self.observations.ndim == 2 else 0
+                raise UnknownSignal(channel, sorted([*self.channels, *self.extras]), width)
             source = self.channels[channel]
             return source(self) if callable(source) else self.observations[:, source]
         return self.observations[:, channel]

@@ -5,7 +5,18 @@ import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from pytest_policysafety.logic import always, and_, eventually, implies, not_, or_, signal, total_reward
+from pytest_policysafety.logic import (
+    always,
+    and_,
+    empty_window,
+    eventually,
+    implies,
+    not_,
+    or_,
+    signal,
+    total_reward,
+    until,
+)
 from pytest_policysafety.trajectory import Trajectory
 
 
@@ -36,11 +47,13 @@ windows = st.one_of(
 @st.composite
 def formulas(draw, depth=3):
     a, b = signal("a"), signal("b")
-    atom = draw(st.sampled_from([a, b, abs(a), -b]))
-    predicate = atom < draw(thresholds) if draw(st.booleans()) else atom > draw(thresholds)
+    atom = draw(st.sampled_from([a, b, abs(a), -b, a + b, 2 * b - a]))
+    op = draw(st.sampled_from(["<", "<=", ">", ">="]))
+    c = draw(thresholds)
+    predicate = {"<": atom < c, "<=": atom <= c, ">": atom > c, ">=": atom >= c}[op]
     if depth == 0 or draw(st.integers(0, 3)) == 0:
         return predicate
-    kind = draw(st.sampled_from(["not", "and", "or", "implies", "always", "eventually"]))
+    kind = draw(st.sampled_from(["not", "and", "or", "implies", "always", "eventually", "until"]))
     sub = lambda: draw(formulas(depth=depth - 1))  # noqa: E731
     if kind == "not":
         return not_(sub())
@@ -51,6 +64,8 @@ def formulas(draw, depth=3):
     if kind == "implies":
         return implies(sub(), sub())
     window = draw(windows)
+    if kind == "until":
+        return until(sub(), sub(), window)
     return always(sub(), window) if kind == "always" else eventually(sub(), window)
 
 
@@ -118,3 +133,45 @@ def test_bad_windows_are_errors():
         always(signal("a") < 1, (3, 1))
     with pytest.raises(ValueError, match="window"):
         eventually(signal("a") < 1, (-1, 2))
+
+
+def test_non_strict_comparisons_hold_at_equality_and_strict_ones_do_not():
+    trajectory = trace(np.array([0.45, 0.5]), np.array([1.0, 1.0]))
+    a = signal("a")
+    assert (a >= 0.45).holds(trajectory) and (a <= 0.45).holds(trajectory)
+    assert not (a > 0.45).holds(trajectory) and not (a < 0.45).holds(trajectory)
+    assert (a >= 0.45).robustness(trajectory) == (a > 0.45).robustness(trajectory) == 0.0
+    assert (signal(0) >= 0.4).robustness(trajectory) == pytest.approx(0.05)  # by index
+    assert (0.4 <= a).robustness(trajectory) == pytest.approx(0.05)  # reflected: a >= 0.4
+    assert (a < signal("b")).robustness(trajectory) == pytest.approx(0.55)  # b - a
+
+
+def test_until_needs_the_goal_in_the_window_and_the_hold_on_every_step_before_it():
+    # stay in the corridor (|a| < 1) until the pad (b > 2) is reached, at step 2
+    trajectory = trace(np.array([0.0, 0.8, 0.5, 3.0]), np.array([0.0, 0.0, 2.5, 0.0]))
+    a, b = signal("a"), signal("b")
+    # min(b(2) - 2, 1 - |a(0)|, 1 - |a(1)|): the corridor at steps 0-1, the pad at step 2
+    assert until(abs(a) < 1, b > 2).robustness(trajectory) == pytest.approx(0.2)
+    assert until(abs(a) < 1, b > 2, (0, 1)).robustness(trajectory) == pytest.approx(-2.0)  # pad too late
+    assert until(abs(a) < 0.6, b > 2).robustness(trajectory) == pytest.approx(-0.2)  # leaves at step 1
+    assert until(abs(a) < 1, b > 2, (5, 9)).robustness(trajectory) == -np.inf  # an empty window
+
+
+def test_a_window_past_the_end_is_clipped_and_one_that_starts_after_it_is_empty():
+    trajectory = trace(np.array([0.0, 1.0, 3.0]), np.array([0.0, 0.0, 0.0]))  # steps 0-2
+    a = signal("a")
+    assert always(a < 2, (1, 100)).robustness(trajectory) == -1.0  # clipped to steps 1-2
+    assert eventually(a > 2, (2, 100)).robustness(trajectory) == 1.0  # just step 2
+    assert always(a < 2, (3, 100)).robustness(trajectory) == np.inf  # vacuously true
+    assert eventually(a > 2, (3, 100)).robustness(trajectory) == -np.inf  # never satisfied
+    assert empty_window(eventually(a > 2, (3, 100)), 2) == (
+        "the window (3, 100) of eventually(a > 2, (3, 100)) starts at step 3, after the last step 2"
+    )
+    # an inner window that starts after the end at a later step of the outer one
+    nested = always(eventually(a > 0, (1, 1)))
+    assert nested.robustness(trajectory) == -np.inf
+    assert empty_window(nested, 2) == (
+        "the window (1, 1) of eventually(a > 0, (1, 1)) starts at step 3 when evaluated at step 2, "
+        "after the last step 2"
+    )
+    assert empty_window(always(eventually(a > 0, (1, 1)), (0, 1)), 2) is None  # read only up to step 1

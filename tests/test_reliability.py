@@ -198,7 +198,8 @@ def test_bad_return_values_and_raising_specs_are_errors_of_the_spec_not_countere
             "*SpecError: safety spec 'test_returns_a_string': the spec returned 'safe' (str)*",
             "*SpecError: safety spec 'test_returns_a_non_numeric_mapping': predicate 'position' returned [[]1.0, 2.0[]] (list)*",
             "*SpecError: safety spec 'test_changes_its_predicates': returned predicates [[]'angle', 'position'[]], but earlier calls returned [[]'angle'[]]",
-            "*SpecError: safety spec 'test_window_after_the_end': the spec returned inf; robustness must be finite",
+            "*SpecError: safety spec 'test_window_after_the_end': the spec returned inf; robustness must be finite: "
+            "the window (1000, 1100) of always(x < 2.4, (1000, 1100)) starts at step 1000, after the last step *",
             "*SpecError: safety spec 'test_env_callable_returns_no_env': env callable returned int, not a gymnasium.Env",
             # the raising spec: its own traceback, from its own code, and which rollout raised
             "*ERROR at call of test_raises*",
