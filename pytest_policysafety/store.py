@@ -10,8 +10,9 @@ Each file is ``{"format": 1, "nodeid", "spec", "counterexamples": [entry, ...]}`
 with sorted keys, entries in the order they were first found. An entry is one failing rollout:
 ``params``, ``episode_seed``, ``robustness`` and ``saddle_step`` as found, ``kind`` (``distinct``
 or ``shrunk``), ``found_by`` (search and seed), ``policy`` (file name and sha256), the spec's
-``bounds`` at the time, ``first_seen`` and ``last_seen`` (UTC). Entries with the same params and
-episode seed are one entry.
+``bounds`` at the time and ``first_seen`` (UTC; files written by earlier versions also hold
+a ``last_seen``, kept as it was). Entries with the same params and episode seed are one entry. A run
+that adds nothing writes nothing: replaying the store leaves it byte for byte unchanged.
 
 Writes are atomic (a temporary file, fsynced, then ``os.replace``): a reader, or a run after an
 interruption, sees the old file or the new one, never a torn one. Each read-modify-write holds an
@@ -283,7 +284,9 @@ def _provenance(entry: Mapping[str, Any]) -> str:
     policy = entry.get("policy") or {}
     digest = str(policy.get("sha256", ""))[:12]
     return (
-        f"first seen {entry.get('first_seen')}, last seen {entry.get('last_seen')}, found by "
+        f"first seen {entry.get('first_seen')}, "
+        + (f"last seen {entry['last_seen']}, " if "last_seen" in entry else "")
+        + f"found by "
         f"{found.get('search')} search with seed {found.get('seed')} on policy "
         f"{policy.get('file')} (sha256 {digest}...)"
     )
@@ -380,38 +383,37 @@ class CounterexampleStore:
     def record(
         self, known: KnownCounterexamples, result: SpecResult, spec: SafetySpec, policy_path: str | None
     ) -> None:
-        """Keep what this run found: the stored entries that still fail are marked seen now; else
-        the search's distinct and shrunk counterexamples are added (``known.added`` counts the new
-        ones). Writes nothing when nothing failed; a write error goes to ``known.write_error`` and
-        a :class:`StoreWarning`, not over the spec's own outcome.
+        """Keep what this run found: the search's distinct and shrunk counterexamples not stored
+        yet are added (``known.added`` counts them). Writes nothing when nothing was added, so a
+        run that only replays stored counterexamples, failing or not, leaves the file byte for
+        byte unchanged (a CI job commits only new entries). A write error goes to
+        ``known.write_error`` and a :class:`StoreWarning`, not over the spec's own outcome.
         """
-        if result.passed:
+        if result.passed or known.still_failing:  # still-failing replays are stored already
             return
         now = datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
-        if known.still_failing:
-            seen, new = {_key(r.entry) for r in known.still_failing}, []
-        else:
-            found = [(c, "distinct") for c in result.counterexamples]
-            if result.shrunk is not None:
-                found.append((result.shrunk, "shrunk"))
-            policy = _policy_identity(policy_path)
-            seen, new = set(), [_entry(c, kind, result, spec, policy, now) for c, kind in found]
+        found = [(c, "distinct") for c in result.counterexamples]
+        if result.shrunk is not None:
+            found.append((result.shrunk, "shrunk"))
+        policy = _policy_identity(policy_path)
+        new = [_entry(c, kind, result, spec, policy, now) for c, kind in found]
         try:
             with _locked(self.root):
                 entries = self.entries(spec.name)
                 by_key = {_key(e): e for e in entries}
-                for key in seen & by_key.keys():
-                    by_key[key]["last_seen"] = now
+                changed = False
                 for entry in new:
                     kept = by_key.get(_key(entry))
                     if kept is None:
                         entries.append(entry)
                         by_key[_key(entry)] = entry
                         known.added += 1
-                    else:  # found again (the shrunk point may be a distinct one): one entry
-                        kept["last_seen"] = now
-                        if entry["kind"] == "shrunk":
-                            kept["kind"] = "shrunk"
+                        changed = True
+                    elif entry["kind"] == "shrunk" and kept["kind"] != "shrunk":
+                        kept["kind"] = "shrunk"  # the shrunk point was also a distinct one: one entry
+                        changed = True
+                if not changed:
+                    return
                 document = {
                     "format": FORMAT,
                     "nodeid": self.nodeid,
@@ -487,7 +489,6 @@ def _entry(
         "policy": policy,
         "bounds": _bounds(spec),
         "first_seen": now,
-        "last_seen": now,
     }
 
 

@@ -147,11 +147,13 @@ def test_entries_survive_editing_the_body_and_out_of_bounds_ones_are_reported_no
     assert len(entries) == record["store"]["added"] >= 2
 
     # a new body, the same test: the stored counterexamples fail it before any search
+    found = path.read_bytes()
     edited = 'theta = trajectory.signal("theta")  # the same criterion, written differently'
     result, record = run(spec_source(body=edited))
     result.assert_outcomes(failed=1)
     result.stdout.fnmatch_lines(["*violated by a KNOWN counterexample from the store*no search was run"])
     assert record["evaluations"] == len(entries) and record["store"]["still_failing"] == len(entries)
+    assert path.read_bytes() == found  # a replay that adds nothing writes nothing, no timestamps
 
     # narrower bounds: the entries outside them are named in the failure, and stay in the file
     masses = sorted(e["params"]["masspole"] for e in entries)
