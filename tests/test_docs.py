@@ -41,14 +41,21 @@ def test_the_ci_recipe_is_a_workflow_that_gates_uploads_and_refines():
     workflow = yaml.safe_load(re.search(r"```yaml\n(.*?)\n```", text, re.S).group(1))
     gate, refine = workflow["jobs"]["gate"], workflow["jobs"]["refine"]
     runs = {step.get("name"): step.get("run", "") for step in gate["steps"]}
-    command = next(run for run in runs.values() if run.startswith("pytest"))
-    assert "--policy=candidate.zip" in command and "--safety-artifacts=safety-artifacts" in command
+    assert any(run.startswith("bash .github/policy-gate.sh") for run in runs.values())
+    script = (ROOT / "docs" / "ci" / "policy-gate.sh").read_text()  # run by tests/test_ci_recipe.py
+    assert '--policy="$policy"' in script and "--safety-artifacts=safety-artifacts" in script
+    assert "git add .policysafety" in script
     uploads = next(s for s in gate["steps"] if s.get("uses", "").startswith("actions/upload-artifact"))
     assert uploads["if"] == "always()"
     assert {"safety-report.json", "safety-artifacts/", ".policysafety/"} <= set(
         uploads["with"]["path"].split()
     )
-    assert any("git add .policysafety" in run for run in runs.values())
+    # upload-artifact 4.4+ leaves out hidden files (.policysafety/) unless told, and must not hide that
+    assert uploads["with"]["include-hidden-files"] is True
+    assert "if-no-files-found" not in uploads["with"]
+    # the plugin is on no package index: it is installed from its repository or a wheel
+    plugin = workflow["env"]["PLUGIN"]
+    assert "git+" in plugin or plugin.endswith(".whl[plots]")
     refine_run = next(s["run"] for s in refine["steps"] if s.get("run", "").startswith("pytest"))
     assert "--refine" in refine_run and "-n" not in refine_run.split()
     from pytest_policysafety.refine.session import default_output
