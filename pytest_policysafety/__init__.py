@@ -33,10 +33,12 @@ _EXPORTS = {
     "find_counterexamples": "falsify",
     "Formula": "logic",
     "implies": "logic",
+    "interpolated": "disturbances",
     "load_policy": "policies",
     "not_": "logic",
     "or_": "logic",
     "ParameterInfo": "adapters",
+    "piecewise_constant": "disturbances",
     "PolicyError": "errors",
     "register_adapter": "adapters",
     "replay": "falsify",
@@ -47,6 +49,7 @@ _EXPORTS = {
     "SearchInterrupted": "falsify",
     "signal": "logic",
     "Signal": "logic",
+    "SignalBounds": "disturbances",
     "SpecError": "errors",
     "SpecResult": "result",
     "StoreWarning": "store",
@@ -72,10 +75,12 @@ __all__ = [
     "find_counterexamples",
     "Formula",
     "implies",
+    "interpolated",
     "load_policy",
     "not_",
     "or_",
     "ParameterInfo",
+    "piecewise_constant",
     "PolicyError",
     "register_adapter",
     "replay",
@@ -86,6 +91,7 @@ __all__ = [
     "SearchInterrupted",
     "signal",
     "Signal",
+    "SignalBounds",
     "SpecError",
     "SpecResult",
     "StoreWarning",
@@ -117,6 +123,7 @@ def __dir__() -> list[str]:
 if TYPE_CHECKING:
     from .adapters import EnvAdapter, ParameterInfo, register_adapter
     from .certify import Certificate, certify, failure_rate_bound, rollouts_needed
+    from .disturbances import SignalBounds, interpolated, piecewise_constant
     from .errors import EnvironmentFault, PolicyError, SpecError
     from .failure_map import write_failure_map
     from .falsify import SafetySpecFailure, SearchInterrupted, find_counterexamples, replay

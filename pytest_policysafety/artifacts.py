@@ -5,15 +5,19 @@ For each failing spec, a folder ``DIR/<nodeid, made safe>/`` holds the shrunk co
 of each distinct failure region (``distinct_1.*`` ... in order of discovery). Per counterexample:
 
 * ``.npz``: ``observations`` (T + 1, *obs_shape), ``actions`` (T, *action_shape), ``rewards``
-  (T,), ``robustness`` (T + 1, P) with the predicate names in ``predicates`` (P,), and each
-  recorded extra as ``extra_<name>`` (T + 1,);
+  (T,), ``robustness`` (T + 1, P) with the predicate names in ``predicates`` (P,), each
+  recorded extra as ``extra_<name>`` (T + 1,) and each disturbance as ``disturbance_<label>``
+  (T,);
 * ``.csv``: one row per step ``t = 0 .. T``: the observation at ``t`` (named by the adapter),
-  the action taken in it and its reward (empty on the last row), extras and derived signals,
+  the action taken in it, each disturbance applied before that step (``push``,
+  ``action_offset[0]``; :mod:`.disturbances`) and its reward (empty on the last row), extras
+  and derived signals,
   and per predicate ``robustness_<predicate>`` (``robustness`` for a spec returning one float):
   the spec's robustness of the episode's first ``t`` steps (``trajectory.prefix(t)``; empty
   where the spec cannot score so short a prefix). The last row is the reported robustness; the
   first row with a negative one is the saddle step;
-* ``.json``: params, robustness, saddle step, reset seed, steps, terminated, truncated.
+* ``.json``: params, robustness, saddle step, reset seed, steps, terminated, truncated, and
+  ``disturbances``: label -> the T values applied, step by step.
 
 ``shrunk.png`` plots the shrunk counterexample's robustness and signals over time (needs the
 ``plots`` extra); with ``--safety-render``, ``shrunk.gif`` animates its episode. ``spec.json``
@@ -46,6 +50,8 @@ PLOTS_HINT = "pip install 'pytest-policysafety[plots]'"
 MAX_GIF_FRAMES = 200
 #: Signals drawn below the robustness panel, at most.
 MAX_PLOTTED_SIGNALS = 6
+#: Disturbances drawn between the robustness panel and the signals, at most.
+MAX_PLOTTED_DISTURBANCES = 4
 _INDEX = "spec.json"
 
 
@@ -178,6 +184,7 @@ def write_csv(path: Path, trajectory: Trajectory, series: Mapping[str, np.ndarra
         columns.append(("action", actions[:, 0]))
     else:
         columns += [(f"action_{i}", actions[:, i]) for i in range(actions.shape[1])]
+    columns += [(label, np.append(values, np.nan)) for label, values in trajectory.disturbances.items()]
     columns.append(("reward", np.append(np.asarray(trajectory.rewards, dtype=float), np.nan)))
     columns += list(derived.items())
     columns += [(robustness_column(name), values) for name, values in series.items()]
@@ -201,6 +208,7 @@ def write_npz(path: Path, trajectory: Trajectory, series: Mapping[str, np.ndarra
         robustness=np.stack([series[n] for n in names], axis=1) if names else np.empty((steps + 1, 0)),
         predicates=np.array(names, dtype=str),
         **{f"extra_{k}": np.asarray(v) for k, v in trajectory.extras.items()},
+        **{f"disturbance_{k}": np.asarray(v) for k, v in trajectory.disturbances.items()},
     )
     return path
 
@@ -214,6 +222,7 @@ def write_json(path: Path, nodeid: str, counterexample: Counterexample) -> Path:
         "terminated": trajectory.terminated,
         "truncated": trajectory.truncated,
         "total_reward": trajectory.total_reward,
+        "disturbances": {k: [float(v) for v in values] for k, values in trajectory.disturbances.items()},
     }
     path.write_text(json.dumps(record, indent=1) + "\n")
     return path

@@ -10,10 +10,11 @@ from typing import Any
 import numpy as np
 from matplotlib.figure import Figure  # no pyplot: the user's backend and figures stay untouched
 
-from .artifacts import MAX_PLOTTED_SIGNALS, named_signals
+from .artifacts import MAX_PLOTTED_DISTURBANCES, MAX_PLOTTED_SIGNALS, named_signals
 from .result import Counterexample
 
 _VIOLATED = "#c62828"
+_DISTURBANCE = "#1565c0"
 
 
 def describe_params(params: Mapping[str, Any], nominal: Mapping[str, Any] | None = None) -> str:
@@ -58,11 +59,13 @@ def plot_counterexample(
     ``nominal`` (params shaped like the counterexample's) marks the values that differ from it."""
     trajectory = counterexample.trajectory
     steps = np.arange(len(trajectory) + 1)
+    disturbances = dict(list(trajectory.disturbances.items())[:MAX_PLOTTED_DISTURBANCES])
     signals = _signals(counterexample)
+    panels = len(disturbances) + len(signals)
     saddle = counterexample.saddle_step
-    fig = Figure(figsize=(11, 4.6 + 1.2 * len(signals)), layout="constrained", dpi=100)
-    ratios = {"height_ratios": [3] + [1] * len(signals)}
-    axes = np.atleast_1d(fig.subplots(1 + len(signals), 1, sharex=True, gridspec_kw=ratios))
+    fig = Figure(figsize=(11, 4.6 + 1.2 * panels), layout="constrained", dpi=100)
+    ratios = {"height_ratios": [3] + [1] * panels}
+    axes = np.atleast_1d(fig.subplots(1 + panels, 1, sharex=True, gridspec_kw=ratios))
     top = axes[0]
 
     violated = ", ".join(f"{k} = {v:.4g}" for k, v in counterexample.robustness.items() if v < 0)
@@ -116,9 +119,17 @@ def plot_counterexample(
         [handles[i] for i in order], [labels[i] for i in order], loc="best", fontsize=9.5, framealpha=0.9
     )
 
+    if disturbances:
+        axes[1].set_title("disturbances, applied before each step", fontsize=9.5, loc="left")
+    for ax, (name, values) in zip(axes[1:], disturbances.items(), strict=False):
+        # the value before step t holds until step t + 1: a step drawn "post" over t = 0 .. T
+        ax.step(steps, np.append(values, values[-1:]), where="post", linewidth=1.5, color=_DISTURBANCE)
+        ax.set_ylabel(name, rotation=0, ha="right", va="center")
+        ax.grid(alpha=0.3)
+    signal_axes = axes[1 + len(disturbances) :]
     if signals:
-        axes[1].set_title("the episode's signals", fontsize=9.5, loc="left")
-    for ax, (name, values) in zip(axes[1:], signals.items(), strict=True):
+        signal_axes[0].set_title("the episode's signals", fontsize=9.5, loc="left")
+    for ax, (name, values) in zip(signal_axes, signals.items(), strict=True):
         ax.plot(steps, values, linewidth=1.3, color="#37474f")
         ax.set_ylabel(name, rotation=0, ha="right", va="center")
         ax.grid(alpha=0.3)

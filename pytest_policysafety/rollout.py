@@ -9,6 +9,7 @@ import gymnasium as gym
 import numpy as np
 
 from .adapters import EnvAdapter, adapter_for
+from .disturbances import GENERIC, DisturbancePlan, check_signals
 from .errors import EnvironmentFault, SpecError
 from .space import ParameterSpace, Params
 from .trajectory import Trajectory
@@ -44,7 +45,8 @@ class Simulator:
     the environment is reset with ``seed`` and every parameter is written after each reset, so
     nothing carries over from an earlier episode. An exception from ``env.reset`` or
     ``env.step``, or a NaN observation or reward, raises :class:`EnvironmentFault` with the params,
-    seed and step (the earliest fault of the episode).
+    seed and step (the earliest fault of the episode). Disturbances (:mod:`.disturbances`) are
+    applied before every step; a spec without any steps exactly as it would without this feature.
     """
 
     def __init__(
@@ -67,6 +69,7 @@ class Simulator:
         self._adapter: EnvAdapter | None = None
         self._horizon: int | None = None
         self._step: Callable[[Any], tuple] | None = None
+        self._disturbances: DisturbancePlan | None = None
 
     @property
     def env(self) -> gym.Env:
@@ -114,12 +117,20 @@ class Simulator:
         self._adapter = adapter_for(env_id)
         if self._adapter is not None:
             self._adapter.check(self.spec_name, self.space, has_setup=self.setup is not None)
-        elif self.setup is None:
-            raise SpecError(
-                self.spec_name,
-                f"no parameter adapter is registered for environment {env_id!r}, so parameters "
-                f"{list(self.space.names)} cannot be applied: pass setup=... or register an adapter",
-            )
+        else:
+            signals = [p.name for p in self.space.parameters if p.is_signal and p.name not in GENERIC]
+            if signals:
+                raise SpecError(
+                    self.spec_name,
+                    f"signal parameters {signals} need an adapter that applies them during the episode "
+                    f"(setup= runs only at reset); without one, only {sorted(GENERIC)} can be signals",
+                )
+            if self.setup is None and any(n not in GENERIC for n in self.space.names):
+                raise SpecError(
+                    self.spec_name,
+                    f"no parameter adapter is registered for environment {env_id!r}, so parameters "
+                    f"{list(self.space.names)} cannot be applied: pass setup=... or register an adapter",
+                )
         limit = env.spec.max_episode_steps if env.spec is not None else None
         horizon = self.requested_horizon or limit
         if horizon is None:
@@ -128,6 +139,11 @@ class Simulator:
             raise SpecError(self.spec_name, f"horizon must be at least 1, got {horizon}")
         self._horizon = int(horizon)
         self._step = _stepper(env)
+        if DisturbancePlan.needed(self.space, self._adapter):
+            check_signals(self.spec_name, self.space, self.requested_horizon)
+            self._disturbances = DisturbancePlan(
+                self.spec_name, self.space, env, self._adapter, self._horizon
+            )
         return env
 
     def reset(self, params: Params, seed: int) -> np.ndarray:
@@ -156,6 +172,9 @@ class Simulator:
         env = self.env
         step_env = self._step
         obs = self.reset(params, seed)
+        disturbances: dict[str, np.ndarray] = {}
+        if self._disturbances is not None:  # else nothing per step: the loop below is the plain one
+            actor, step_env, disturbances = self._disturbances.bind(env, actor, step_env, params)
         observations = [np.array(obs)]
         actions, rewards = [], []
         record = self._adapter.extras if self._adapter is not None else None
@@ -193,6 +212,7 @@ class Simulator:
             seed=seed,
             extras={k: np.array([e[k] for e in extras]) for k in (extras[0] if extras and extras[0] else {})},
             channels=self.channels,
+            disturbances={k: v[: len(rewards)] for k, v in disturbances.items()},
         )
 
     def _check_nan(self, params: Params, seed: int, observations: np.ndarray, rewards: np.ndarray) -> None:
@@ -219,3 +239,4 @@ class Simulator:
             self._env.close()
             self._env = None
             self._step = None
+            self._disturbances = None

@@ -1,7 +1,12 @@
 """The box of uncertain parameters a spec searches, and its map to the unit cube.
 
 Search runs in the unit cube ``[0, 1]^d``; rollouts and reports use named parameters. A scalar
-parameter takes one dimension, a vector parameter (``[(low, high), ...]``) one per component.
+parameter takes one dimension, a vector parameter (``[(low, high), ...]``) one per component. A
+disturbance signal (:func:`~pytest_policysafety.disturbances.piecewise_constant`,
+:func:`~pytest_policysafety.disturbances.interpolated`) takes one dimension per control value
+and its value is a list of them; a vector parameter's components may be signals too
+(``"action_offset": [piecewise_constant((-0.1, 0.1), segments=4), (-0.2, 0.2)]``, value
+``[[a0, a1, a2, a3], b]``).
 """
 
 from __future__ import annotations
@@ -12,24 +17,39 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .disturbances import SignalBounds
 from .errors import SpecError
 
-ParamValue = float | list[float]
+ParamValue = float | list[float] | list[float | list[float]]
 Params = dict[str, ParamValue]
 
 
 @dataclass(frozen=True)
 class Parameter:
-    """One named parameter: ``size`` dimensions, ``vector`` if given as a list of pairs."""
+    """One named parameter: ``size`` dimensions, ``vector`` if given as a list of components.
+
+    ``signals`` has one entry per component (one for a non-vector parameter): its
+    :class:`SignalBounds` when it is a disturbance signal (one dimension per control value,
+    valued as a list), else None (one dimension, valued as a float).
+    """
 
     name: str
     low: tuple[float, ...]
     high: tuple[float, ...]
     vector: bool
+    signals: tuple[SignalBounds | None, ...] = (None,)
 
     @property
     def size(self) -> int:
         return len(self.low)
+
+    @property
+    def is_signal(self) -> bool:
+        """Whether some component varies over the episode by control values."""
+        return any(s is not None for s in self.signals)
+
+    def component_sizes(self) -> list[int]:
+        return [1 if s is None else int(s.count) for s in self.signals]
 
 
 def _pair(spec_name: str, label: str, value: object) -> tuple[float, float]:
@@ -65,13 +85,28 @@ class ParameterSpace:
                 isinstance(value, Sequence)
                 and not isinstance(value, (str, bytes))
                 and len(value) > 0
-                and all(isinstance(v, Sequence) and not isinstance(v, (str, bytes)) for v in value)
+                and all(
+                    isinstance(v, SignalBounds)
+                    or (isinstance(v, Sequence) and not isinstance(v, (str, bytes)))
+                    for v in value
+                )
             )
-            if is_vector:
-                pairs = [_pair(spec_name, f"{name}[{i}]", v) for i, v in enumerate(value)]
-            else:
-                pairs = [_pair(spec_name, name, value)]
-            params.append(Parameter(name, tuple(p[0] for p in pairs), tuple(p[1] for p in pairs), is_vector))
+            components = list(value) if is_vector else [value]
+            labels = [f"{name}[{i}]" for i in range(len(components))] if is_vector else [name]
+            pairs, signals = [], []
+            for label, component in zip(labels, components, strict=True):
+                if isinstance(component, SignalBounds):
+                    component.check(spec_name, label)
+                    pairs += [_pair(spec_name, label, component.bounds)] * int(component.count)
+                    signals.append(component)
+                else:
+                    pairs.append(_pair(spec_name, label, component))
+                    signals.append(None)
+            params.append(
+                Parameter(
+                    name, tuple(p[0] for p in pairs), tuple(p[1] for p in pairs), is_vector, tuple(signals)
+                )
+            )
         self.parameters: tuple[Parameter, ...] = tuple(params)
         self.low = np.array([v for p in params for v in p.low], dtype=float)
         self.high = np.array([v for p in params for v in p.high], dtype=float)
@@ -84,9 +119,27 @@ class ParameterSpace:
     def names(self) -> tuple[str, ...]:
         return tuple(p.name for p in self.parameters)
 
+    @property
+    def has_signals(self) -> bool:
+        return any(p.is_signal for p in self.parameters)
+
     def labels(self) -> list[str]:
-        """One label per dimension: ``name`` or ``name[i]`` for vector components."""
-        return [f"{p.name}[{i}]" if p.vector else p.name for p in self.parameters for i in range(p.size)]
+        """One label per dimension: ``name``; ``name[i]`` for vector components and a signal's
+        control values; ``name[i][k]`` for control value k of a vector's signal component i."""
+        out = []
+        for p in self.parameters:
+            for i, s in enumerate(p.signals):
+                base = f"{p.name}[{i}]" if p.vector else p.name
+                out += [base] if s is None else [f"{base}[{k}]" for k in range(int(s.count))]
+        return out
+
+    def broadcast(self, name: str, value: float) -> ParamValue:
+        """``value`` in the shape of parameter ``name`` (every component, every control value)."""
+        p = next(q for q in self.parameters if q.name == name)
+        parts: list[float | list[float]] = [
+            float(value) if s is None else [float(value)] * int(s.count) for s in p.signals
+        ]
+        return parts if p.vector else parts[0]
 
     def from_unit(self, u: np.ndarray) -> np.ndarray:
         """Map points of the unit cube to the box: ``u`` (..., dim) -> (..., dim)."""
@@ -105,9 +158,12 @@ class ParameterSpace:
         out: Params = {}
         i = 0
         for p in self.parameters:
-            values = [float(v) for v in x[i : i + p.size]]
-            out[p.name] = values if p.vector else values[0]
-            i += p.size
+            parts: list[float | list[float]] = []
+            for s, size in zip(p.signals, p.component_sizes(), strict=True):
+                values = [float(v) for v in x[i : i + size]]
+                parts.append(values[0] if s is None else values)
+                i += size
+            out[p.name] = parts if p.vector else parts[0]
         return out
 
     def to_vector(self, params: Mapping[str, object], *, what: str = "params") -> np.ndarray:
@@ -124,12 +180,33 @@ class ParameterSpace:
         for p in self.parameters:
             value = params[p.name]
             if p.vector:
-                if not isinstance(value, Sequence) or len(value) != p.size:
-                    raise SpecError(self.spec_name, f"{what}[{p.name!r}] must be a list of {p.size} numbers")
-            try:
-                floats = [float(v) for v in value] if p.vector else [float(value)]  # type: ignore[arg-type, union-attr]
-            except (TypeError, ValueError):
-                kind = f"a list of {p.size} numbers" if p.vector else "a number"
-                raise SpecError(self.spec_name, f"{what}[{p.name!r}] must be {kind}, got {value!r}") from None
-            values.extend(floats)
+                if not _is_list(value) or len(value) != len(p.signals):  # type: ignore[arg-type]
+                    entries = "entries" if p.is_signal else "numbers"
+                    raise SpecError(
+                        self.spec_name, f"{what}[{p.name!r}] must be a list of {len(p.signals)} {entries}"
+                    )
+                parts = list(value)  # type: ignore[call-overload]
+            else:
+                parts = [value]
+            for s, part in zip(p.signals, parts, strict=True):
+                size = 1 if s is None else int(s.count)
+                kind = "a number" if s is None else f"a list of {size} numbers"
+                if p.vector and not p.is_signal:
+                    kind = f"a list of {p.size} numbers"
+                try:
+                    if s is None:
+                        floats = [float(part)]
+                    elif _is_list(part) and len(part) == size:
+                        floats = [float(v) for v in part]
+                    else:
+                        raise ValueError
+                except (TypeError, ValueError):
+                    raise SpecError(
+                        self.spec_name, f"{what}[{p.name!r}] must be {kind}, got {value!r}"
+                    ) from None
+                values.extend(floats)
         return np.array(values, dtype=float)
+
+
+def _is_list(value: object) -> bool:
+    return isinstance(value, Sequence) and not isinstance(value, (str, bytes))

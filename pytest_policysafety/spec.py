@@ -17,6 +17,8 @@ from typing import Any
 import numpy as np
 
 from .adapters import adapter_for
+from .disturbances import check_signals
+from .disturbances import nominal as disturbance_nominal
 from .errors import SpecError
 from .logic import Formula
 from .rollout import EnvSource, Setup, Simulator
@@ -77,6 +79,7 @@ class SafetySpec:
         if horizon is not None and (not isinstance(horizon, numbers.Integral) or horizon < 1):
             raise SpecError(self.name, f"horizon must be a positive integer, got {horizon!r}")
         self.horizon = horizon
+        check_signals(self.name, self.space, horizon)
         if isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or seed < 0:
             raise SpecError(self.name, f"seed must be a non-negative integer, got {seed!r}")
         self.seed = int(seed)
@@ -94,7 +97,8 @@ class SafetySpec:
         adapter = adapter_for(env) if isinstance(env, str) else None
         if adapter is not None:
             adapter.check(self.name, self.space, has_setup=setup is not None)
-        self.nominal = self._nominal(nominal, adapter.nominal(self.space) if adapter else {})
+        known = {**disturbance_nominal(self.space), **(adapter.nominal(self.space) if adapter else {})}
+        self.nominal = self._nominal(nominal, known)
         self.uncertainty = UncertaintyModel(self.space, uncertainty)
         self.failure_map = self._pair(failure_map)
 
@@ -116,11 +120,15 @@ class SafetySpec:
         return (pair[0], pair[1])
 
     def _nominal(self, given: Mapping[str, Any] | None, known: Params) -> np.ndarray:
-        """Nominal point (dim,): given values, else the adapter's, else the middle; clipped to bounds."""
+        """Nominal point (dim,): given values, else the adapter's, else the middle; clipped to bounds.
+        A number given for a signal parameter is every control value's (``{"push": 0.0}``)."""
         given = dict(given or {})
         unknown = [n for n in given if n not in self.space.names]
         if unknown:
             raise SpecError(self.name, f"nominal names {unknown} are not in bounds {list(self.space.names)}")
+        for p in self.space.parameters:
+            if p.is_signal and isinstance(given.get(p.name), numbers.Real):
+                given[p.name] = self.space.broadcast(p.name, float(given[p.name]))
         middle = self.space.to_params((self.space.low + self.space.high) / 2)
         merged = {n: given.get(n, known.get(n, middle[n])) for n in self.space.names}
         point = self.space.to_vector(merged, what="nominal")
@@ -240,13 +248,15 @@ def safety_spec(
 
     Args:
         env: a gymnasium id, or a zero-argument callable returning a ``gymnasium.Env``.
-        bounds: name -> ``(low, high)``, or a list of ``(low, high)`` for a vector parameter.
+        bounds: name -> ``(low, high)``, or a list of ``(low, high)`` for a vector parameter, or a
+            disturbance signal (:func:`piecewise_constant`, :func:`interpolated`; needs ``horizon``).
         budget: rollouts the falsifier may spend (``--safety-budget`` overrides it).
         nominal: values shrinking moves toward; default the environment's own values where the
             adapter knows them, else the middle of the bounds.
         setup: ``setup(env, params)`` applies parameters no adapter knows, after reset; returns
             the initial observation or None to keep reset's.
-        horizon: step limit; default the environment's time limit.
+        horizon: step limit; default the environment's time limit. Required with signal bounds
+            (their time axis).
         seed: seeds the search and every episode's ``reset`` (``--safety-seed`` overrides it).
         env_kwargs: keyword arguments for ``gymnasium.make``.
         shrink_budget: rollouts (0 or more) the shrinker may spend on the most severe failure.

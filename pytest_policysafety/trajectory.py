@@ -26,6 +26,9 @@ class Trajectory:
             observations (for example BipedalWalker's ``hull_x``, which is not observed).
         channels: name -> observation index, or a function of the trajectory giving (T + 1,)
             values; the adapter's names for ``signal``.
+        disturbances: label -> (T,) value of each disturbance before step t (``push``,
+            ``action_offset[0]``; :mod:`.disturbances`); ``actions`` stay the policy's own, and
+            ``observations`` the true ones.
     """
 
     observations: np.ndarray
@@ -37,6 +40,7 @@ class Trajectory:
     seed: int = 0
     extras: dict[str, np.ndarray] = field(default_factory=dict, repr=False)
     channels: dict[str, int | Callable[[Trajectory], np.ndarray]] = field(default_factory=dict, repr=False)
+    disturbances: dict[str, np.ndarray] = field(default_factory=dict, repr=False)
 
     def __len__(self) -> int:
         """Number of steps T."""
@@ -76,4 +80,5 @@ class Trajectory:
             seed=self.seed,
             extras={k: v[: steps + 1] for k, v in self.extras.items()},
             channels=self.channels,
+            disturbances={k: v[:steps] for k, v in self.disturbances.items()},
         )

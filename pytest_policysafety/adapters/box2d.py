@@ -11,11 +11,14 @@ first observation; that step's reward is not counted (as reset's is not).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
 
-from ..space import Params
+from ..errors import SpecError
+from ..space import ParameterSpace, Params
 from . import EnvAdapter, ParameterInfo
 
 # LunarLander lays its world out in viewport pixels: SCALE pixels per Box2D metre.
@@ -43,6 +46,13 @@ class LunarLanderAdapter(EnvAdapter):
     ``turbulence_power`` are set before ``reset`` (which builds the world from them); giving
     either wind parameter switches the environment's wind on for the episode. Works for the
     discrete lander too, but the paper's specs use ``continuous=True``.
+
+    Disturbances during the episode, in place of the environment's own wind model (which is
+    switched off for an episode that has either): ``wind``, a horizontal force (Box2D newtons, the
+    units of the environment's ``wind_power``) on the lander's centre before every step, and
+    ``turbulence``, a torque (N m, the units of ``turbulence_power``). Unlike the environment's
+    wind they also act once a leg touches the ground. A spec gives these or
+    ``wind_power``/``turbulence_power``, not both.
     """
 
     def __init__(self) -> None:
@@ -55,6 +65,8 @@ class LunarLanderAdapter(EnvAdapter):
                 "gravity": ParameterInfo(-10.0, (-12.0, 0.0), "gravity (m/s^2), negative"),
                 "wind_power": ParameterInfo(0.0, (-1e-9, 20.0 + 1e-9), "wind strength, 0-20"),
                 "turbulence_power": ParameterInfo(0.0, (-1e-9, 2.0 + 1e-9), "rotational turbulence, 0-2"),
+                "wind": ParameterInfo(0.0, doc="horizontal force on the lander, every step (N)", varies=True),
+                "turbulence": ParameterInfo(0.0, doc="torque on the lander, every step (N m)", varies=True),
             },
             channels={
                 "x": 0,
@@ -69,6 +81,18 @@ class LunarLanderAdapter(EnvAdapter):
         )
 
     _WORLD = ("gravity", "enable_wind", "wind_power", "turbulence_power")
+    _GUSTS = ("wind", "turbulence")
+
+    def check(self, spec_name: str, space: ParameterSpace, *, has_setup: bool) -> None:
+        super().check(spec_name, space, has_setup=has_setup)
+        gusts = [n for n in self._GUSTS if n in space.names]
+        model = [n for n in ("wind_power", "turbulence_power") if n in space.names]
+        if gusts and model:
+            raise SpecError(
+                spec_name,
+                f"{gusts} replace the environment's wind model, which {model} configure: "
+                "give one or the other",
+            )
 
     def prepare(self, env: gym.Env, params: Params) -> None:
         """Gravity and wind are read by ``reset`` (it builds the Box2D world and draws the wind's
@@ -77,7 +101,8 @@ class LunarLanderAdapter(EnvAdapter):
         own = lander.__dict__.setdefault("_policysafety_own", {k: getattr(lander, k) for k in self._WORLD})
         lander.gravity = float(params.get("gravity", own["gravity"]))
         windy = "wind_power" in params or "turbulence_power" in params
-        lander.enable_wind = own["enable_wind"] or windy
+        gusts = any(n in params for n in self._GUSTS)
+        lander.enable_wind = (own["enable_wind"] or windy) and not gusts
         lander.wind_power = float(params.get("wind_power", own["wind_power"]))
         lander.turbulence_power = float(params.get("turbulence_power", own["turbulence_power"]))
 
@@ -93,6 +118,20 @@ class LunarLanderAdapter(EnvAdapter):
             body.awake = True
         return _zero_step(env)
 
+    def disturb(self, env: gym.Env, schedules: Mapping[str, Sequence[float]]) -> Callable[[int, Any], Any]:
+        body = env.unwrapped.lander
+        wind, turbulence = schedules.get("wind"), schedules.get("turbulence")
+
+        def before(t: int, action: Any) -> Any:
+            # Box2D sums the forces applied before world.Step, so the environment's step keeps its own
+            if wind is not None:
+                body.ApplyForceToCenter((wind[t], 0.0), True)
+            if turbulence is not None:
+                body.ApplyTorque(turbulence[t], True)
+            return action
+
+        return before
+
 
 class BipedalWalkerAdapter(EnvAdapter):
     """BipedalWalker-v3: the hull's initial angle and linear velocity (``hardcore`` is an
@@ -102,7 +141,8 @@ class BipedalWalkerAdapter(EnvAdapter):
     so the joints stay consistent; ``hull_vx`` and ``hull_vy`` (Box2D m/s) are added to the
     velocity of every body. Large angles put legs into the ground, which Box2D resolves with an
     impulse: that is the disturbance the paper's bounds describe. Extras: ``hull_x`` and
-    ``hull_y``, the hull's position in metres (not part of the observation).
+    ``hull_y``, the hull's position in metres (not part of the observation). The disturbance
+    ``hull_push`` is a horizontal force (Box2D newtons) on the hull's centre before every step.
     """
 
     def __init__(self) -> None:
@@ -111,6 +151,9 @@ class BipedalWalkerAdapter(EnvAdapter):
                 "hull_angle": ParameterInfo(0.0, doc="initial hull angle (rad)"),
                 "hull_vx": ParameterInfo(0.0, doc="initial x velocity (m/s)"),
                 "hull_vy": ParameterInfo(0.0, doc="initial y velocity (m/s)"),
+                "hull_push": ParameterInfo(
+                    0.0, doc="horizontal force on the hull, every step (N)", varies=True
+                ),
             },
             channels={"hull_angle": 0, "hull_angular_velocity": 1, "vx": 2, "vy": 3},
         )
@@ -145,6 +188,15 @@ class BipedalWalkerAdapter(EnvAdapter):
             velocity = body.linearVelocity
             body.linearVelocity = (velocity[0] + dvx, velocity[1] + dvy)
             body.awake = True
+
+    def disturb(self, env: gym.Env, schedules: Mapping[str, Sequence[float]]) -> Callable[[int, Any], Any]:
+        hull, push = env.unwrapped.hull, schedules["hull_push"]
+
+        def before(t: int, action: Any) -> Any:
+            hull.ApplyForceToCenter((push[t], 0.0), True)
+            return action
+
+        return before
 
     def extras(self, env: gym.Env) -> dict[str, float]:
         position = env.unwrapped.hull.position
