@@ -10,6 +10,7 @@ import gymnasium as gym
 import numpy as np
 
 from .adapters import EnvAdapter, adapter_for
+from .disturbances import GENERIC, DisturbancePlan, check_signals
 from .errors import EnvironmentFault, RolloutTimeout, SpecError
 from .space import ParameterSpace, Params
 from .trajectory import Trajectory
@@ -46,7 +47,8 @@ class Simulator:
     nothing carries over from an earlier episode. An exception from ``env.reset`` or
     ``env.step``, a NaN or infinite observation or reward, or an episode still running after
     ``timeout`` seconds raises :class:`EnvironmentFault` with the params, seed and step (the
-    earliest fault of the episode).
+    earliest fault of the episode). Disturbances (:mod:`.disturbances`) are applied before every
+    step; a spec without any steps exactly as it would without this feature.
     """
 
     def __init__(
@@ -69,6 +71,7 @@ class Simulator:
         self._adapter: EnvAdapter | None = None
         self._horizon: int | None = None
         self._step: Callable[[Any], tuple] | None = None
+        self._disturbances: DisturbancePlan | None = None
 
     @property
     def env(self) -> gym.Env:
@@ -120,12 +123,20 @@ class Simulator:
         self._adapter = adapter_for(env_id)
         if self._adapter is not None:
             self._adapter.check(self.spec_name, self.space, has_setup=self.setup is not None)
-        elif self.setup is None:
-            raise SpecError(
-                self.spec_name,
-                f"no parameter adapter is registered for environment {env_id!r}, so parameters "
-                f"{list(self.space.names)} cannot be applied: pass setup=... or register an adapter",
-            )
+        else:
+            signals = [p.name for p in self.space.parameters if p.is_signal and p.name not in GENERIC]
+            if signals:
+                raise SpecError(
+                    self.spec_name,
+                    f"signal parameters {signals} need an adapter that applies them during the episode "
+                    f"(setup= runs only at reset); without one, only {sorted(GENERIC)} can be signals",
+                )
+            if self.setup is None and any(n not in GENERIC for n in self.space.names):
+                raise SpecError(
+                    self.spec_name,
+                    f"no parameter adapter is registered for environment {env_id!r}, so parameters "
+                    f"{list(self.space.names)} cannot be applied: pass setup=... or register an adapter",
+                )
         limit = env.spec.max_episode_steps if env.spec is not None else None
         horizon = self.requested_horizon or limit
         if horizon is None:
@@ -134,6 +145,11 @@ class Simulator:
             raise SpecError(self.spec_name, f"horizon must be at least 1, got {horizon}")
         self._horizon = int(horizon)
         self._step = _stepper(env)
+        if DisturbancePlan.needed(self.space, self._adapter):
+            check_signals(self.spec_name, self.space, self.requested_horizon)
+            self._disturbances = DisturbancePlan(
+                self.spec_name, self.space, env, self._adapter, self._horizon
+            )
         return env
 
     def reset(self, params: Params, seed: int) -> np.ndarray:
@@ -168,6 +184,9 @@ class Simulator:
         step_env = self._step
         deadline = None if timeout is None else time.monotonic() + timeout
         obs = self.reset(params, seed)
+        disturbances: dict[str, np.ndarray] = {}
+        if self._disturbances is not None:  # else nothing per step: the loop below is the plain one
+            actor, step_env, disturbances = self._disturbances.bind(env, actor, step_env, params)
         observations = [np.array(obs)]
         actions, rewards = [], []
         record = self._adapter.extras if self._adapter is not None else None
@@ -214,6 +233,7 @@ class Simulator:
             seed=seed,
             extras={k: np.array([e[k] for e in extras]) for k in (extras[0] if extras and extras[0] else {})},
             channels=self.channels,
+            disturbances={k: v[: len(rewards)] for k, v in disturbances.items()},
         )
 
     def _check_nan(self, params: Params, seed: int, observations: np.ndarray, rewards: np.ndarray) -> None:
@@ -246,3 +266,4 @@ class Simulator:
             self._env.close()
             self._env = None
             self._step = None
+            self._disturbances = None
