@@ -42,6 +42,7 @@ _EXPORTS = {
     "replay": "falsify",
     "rollouts_needed": "certify",
     "safety_spec": "spec",
+    "save_normalization": "normalization",
     "SafetySpec": "spec",
     "SafetySpecFailure": "falsify",
     "SearchInterrupted": "falsify",
@@ -81,6 +82,7 @@ __all__ = [
     "replay",
     "rollouts_needed",
     "safety_spec",
+    "save_normalization",
     "SafetySpec",
     "SafetySpecFailure",
     "SearchInterrupted",
@@ -121,6 +123,7 @@ if TYPE_CHECKING:
     from .failure_map import write_failure_map
     from .falsify import SafetySpecFailure, SearchInterrupted, find_counterexamples, replay
     from .logic import Formula, Signal, always, and_, eventually, implies, not_, or_, signal, total_reward
+    from .normalization import save_normalization
     from .policies import load_policy
     from .result import Counterexample, Evaluation, SpecResult
     from .spec import SafetySpec, safety_spec

@@ -28,7 +28,8 @@ class ArchiveLimits:
     """Caps on a policy archive, checked from its directory before reading.
 
     The defaults fit real policies with room to spare: an SB3 zip has 6 members, a ``torch.save``
-    file about 2 per tensor, and the largest member of the example policies is 81 KiB.
+    file one per tensor plus 5, and the largest member of the example policies is 103 KiB
+    (BipedalWalker's optimizer state).
     """
 
     #: Members in the archive (``--policy-max-members``).

@@ -117,7 +117,7 @@ def load_normalization(path: str | Path, *, trust: bool = False) -> ObservationN
             raise PolicyError(
                 f"{shown}: a pickle (SB3's vecnormalize.pkl); loading it runs code stored in it, so it is "
                 "read only with --policy-trust. Or convert it once: "
-                "pytest_policysafety.normalization.save_normalization(VecNormalize.load(...), 'obs.npz')"
+                "pytest_policysafety.save_normalization(VecNormalize.load(path, venv), 'obs.npz')"
             )
         try:
             with path.open("rb") as f:

@@ -448,7 +448,8 @@ def _readable_activation(data: dict[str, Any], default: str) -> str:
 
 def _weights_only(what: str, source: str | io.BytesIO) -> Any:
     """``torch.load(source, weights_only=True)``: tensors and plain containers only, never code
-    (the floor torch>=2.6 is CVE-2025-32434's fix); :class:`PolicyError` for anything else."""
+    (the floor torch>=2.10 has the fixes of CVE-2025-32434 and CVE-2026-24747);
+    :class:`PolicyError` for anything else."""
     import torch
 
     try:

@@ -20,7 +20,10 @@ _PLUGIN = "pytest_policysafety.plugin"
 
 
 def _definitions(item: pytest.Item) -> list[Any]:
-    """The ``safety_policy`` fixture definitions visible to ``item``, the one used last."""
+    """The ``safety_policy`` fixture definitions visible to ``item``, the one used last.
+
+    pytest has no public API for which definition of a fixture an item uses, so this reads the
+    item's ``_fixtureinfo``; without one, none is found and the plugin's own is assumed."""
     info = getattr(item, "_fixtureinfo", None)
     return list(getattr(info, "name2fixturedefs", {}).get(POLICY_FIXTURE, ()))
 

@@ -31,7 +31,7 @@ import time
 import warnings
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
@@ -395,7 +395,7 @@ class CounterexampleStore:
         """
         if result.passed:
             return
-        now = datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
+        now = datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
         if known.still_failing:
             seen, new = {_key(r.entry) for r in known.still_failing}, []
         else:

@@ -11,9 +11,8 @@ import pytest
 import stable_baselines3  # noqa: F401 - imported before pytester runs, which would drop it
 import torch
 
-from pytest_policysafety import PolicyError, load_policy
+from pytest_policysafety import PolicyError, load_policy, save_normalization
 from pytest_policysafety.archives import MIB, ArchiveLimits
-from pytest_policysafety.normalization import save_normalization
 
 
 def observations_of(space, n, seed=0):
