@@ -44,10 +44,15 @@ def bomb(out: Path, mib: int) -> Path:
     source = ROOT / "example_project" / "policies" / "cartpole.zip"
     with zipfile.ZipFile(source) as archive:
         members = {info.filename: archive.read(info) for info in archive.infolist()}
-    members["data"] = b" " * (mib << 20)
+    chunk = b" " * (1 << 20)  # written a MiB at a time: the children inherit this process's peak RSS
     with zipfile.ZipFile(out, "w", zipfile.ZIP_DEFLATED) as archive:
         for name, data in members.items():
-            archive.writestr(name, data)
+            if name != "data":
+                archive.writestr(name, data)
+                continue
+            with archive.open(zipfile.ZipInfo(name), "w", force_zip64=True) as member:
+                for _ in range(mib):
+                    member.write(chunk)
     return out
 
 

@@ -123,8 +123,7 @@ def _workers(config: pytest.Config) -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
-#: ``--policy-activation`` names; kept in step with ``policies.ACTIVATION_NAMES`` (a test checks),
-#: here so that reading options imports neither numpy nor gymnasium.
+#: ``--policy-activation`` names -> the activation's name in ``load_policy`` (torch's class name).
 ACTIVATIONS = {
     "tanh": "Tanh",
     "relu": "ReLU",

@@ -68,16 +68,6 @@ _ACTIVATIONS: dict[str, Callable[[np.ndarray], np.ndarray]] = {
     "Identity": lambda h: h,
 }
 
-#: ``--policy-activation`` names (torch's, lower case) -> the activation.
-ACTIVATION_NAMES = {
-    "tanh": "Tanh",
-    "relu": "ReLU",
-    "elu": "ELU",
-    "leaky_relu": "LeakyReLU",
-    "sigmoid": "Sigmoid",
-    "identity": "Identity",
-}
-
 
 def _flat_dim(space: gym.Space) -> int:
     return int(np.prod(space.shape)) if space.shape else 1
@@ -690,7 +680,7 @@ def load_policy(
     """Load a policy file; without ``trust``, no code stored in the file (or in
     ``normalization``) runs.
 
-    ``prefix`` and ``activation`` (a name of ``ACTIVATION_NAMES``' values, such as ``"Tanh"``)
+    ``prefix`` and ``activation`` (torch's class name: ``"Tanh"``, ``"ReLU"``, ...)
     describe a ``torch.save(state_dict)`` or ``.safetensors`` MLP; ``normalization`` is a file of
     observation statistics (:func:`~.normalization.load_normalization`); ``limits`` cap every
     zip read without trust. Raises :class:`PolicyError` for a missing, empty, truncated, pickled,

@@ -11,6 +11,7 @@ import matplotlib.figure  # noqa: F401 - classes of a second import fail the fir
 import pytest
 import sklearn.gaussian_process  # noqa: F401
 import torch  # noqa: F401
+import torch._dynamo  # noqa: F401 - imported by the first optimizer (SB3's load, refinement); twice fails
 
 import pytest_policysafety
 

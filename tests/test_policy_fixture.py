@@ -217,3 +217,33 @@ def test_archive_limits_and_normalisation_options(specs, cartpole_policy_path, t
     result.stdout.fnmatch_lines(
         ["*obs.json: observation statistics of size 3, the environment's observation space is Box*"]
     )
+
+
+def test_refine_skips_a_policy_from_the_fixture_and_formats_it_cannot_rebuild(
+    specs, cartpole_policy_path, tmp_path
+):
+    path = tmp_path / "agent.pt"
+    torch.save(
+        torch.nn.Sequential(torch.nn.Linear(4, 8), torch.nn.Tanh(), torch.nn.Linear(8, 2)).state_dict(), path
+    )
+    result = specs.runpytest(
+        f"--policy={path}", "--refine", "--safety-report=r.json", "--safety-store=none", "-k", "heavy"
+    )
+    refinement = json.loads((specs.path / "r.json").read_text())["refinement"]
+    assert refinement["output"] is None and refinement["message"].endswith("is read as state_dict")
+    specs.makeconftest(CALLABLE_CONFTEST)
+    result = specs.runpytest(
+        f"--policy={cartpole_policy_path}",
+        "--refine",
+        "--safety-report=r.json",
+        "--safety-store=none",
+        "-k",
+        "heavy",
+    )
+    result.assert_outcomes(failed=1)
+    refinement = json.loads((specs.path / "r.json").read_text())["refinement"]
+    assert refinement["output"] is None
+    assert (
+        refinement["message"]
+        == "refinement skipped: the specs ran the policy of the fixture conftest.py::safety_policy, not a file"
+    )

@@ -119,6 +119,13 @@ def test_a2c_relu_activation_is_read_from_the_readable_json(a2c_zip):
     assert load_policy(a2c_zip).activation == "ReLU"
 
 
+def test_every_activation_option_names_an_activation_the_loader_has():
+    from pytest_policysafety.options import ACTIVATIONS
+    from pytest_policysafety.policies import _ACTIVATIONS
+
+    assert set(ACTIVATIONS.values()) == set(_ACTIVATIONS)
+
+
 class CleanRLAgent(torch.nn.Module):
     """CleanRL's ppo.py agent: a critic and an actor, no forward."""
 
