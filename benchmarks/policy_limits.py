@@ -50,7 +50,9 @@ def bomb(out: Path, mib: int) -> Path:
             if name != "data":
                 archive.writestr(name, data)
                 continue
-            with archive.open(zipfile.ZipInfo(name), "w", force_zip64=True) as member:
+            info = zipfile.ZipInfo(name)
+            info.compress_type = zipfile.ZIP_DEFLATED
+            with archive.open(info, "w", force_zip64=True) as member:
                 for _ in range(mib):
                     member.write(chunk)
     return out

@@ -9,7 +9,8 @@ from the test's node id, not from the spec's body, so entries survive editing th
 Each file is ``{"format": 1, "nodeid", "spec", "counterexamples": [entry, ...]}``, pretty-printed
 with sorted keys, entries in the order they were first found. An entry is one failing rollout:
 ``params``, ``episode_seed``, ``robustness`` and ``saddle_step`` as found, ``kind`` (``distinct``
-or ``shrunk``), ``found_by`` (search and seed), ``policy`` (file name and sha256), the spec's
+or ``shrunk``), ``found_by`` (search and seed), ``policy`` (file name and sha256, or
+``{"fixture": "<file>::safety_policy"}`` for a policy given in code), the spec's
 ``bounds`` at the time, ``first_seen`` and ``last_seen`` (UTC). Entries with the same params and
 episode seed are one entry.
 
