@@ -44,6 +44,7 @@ _EXPORTS = {
     "replay": "falsify",
     "rollouts_needed": "certify",
     "safety_spec": "spec",
+    "save_normalization": "normalization",
     "SafetySpec": "spec",
     "SafetySpecFailure": "falsify",
     "SearchInterrupted": "falsify",
@@ -87,6 +88,7 @@ __all__ = [
     "replay",
     "rollouts_needed",
     "safety_spec",
+    "save_normalization",
     "SafetySpec",
     "SafetySpecFailure",
     "SearchInterrupted",
@@ -142,6 +144,7 @@ if TYPE_CHECKING:
         total_reward,
         until,
     )
+    from .normalization import save_normalization
     from .policies import load_policy
     from .result import Counterexample, Evaluation, SpecResult
     from .spec import SafetySpec, safety_spec

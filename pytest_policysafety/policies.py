@@ -68,16 +68,6 @@ _ACTIVATIONS: dict[str, Callable[[np.ndarray], np.ndarray]] = {
     "Identity": lambda h: h,
 }
 
-#: ``--policy-activation`` names (torch's, lower case) -> the activation.
-ACTIVATION_NAMES = {
-    "tanh": "Tanh",
-    "relu": "ReLU",
-    "elu": "ELU",
-    "leaky_relu": "LeakyReLU",
-    "sigmoid": "Sigmoid",
-    "identity": "Identity",
-}
-
 
 def _flat_dim(space: gym.Space) -> int:
     return int(np.prod(space.shape)) if space.shape else 1
@@ -448,7 +438,8 @@ def _readable_activation(data: dict[str, Any], default: str) -> str:
 
 def _weights_only(what: str, source: str | io.BytesIO) -> Any:
     """``torch.load(source, weights_only=True)``: tensors and plain containers only, never code
-    (the floor torch>=2.6 is CVE-2025-32434's fix); :class:`PolicyError` for anything else."""
+    (the floor torch>=2.10 has the fixes of CVE-2025-32434 and CVE-2026-24747);
+    :class:`PolicyError` for anything else."""
     import torch
 
     try:
@@ -689,7 +680,7 @@ def load_policy(
     """Load a policy file; without ``trust``, no code stored in the file (or in
     ``normalization``) runs.
 
-    ``prefix`` and ``activation`` (a name of ``ACTIVATION_NAMES``' values, such as ``"Tanh"``)
+    ``prefix`` and ``activation`` (torch's class name: ``"Tanh"``, ``"ReLU"``, ...)
     describe a ``torch.save(state_dict)`` or ``.safetensors`` MLP; ``normalization`` is a file of
     observation statistics (:func:`~.normalization.load_normalization`); ``limits`` cap every
     zip read without trust. Raises :class:`PolicyError` for a missing, empty, truncated, pickled,

@@ -9,7 +9,8 @@ from the test's node id, not from the spec's body, so entries survive editing th
 Each file is ``{"format": 1, "nodeid", "spec", "counterexamples": [entry, ...]}``, pretty-printed
 with sorted keys, entries in the order they were first found. An entry is one failing rollout:
 ``params``, ``episode_seed``, ``robustness`` and ``saddle_step`` as found, ``kind`` (``distinct``
-or ``shrunk``), ``found_by`` (search and seed), ``policy`` (file name and sha256), the spec's
+or ``shrunk``), ``found_by`` (search and seed), ``policy`` (file name and sha256, or
+``{"fixture": "<file>::safety_policy"}`` for a policy given in code), the spec's
 ``bounds`` at the time and ``first_seen`` (UTC; files written by earlier versions also hold
 a ``last_seen``, kept as it was). Entries with the same params and episode seed are one entry. A run
 that adds nothing writes nothing: replaying the store leaves it byte for byte unchanged.
@@ -32,7 +33,7 @@ import time
 import warnings
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
@@ -461,7 +462,7 @@ class CounterexampleStore:
         """
         if result.passed or known.findings:  # still-failing and faulting replays are stored already
             return
-        now = datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
+        now = datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
         found = [(c, "distinct") for c in result.counterexamples]
         if result.shrunk is not None:
             found.append((result.shrunk, "shrunk"))

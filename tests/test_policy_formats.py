@@ -11,9 +11,8 @@ import pytest
 import stable_baselines3  # noqa: F401 - imported before pytester runs, which would drop it
 import torch
 
-from pytest_policysafety import PolicyError, load_policy
+from pytest_policysafety import PolicyError, load_policy, save_normalization
 from pytest_policysafety.archives import MIB, ArchiveLimits
-from pytest_policysafety.normalization import save_normalization
 
 
 def observations_of(space, n, seed=0):
@@ -118,6 +117,13 @@ def test_sb3_zips_load_without_trust_and_act_as_sb3_predicts(request, fixture, a
 
 def test_a2c_relu_activation_is_read_from_the_readable_json(a2c_zip):
     assert load_policy(a2c_zip).activation == "ReLU"
+
+
+def test_every_activation_option_names_an_activation_the_loader_has():
+    from pytest_policysafety.options import ACTIVATIONS
+    from pytest_policysafety.policies import _ACTIVATIONS
+
+    assert set(ACTIVATIONS.values()) == set(_ACTIVATIONS)
 
 
 class CleanRLAgent(torch.nn.Module):
