@@ -47,10 +47,11 @@ class SearchInterrupted(KeyboardInterrupt):
 
     __module__ = "pytest_policysafety"
 
-    def __init__(self, result: SpecResult) -> None:
+    def __init__(self, result: SpecResult, reason: str = "") -> None:
+        by = f" by {reason}" if reason else ""  # "SIGTERM"; plain Ctrl-C gives no reason
         during = "" if result.phase == "search" else f" during {result.phase}"
         super().__init__(
-            f"search of {result.spec!r} interrupted{during} after {len(result.evaluations)} rollouts"
+            f"search of {result.spec!r} interrupted{by}{during} after {len(result.evaluations)} rollouts"
         )
         self.result = result
 
@@ -134,10 +135,10 @@ def find_counterexamples(
         )
         try:
             _search(spec, rollouts, result, search, batch, fixtures, progress, certify, confidence)
-        except KeyboardInterrupt:  # leaving the block terminates the workers, without waiting
+        except KeyboardInterrupt as interrupt:  # leaving the block terminates the workers, without waiting
             result.interrupted = True
             result.worker_faults = rollouts.faults
-            raise SearchInterrupted(result) from None
+            raise SearchInterrupted(result, str(interrupt)) from None
         result.worker_faults = rollouts.faults
     return result
 

@@ -75,7 +75,7 @@ def run_spec_test(
         except ReplayInterrupted as interrupt:
             known = interrupt.known
             partial = known.as_result(spec, search=options.search, seed=seed, budget=budget, fixtures=None)
-            raise SearchInterrupted(partial) from None
+            raise SearchInterrupted(partial, interrupt.reason) from None
     except SearchInterrupted as interrupt:  # keep what was found, then let pytest stop
         if store is not None and known is not None:
             store.record(known, interrupt.result, spec, options.policy)

@@ -60,11 +60,12 @@ _UNSAFE = re.compile(r"[^A-Za-z0-9_.-]")
 class ReplayInterrupted(KeyboardInterrupt):
     """Ctrl-C (or SIGTERM) during store replay; ``known`` holds the replays done before it."""
 
-    def __init__(self, known: KnownCounterexamples) -> None:
+    def __init__(self, known: KnownCounterexamples, reason: str = "") -> None:
         super().__init__(
             f"store replay of {known.shown_path} interrupted after {len(known.replayed)} entries"
         )
         self.known = known
+        self.reason = reason  # "SIGTERM", or "" for Ctrl-C
 
 
 class StoreWarning(UserWarning):
@@ -431,10 +432,10 @@ class CounterexampleStore:
                     continue
                 robustness = spec.robustness(trajectory, fixtures)
                 known.replayed.append(Replayed(entry, trajectory, robustness, time.perf_counter() - started))
-        except KeyboardInterrupt:
+        except KeyboardInterrupt as interrupt:
             known.interrupted = True
             known.replay_s = time.perf_counter() - started
-            raise ReplayInterrupted(known) from None
+            raise ReplayInterrupted(known, str(interrupt)) from None
         finally:
             simulator.close()
         known.replay_s = time.perf_counter() - started

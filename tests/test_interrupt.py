@@ -1,8 +1,16 @@
-"""Ctrl-C during a search keeps every counterexample found so far."""
+"""Ctrl-C and SIGTERM at any phase keep every counterexample found so far."""
 
 from __future__ import annotations
 
 import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import psutil
+import pytest
 
 SPEC = """
 import os
@@ -49,3 +57,288 @@ def test_ctrl_c_keeps_what_the_search_found_in_the_report(pytester, cartpole_pol
         (pytester.path / ".policysafety" / "test_specs" / "test_interrupted.json").read_text()
     )
     assert len(stored["counterexamples"]) == len(spec["counterexamples"])  # the store has them too
+
+
+# Ctrl-C and SIGTERM at every phase, in real subprocesses: the run stops, the report and the store
+# keep what was found (marked interrupted), and no process it started survives it.
+
+ENV_SPECS = """
+import os
+import signal
+import time
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+from pytest_policysafety import safety_spec
+
+BOUNDS = {"masspole": (0.05, 0.25), "length": (0.4, 0.75)}
+
+
+class Signals(gym.Wrapper):
+    # CartPole that, at its ``at``-th reset (counted per instance), touches the file MARKER and
+    # sends ``sig`` to this process (or its parent, a rollout worker's pytest process), or
+    # (``hang``) never returns from that reset.
+    def __init__(self, at, sig=None, hang=False, parent=False):
+        super().__init__(gym.make("CartPole-v1"))
+        self.at, self.sig, self.hang, self.parent, self.resets = at, sig, hang, parent, 0
+
+    def reset(self, **kwargs):
+        self.resets += 1
+        if self.resets == self.at:
+            Path(os.environ["MARKER"]).touch()
+            if self.sig is not None:
+                os.kill(os.getppid() if self.parent else os.getpid(), self.sig)
+            while self.hang:
+                time.sleep(1)
+        return self.env.reset(**kwargs)
+
+
+def upright(trajectory):
+    return 0.1 - np.abs(trajectory.signal("theta")).max()
+"""
+
+
+def _start(pytester, *args, env=None):
+    """pytest in a new session (process group), with MARKER set; returns the Popen."""
+    environ = {**os.environ, "MARKER": str(pytester.path / "marker"), **(env or {})}
+    return subprocess.Popen(
+        [sys.executable, "-m", "pytest", "-p", "no:cacheprovider", *args],
+        cwd=pytester.path,
+        env=environ,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        start_new_session=True,
+    )
+
+
+def _wait_for(path, process, seconds=240):
+    deadline = time.monotonic() + seconds
+    while not path.exists():
+        assert process.poll() is None, process.communicate()[0]
+        assert time.monotonic() < deadline, "the run never reached the point to interrupt"
+        time.sleep(0.1)
+
+
+def _descendants(pid):
+    try:
+        return psutil.Process(pid).children(recursive=True)
+    except psutil.NoSuchProcess:
+        return []
+
+
+def _finish(process, children, seconds=60):
+    """Wait for ``process`` to exit (a hang fails the test), then check none of ``children`` is
+    alive. Returns (exit status, output)."""
+    out, _ = process.communicate(timeout=seconds)
+    gone, alive = psutil.wait_procs(children, timeout=5)
+    assert not alive, f"processes left behind: {alive}\n{out}"
+    return process.returncode, out
+
+
+def _record(report, name):
+    specs = {s["nodeid"].split("::")[-1]: s for s in json.loads(report.read_text())["specs"]}
+    return specs[name]
+
+
+def test_ctrl_c_while_shrinking_keeps_the_search_and_the_best_shrunk_point(
+    pytester, cartpole_policy_path, tmp_path
+):
+    budget = 16
+    pytester.makepyfile(
+        test_specs=ENV_SPECS
+        + f"""
+@safety_spec(env=lambda: Signals(at={budget + 3}, sig=signal.SIGINT), bounds=BOUNDS, budget={budget},
+             horizon=200, nominal={{"masspole": 0.1, "length": 0.5}})
+def test_shrinking(trajectory):
+    return upright(trajectory)
+"""
+    )
+    report = tmp_path / "report.json"
+    process = _start(
+        pytester, f"--policy={cartpole_policy_path}", f"--safety-report={report}", "--safety-workers=1"
+    )
+    status, out = _finish(process, [], seconds=240)
+    assert status == 2, out
+    assert (
+        "SearchInterrupted: search of 'test_shrinking' interrupted during shrinking after 16 rollouts" in out
+    )
+    record = _record(report, "test_shrinking")
+    assert record["interrupted"] is True and record["interrupted_phase"] == "shrinking"
+    assert record["evaluations"] == budget and record["counterexamples"]
+    assert record["shrunk"] is None or min(record["shrunk"]["robustness"].values()) < 0
+    stored = json.loads((pytester.path / ".policysafety" / "test_specs" / "test_shrinking.json").read_text())
+    assert len(stored["counterexamples"]) >= len(record["counterexamples"])
+
+
+def _touch_after(calls):
+    """A spec body line: touch MARKER after this many calls of the spec."""
+    return f"""
+    calls.append(1)
+    if len(calls) == {calls}:
+        Path(os.environ["MARKER"]).touch()
+"""
+
+
+def test_sigterm_during_a_search_with_workers_writes_report_and_store_and_leaves_no_worker(
+    pytester, cartpole_policy_path, tmp_path
+):
+    pytester.makepyfile(
+        test_specs=ENV_SPECS
+        + """
+calls = []
+
+@safety_spec(env="CartPole-v1", bounds=BOUNDS, budget=400, horizon=200)
+def test_long_search(trajectory):"""
+        + _touch_after(24)
+        + """
+    return upright(trajectory)
+"""
+    )
+    report = tmp_path / "report.json"
+    process = _start(
+        pytester, f"--policy={cartpole_policy_path}", f"--safety-report={report}", "--safety-workers=2"
+    )
+    _wait_for(pytester.path / "marker", process)
+    children = _descendants(process.pid)
+    assert len(children) >= 2  # the rollout workers
+    process.send_signal(signal.SIGTERM)
+    status, out = _finish(process, children)
+    assert status == 2, out  # pytest's "interrupted", not a silent 0
+    assert "SearchInterrupted: search of 'test_long_search' interrupted by SIGTERM after" in out
+    record = _record(report, "test_long_search")
+    assert record["interrupted"] is True and record["interrupted_phase"] == "search"
+    assert 24 <= record["evaluations"] < 400 and record["failing_evaluations"] > 0
+    stored = json.loads(
+        (pytester.path / ".policysafety" / "test_specs" / "test_long_search.json").read_text()
+    )
+    assert len(stored["counterexamples"]) == len(record["counterexamples"])
+
+
+def test_ctrl_c_with_a_rollout_hung_in_a_worker_stops_at_once_and_kills_the_workers(
+    pytester, cartpole_policy_path, tmp_path
+):
+    pytester.makepyfile(
+        test_specs=ENV_SPECS
+        + """
+@safety_spec(env=lambda: Signals(at=6, hang=True), bounds=BOUNDS, budget=200, horizon=200,
+             nominal={"masspole": 0.1, "length": 0.5})
+def test_hangs(trajectory):
+    return upright(trajectory)
+"""
+    )
+    report = tmp_path / "report.json"
+    process = _start(
+        pytester,
+        f"--policy={cartpole_policy_path}",
+        f"--safety-report={report}",
+        "--safety-workers=2",
+        "--safety-rollout-timeout=0",  # nothing but the interrupt stops it
+    )
+    _wait_for(pytester.path / "marker", process)
+    time.sleep(1.0)  # the parent is now waiting for the hung rollout
+    children = _descendants(process.pid)
+    os.killpg(process.pid, signal.SIGINT)  # Ctrl-C in a terminal signals the whole group
+    status, out = _finish(process, children, seconds=30)
+    assert status == 2, out
+    record = _record(report, "test_hangs")
+    assert record["interrupted"] is True and record["evaluations"] >= 4
+
+
+def test_sigterm_during_certification_keeps_the_search(pytester, cartpole_policy_path, tmp_path):
+    pytester.makepyfile(
+        test_specs=ENV_SPECS
+        + """
+@safety_spec(env=lambda: Signals(at=9, sig=signal.SIGTERM), bounds={"masspole": (0.09, 0.11)}, budget=6,
+             horizon=50, nominal={"masspole": 0.1})
+def test_certified(trajectory):
+    return 1.0
+"""
+    )
+    report = tmp_path / "report.json"
+    process = _start(
+        pytester,
+        f"--policy={cartpole_policy_path}",
+        f"--safety-report={report}",
+        "--safety-workers=1",
+        "--safety-certify=0.05",
+    )
+    status, out = _finish(process, [], seconds=240)
+    assert status == 2, out
+    assert "interrupted by SIGTERM during certification after 6 rollouts" in out
+    record = _record(report, "test_certified")
+    assert record["interrupted_phase"] == "certification" and record["evaluations"] == 6
+
+
+def test_ctrl_c_during_store_replay_keeps_the_store_and_reports_the_replays(
+    pytester, cartpole_policy_path, tmp_path
+):
+    pytester.makepyfile(
+        test_specs=ENV_SPECS
+        + """
+@safety_spec(env=lambda: Signals(at=2, sig=signal.SIGINT), bounds=BOUNDS, budget=6, horizon=50,
+             nominal={"masspole": 0.1, "length": 0.5})
+def test_replayed(trajectory):
+    return 1.0
+"""
+    )
+    stored = pytester.path / ".policysafety" / "test_specs" / "test_replayed.json"
+    stored.parent.mkdir(parents=True)
+    entries = [{"params": {"masspole": 0.1, "length": 0.5 + i / 100}, "episode_seed": i} for i in range(3)]
+    text = json.dumps({"format": 1, "counterexamples": entries})
+    stored.write_text(text)
+    report = tmp_path / "report.json"
+    process = _start(
+        pytester, f"--policy={cartpole_policy_path}", f"--safety-report={report}", "--safety-workers=1"
+    )
+    status, out = _finish(process, [], seconds=240)
+    assert status == 2, out
+    assert "interrupted during store replay after 1 rollouts" in out
+    record = _record(report, "test_replayed")
+    assert record["interrupted_phase"] == "store replay" and record["evaluations"] == 1
+    assert stored.read_text() == text  # untouched: nothing new was found
+
+
+XDIST_SPECS = """
+calls = []
+
+@safety_spec(env="CartPole-v1", bounds=BOUNDS, budget=400, horizon=200)
+def test_first(trajectory):
+    if len(calls) == 20:
+        Path(os.environ["MARKER"] + "-first").touch()
+    calls.append(1)
+    return upright(trajectory)
+
+@safety_spec(env="CartPole-v1", bounds=BOUNDS, budget=400, horizon=200, seed=1)
+def test_second(trajectory):
+    if len(calls) == 20:
+        Path(os.environ["MARKER"] + "-second").touch()
+    calls.append(1)
+    return upright(trajectory)
+"""
+
+
+@pytest.mark.parametrize("how", ["ctrl-c to the group", "sigterm to the controller"])
+def test_interrupting_pytest_n_2_reports_what_each_worker_found(
+    pytester, cartpole_policy_path, tmp_path, how
+):
+    pytest.importorskip("xdist")
+    pytester.makepyfile(test_specs=ENV_SPECS + XDIST_SPECS)
+    report = tmp_path / "report.json"
+    process = _start(pytester, f"--policy={cartpole_policy_path}", f"--safety-report={report}", "-n", "2")
+    for name in ("first", "second"):
+        _wait_for(pytester.path / f"marker-{name}", process)
+    children = _descendants(process.pid)
+    if how == "ctrl-c to the group":
+        os.killpg(process.pid, signal.SIGINT)
+    else:
+        process.send_signal(signal.SIGTERM)
+    status, out = _finish(process, children)
+    assert status == 2, out
+    records = {r["nodeid"].split("::")[-1]: r for r in json.loads(report.read_text())["specs"]}
+    assert set(records) == {"test_first", "test_second"}, out
+    for record in records.values():
+        assert record["interrupted"] is True and 20 <= record["evaluations"] < 400
+    for name in records:
+        assert (pytester.path / ".policysafety" / "test_specs" / f"{name}.json").exists()
