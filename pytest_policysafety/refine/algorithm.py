@@ -37,6 +37,8 @@ class RefineSettings:
     starts_per_failure: corrected rollouts per failure, from evenly spaced pre-saddle states.
     paired_rollouts, nominal_rollouts: rollouts for the variation distance and the reward.
     workers: processes for the re-checks' rollouts (results do not depend on it).
+    rollout_timeout: seconds one re-check rollout may take (None: no limit); a slower one is a
+        fault of that re-check, as in any search.
     """
 
     beta: float = 10.0
@@ -53,6 +55,7 @@ class RefineSettings:
     nominal_rollouts: int = 10
     seed: int = 0
     workers: int = 1
+    rollout_timeout: float | None = None
 
 
 @dataclass(frozen=True)
@@ -311,6 +314,7 @@ def refine_until_safe(
                 fixtures=run.fixtures,
                 episode_seed=run.seed,
                 workers=settings.workers,
+                rollout_timeout=settings.rollout_timeout,
             )
             distance = paired_distance(
                 run.spec, original, refined.policy, run.result.failures, settings.paired_rollouts, 0

@@ -40,6 +40,7 @@ def refine_session(session: pytest.Session, options: Options) -> dict[str, Any] 
         learning_rate=options.refine_lr,
         epochs=options.refine_epochs,
         workers=options.workers,
+        rollout_timeout=options.rollout_timeout,
     )
     section: dict[str, Any] = {
         "input": options.policy,
