@@ -77,18 +77,17 @@ BOUNDS = {"masspole": (0.05, 0.25), "length": (0.4, 0.75)}
 
 class Signals(gym.Wrapper):
     # CartPole that, at its ``at``-th reset (counted per instance), touches the file MARKER and
-    # sends ``sig`` to this process (or its parent, a rollout worker's pytest process), or
-    # (``hang``) never returns from that reset.
-    def __init__(self, at, sig=None, hang=False, parent=False):
+    # sends ``sig`` to its own process, or (``hang``) never returns from that reset.
+    def __init__(self, at, sig=None, hang=False):
         super().__init__(gym.make("CartPole-v1"))
-        self.at, self.sig, self.hang, self.parent, self.resets = at, sig, hang, parent, 0
+        self.at, self.sig, self.hang, self.resets = at, sig, hang, 0
 
     def reset(self, **kwargs):
         self.resets += 1
         if self.resets == self.at:
             Path(os.environ["MARKER"]).touch()
             if self.sig is not None:
-                os.kill(os.getppid() if self.parent else os.getpid(), self.sig)
+                os.kill(os.getpid(), self.sig)
             while self.hang:
                 time.sleep(1)
         return self.env.reset(**kwargs)

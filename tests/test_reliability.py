@@ -372,6 +372,7 @@ def test_an_environment_fault_stops_the_search_and_keeps_every_rollout_before_it
         ("nan-then-raise", 12, "observation 12 contains NaN: [nan, nan, nan, nan]"),  # the earliest fault
     ],
 )
+@pytest.mark.filterwarnings("ignore:invalid value encountered:RuntimeWarning")  # the policy acting on inf
 def test_nan_observations_rewards_and_reset_errors_are_faults_at_the_step_they_happen(
     cartpole_policy, mode, step, problem
 ):
