@@ -62,3 +62,14 @@ def test_the_ci_recipe_is_a_workflow_that_gates_uploads_and_refines():
 
     refined = next(s for s in refine["steps"] if s.get("uses", "").startswith("actions/upload-artifact"))
     assert str(default_output("candidate.zip")) in refined["with"]["path"].split()
+
+
+def test_the_readme_s_first_run_installs_only_the_package_and_its_test_command_is_the_ci_s():
+    blocks = re.findall(r"```bash\n(.*?)\n```", (ROOT / "README.md").read_text(), re.S)
+    main = next(b for b in blocks if "--policy=example_project/policies/cartpole.zip" in b)
+    assert ".venv/bin/pip install torch==2.13.0 -e . &&" in main and "[dev]" not in main
+    test = next(b for b in blocks if b.endswith(".venv/bin/python -m pytest -q"))
+    ci = (ROOT / ".ci" / "run").read_text()
+    install = re.search(r"\.venv/bin/pip install (?:-q )?(.*)", ci).group(1)
+    assert f".venv/bin/pip install {install} && .venv/bin/python -m pytest -q" in test
+    assert install == "torch==2.13.0 -e '.[dev]'"
