@@ -417,6 +417,80 @@ def empty_window(phi: Formula, steps: int) -> str | None:
     return visit(phi, 0)
 
 
+def _at(phi: Formula, trajectory: Trajectory, t: int) -> str:
+    """The values at step ``t`` of the signals ``phi`` compares (and the bound, for a predicate)."""
+    values = ", ".join(f"{s} = {s.values(trajectory)[t]:.6g}" for s in phi.signals())
+    return f"{values} (needs {phi})" if isinstance(phi, Predicate) else values
+
+
+def explain(phi: Formula, trajectory: Trajectory) -> tuple[str, bool]:
+    """Where and how ``phi`` is violated on ``trajectory``, in words with the signals' values, and
+    whether the spec's saddle step (its first violated prefix) means something for it: True for
+    safety properties (``always``), False for goals (``eventually``, ``until``) and for predicates
+    read once at step 0 (a return threshold), whose sentence says instead what the step means."""
+    steps = len(trajectory)
+    if isinstance(phi, Junction) and phi.conjunction:
+        parts = [explain(f, trajectory) for f in phi.operands if f.robustness(trajectory) < 0]
+        return "; ".join(text for text, _ in parts), any(saddle for _, saddle in parts)
+    if isinstance(phi, Predicate):
+        values = phi.signal.values(trajectory)
+        if np.all(values == values[0]):  # a property of the episode, as the return is
+            name = "return" if str(phi.signal) == "total_reward" else str(phi.signal)
+            running = np.array([phi.robustness(trajectory.prefix(t)) for t in range(steps + 1)])
+            ended = f"{name} = {values[0]:.6g} after {steps} steps (needs {phi})"
+            if running[0] < 0:
+                return f"{ended}; the running {name} satisfied it at no step 0-{steps}", False
+            crossed = int(np.argmax(running < 0))
+            return f"the running {name} crossed {phi.threshold:g} at step {crossed}: {ended}", False
+        return (
+            f"{_at(phi, trajectory, 0)} at step 0 (a predicate outside always and eventually reads "
+            "step 0 only)",
+            False,
+        )
+    if isinstance(phi, (Temporal, Until)):
+        a, b = phi.window if phi.window is not None else (0, steps)
+        low, high = a, min(b, steps)
+        span = f"steps {low}-{high}" + (
+            f" (the window {phi.window} clipped to the episode)"
+            if phi.window is not None and b > steps
+            else ""
+        )
+    if isinstance(phi, Temporal):
+        rho = phi.operand.series(trajectory)[low : high + 1]
+        if phi.universal:
+            first, worst = low + int(np.argmax(rho < 0)), low + int(np.argmin(rho))
+            text = f"{phi.operand} first fails at step {first}: {_at(phi.operand, trajectory, first)}"
+            if worst != first:
+                text += f"; worst at step {worst}: {_at(phi.operand, trajectory, worst)}"
+            return text, True
+        best = low + int(np.argmax(rho))
+        return (
+            f"{phi.operand} never holds within {span}; closest at step {best}: "
+            f"{_at(phi.operand, trajectory, best)}",
+            False,
+        )
+    if isinstance(phi, Until):
+        goal = phi.goal.series(trajectory)[low : high + 1]
+        if np.all(goal < 0):
+            best = low + int(np.argmax(goal))
+            return (
+                f"{phi.goal} never holds within {span}; closest at step {best}: "
+                f"{_at(phi.goal, trajectory, best)}",
+                False,
+            )
+        reached = low + int(np.argmax(goal >= 0))
+        hold = phi.hold.series(trajectory)[:reached]  # phi must hold on every step before psi
+        if not np.any(hold < 0):
+            return f"{phi} is violated at step 0", False
+        failed = int(np.argmax(hold < 0))
+        return (
+            f"{phi.hold} fails at step {failed}, before {phi.goal} holds (from step {reached}): "
+            f"{_at(phi.hold, trajectory, failed)}",
+            False,
+        )
+    return f"{phi} is violated at step 0: {_at(phi, trajectory, 0)}", True
+
+
 __all__ = [
     "Formula",
     "Signal",
@@ -424,6 +498,7 @@ __all__ = [
     "and_",
     "empty_window",
     "eventually",
+    "explain",
     "implies",
     "not_",
     "or_",

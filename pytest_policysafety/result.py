@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
@@ -166,7 +167,12 @@ def _format_robustness(robustness: dict[str, float]) -> str:
     return ", ".join(f"{k}={v:.6g}" + (" (violated)" if v < 0 else "") for k, v in robustness.items())
 
 
-def _describe(c: Counterexample) -> list[str]:
+#: Lines explaining a counterexample's violation, and whether to keep its saddle step line.
+Explain = Callable[[Counterexample], tuple[list[str], bool]]
+
+
+def _describe(c: Counterexample, explain: Explain | None = None) -> list[str]:
+    lines, keep_saddle = explain(c) if explain is not None else ([], True)
     saddle = (
         f"saddle step: {c.saddle_step} of {len(c.trajectory)} steps "
         "(first step at which the spec is violated)"
@@ -176,7 +182,8 @@ def _describe(c: Counterexample) -> list[str]:
     return [
         f"    params = {format_params(c.params)}",
         f"    robustness: {_format_robustness(c.robustness)}",
-        f"    {saddle}",
+        *(f"    {line}" for line in lines),
+        *([f"    {saddle}"] if keep_saddle else []),
     ]
 
 
@@ -208,8 +215,9 @@ def _failing(result: SpecResult) -> str:
     return text
 
 
-def failure_notes(result: SpecResult, reproduce: str | None) -> list[str]:
-    """Exception notes for a failed spec: shrunk and most severe counterexamples, counts, seed."""
+def failure_notes(result: SpecResult, reproduce: str | None, explain: Explain | None = None) -> list[str]:
+    """Exception notes for a failed spec: shrunk and most severe counterexamples, counts, seed.
+    ``explain`` adds lines on how each counterexample fails (:meth:`SafetySpec.explain`)."""
     notes: list[str] = []
     if result.fault is not None:
         cause = result.fault.__cause__
@@ -222,7 +230,7 @@ def failure_notes(result: SpecResult, reproduce: str | None) -> list[str]:
     if result.shrunk is not None:
         notes.append(
             f"Shrunk counterexample ({result.shrink_tries} shrinking rollouts):\n"
-            + "\n".join(_describe(result.shrunk))
+            + "\n".join(_describe(result.shrunk, explain))
         )
     severe = result.most_severe
     if severe is not None:
@@ -231,7 +239,7 @@ def failure_notes(result: SpecResult, reproduce: str | None) -> list[str]:
             if severe.certification is not None and result.certificate is not None
             else f"rollout {severe.evaluation} of {len(result.evaluations)}"
         )
-        notes.append(f"Most severe counterexample ({where}):\n" + "\n".join(_describe(severe)))
+        notes.append(f"Most severe counterexample ({where}):\n" + "\n".join(_describe(severe, explain)))
     first = result.first_failure_at
     notes.append(
         f"{_failing(result)} ({result.search} search, seed {result.seed}), "

@@ -18,7 +18,7 @@ import numpy as np
 
 from .adapters import adapter_for
 from .errors import SpecError
-from .logic import Formula, empty_window
+from .logic import Formula, empty_window, explain
 from .rollout import EnvSource, Setup, Simulator
 from .space import ParameterSpace, Params
 from .trajectory import Trajectory, UnknownSignal
@@ -232,6 +232,29 @@ class SafetySpec:
             if robustness < 0:
                 return t
         return None
+
+    def explain(
+        self,
+        trajectory: Trajectory,
+        robustness: Mapping[str, float],
+        fixtures: Mapping[str, Any] | None = None,
+    ) -> tuple[list[str], bool]:
+        """Lines saying how each violated predicate that the spec returned as a formula fails on
+        ``trajectory`` (``robustness``: its scores), with its signals' values; and whether the
+        saddle step means something for them (see :func:`~.logic.explain`). Predicates returned as
+        floats get no line; with no line at all, the saddle step is kept."""
+        try:
+            value = self.fn(trajectory=trajectory, **(fixtures or {}))
+        except Exception:  # it scored this trajectory before; a note is not worth a new error
+            return [], True
+        items = list(value.items()) if isinstance(value, Mapping) else [("robustness", value)]
+        lines, saddle = [], False
+        for name, v in items:
+            if isinstance(v, Formula) and robustness.get(str(name), 0.0) < 0:
+                text, means = explain(v, trajectory)
+                lines.append(f"{name}: {text}" if isinstance(value, Mapping) else text)
+                saddle = saddle or means
+        return lines, saddle or not lines
 
     def simulator(self) -> Simulator:
         """A fresh :class:`Simulator` for this spec's environment and parameters."""

@@ -117,7 +117,8 @@ def run_spec_test(
         notes = known.failure_notes(result, " ".join(parts))
     else:
         error = SafetySpecFailure(failure_message(result), result)
-        notes = failure_notes(result, " ".join(parts)) + (known.notes() if known is not None else [])
+        explain = lambda c: spec.explain(c.trajectory, c.robustness, fixtures)  # noqa: E731
+        notes = failure_notes(result, " ".join(parts), explain) + (known.notes() if known is not None else [])
     for note in notes:
         error.add_note(note)
     if artifacts is not None and artifacts.files:

@@ -175,3 +175,24 @@ def test_a_window_past_the_end_is_clipped_and_one_that_starts_after_it_is_empty(
         "after the last step 2"
     )
     assert empty_window(always(eventually(a > 0, (1, 1)), (0, 1)), 2) is None  # read only up to step 1
+
+
+def test_explain_says_where_each_kind_of_formula_fails_with_the_signal_values():
+    from pytest_policysafety.logic import explain
+
+    trajectory = trace(np.array([0.0, 0.8, 0.5, 3.0]), np.array([0.0, 0.0, 2.5, 0.0]))
+    a, b = signal("a"), signal("b")
+    assert explain(always(a < 2), trajectory) == ("a < 2 first fails at step 3: a = 3 (needs a < 2)", True)
+    assert explain(eventually(b > 3, (1, 9)), trajectory) == (
+        "b > 3 never holds within steps 1-3 (the window (1, 9) clipped to the episode); closest at step 2: "
+        "b = 2.5 (needs b > 3)",
+        False,
+    )
+    assert explain(until(abs(a) < 0.6, b > 2), trajectory) == (
+        "|a| < 0.6 fails at step 1, before b > 2 holds (from step 2): |a| = 0.8 (needs |a| < 0.6)",
+        False,
+    )
+    assert explain(total_reward() < 2, trajectory) == (
+        "the running return crossed 2 at step 3: return = 3 after 3 steps (needs total_reward < 2)",
+        False,
+    )

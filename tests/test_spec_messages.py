@@ -61,3 +61,58 @@ def test_a_window_after_the_episode_s_end_names_the_window_and_the_episode_lengt
             "+inf, eventually and until -inf; keep windows within the episode)",
         ]
     )
+
+
+KINDS = """
+from pytest_policysafety import always, and_, eventually, safety_spec, signal, total_reward, until
+
+HEAVY = {"masspole": (0.2, 0.25), "length": (0.7, 0.75), "force_mag": (7.0, 7.5)}
+
+@safety_spec(env="CartPole-v1", bounds=HEAVY, budget=2, shrink_budget=0)
+def test_kinds(trajectory):
+    x, theta = signal("x"), signal("theta")
+    return {
+        "upright": always(abs(theta) < 0.2),
+        "far": eventually(x >= 3.0, (0, 40)),
+        "short": total_reward() < 5,  # robustness 5 - t on the first t steps: -1 at step 6
+        "long": total_reward() > 600,
+        "hold": until(abs(theta) < 0.0001, x > 5.0),
+    }
+"""
+
+
+def test_failure_notes_say_what_the_step_means_for_each_kind_of_predicate(pytester, cartpole_policy_path):
+    pytester.makepyfile(test_specs=KINDS)
+    result = pytester.runpytest(f"--policy={cartpole_policy_path}", "--safety-store=none")
+    result.assert_outcomes(failed=1)
+    result.stdout.fnmatch_lines(
+        [
+            "*Shrunk counterexample (0 shrinking rollouts):",
+            "*    params = *",
+            "*    robustness: upright=* (violated), far=* (violated), short=* (violated), long=* (violated), hold=* (violated)",
+            "*    upright: |theta| < 0.2 first fails at step *: |theta| = 0.2* (needs |theta| < 0.2)",
+            "*    far: x >= 3 never holds within steps 0-18 (the window (0, 40) clipped to the episode); closest at step *: x = * (needs x >= 3)",
+            "*    short: the running return crossed 5 at step 6: return = * after * steps (needs total_reward < 5)",
+            "*    long: return = * after * steps (needs total_reward > 600); the running return satisfied it at no step 0-*",
+            "*    hold: x > 5 never holds within steps 0-*; closest at step *: x = * (needs x > 5)",
+            "*    saddle step: 0 of * steps (first step at which the spec is violated)",
+        ]
+    )
+
+
+def test_a_spec_of_goals_only_gets_no_saddle_step_line(pytester, cartpole_policy_path):
+    pytester.makepyfile(
+        test_specs="""
+from pytest_policysafety import eventually, safety_spec, signal
+
+@safety_spec(env="CartPole-v1", bounds={"masspole": (0.09, 0.11)}, budget=2, shrink_budget=0)
+def test_goal(trajectory):
+    return eventually(signal("x") >= 3.0)
+"""
+    )
+    result = pytester.runpytest(f"--policy={cartpole_policy_path}", "--safety-store=none")
+    result.assert_outcomes(failed=1)
+    result.stdout.fnmatch_lines(
+        ["*    x >= 3 never holds within steps 0-*; closest at step *: x = * (needs x >= 3)"]
+    )
+    assert "saddle step:" not in result.stdout.str()
