@@ -267,20 +267,21 @@ def write_spec_artifacts(
                 write_json(stem.with_suffix(".json"), nodeid, counterexample),
             ]
         if result.shrunk is not None:
-            _write_pictures(artifacts, spec, policy, result.shrunk, shrunk_series, render)
+            _write_pictures(artifacts, nodeid, spec, policy, result.shrunk, shrunk_series, fixtures, render)
     if result.evaluations:  # every spec, passing or failing, gets its failure map
-        _write_failure_map(artifacts, spec, result)
+        _write_failure_map(artifacts, nodeid, spec, result)
     if artifacts.files:
         _write_index(artifacts, nodeid, result)
     return artifacts
 
 
-def _write_failure_map(artifacts: SpecArtifacts, spec: SafetySpec, result: SpecResult) -> None:
+def _write_failure_map(artifacts: SpecArtifacts, nodeid: str, spec: SafetySpec, result: SpecResult) -> None:
     from .failure_map import write_failure_map
 
     artifacts.folder.mkdir(parents=True, exist_ok=True)
     try:
-        artifacts.files.append(write_failure_map(spec, result, artifacts.folder / "failure-map.png"))
+        path = artifacts.folder / "failure-map.png"
+        artifacts.files.append(write_failure_map(spec, result, path, title=nodeid))
     except ImportError as exc:
         if not any(PLOTS_HINT in problem for problem in artifacts.problems):
             artifacts.problems.append(f"no failure map: {exc}")
@@ -290,10 +291,12 @@ def _write_failure_map(artifacts: SpecArtifacts, spec: SafetySpec, result: SpecR
 
 def _write_pictures(
     artifacts: SpecArtifacts,
+    nodeid: str,
     spec: SafetySpec,
     policy: Policy,
     shrunk: Counterexample,
     series: dict[str, np.ndarray],
+    fixtures: Mapping[str, Any] | None,
     render: bool,
 ) -> None:
     try:
@@ -305,7 +308,10 @@ def _write_pictures(
         )
         return
     nominal = spec.space.to_params(spec.nominal)
-    artifacts.plot = plot_counterexample(artifacts.folder / "shrunk.png", spec.name, shrunk, series, nominal)
+    used = spec.signals(shrunk.trajectory, fixtures)
+    artifacts.plot = plot_counterexample(
+        artifacts.folder / "shrunk.png", nodeid, shrunk, series, nominal, used
+    )
     artifacts.files.append(artifacts.plot)
     if render:
         gif, problem = render_counterexample(artifacts.folder / "shrunk.gif", spec, policy, shrunk, series)
@@ -377,10 +383,15 @@ def render_counterexample(
         wanted = set(kept)
         frames: list[Image.Image] = []
         step = 0
+        rows = 0  # caption lines: the most any kept frame needs at the render's width, so all match
 
         def grab() -> None:
+            nonlocal rows
             frame = Image.fromarray(np.asarray(env.render()))
-            frames.append(_caption(frame, step, len(trajectory), series, font))
+            if not rows:
+                rows = max(len(caption_lines(t, len(trajectory), series, font, frame.width)) for t in kept)
+            lines = caption_lines(step, len(trajectory), series, font, frame.width)
+            frames.append(_caption(frame, lines, rows, _violated_at(series, step), font))
 
         def rendering_actor(observation: np.ndarray) -> Any:
             nonlocal step
@@ -407,19 +418,43 @@ def render_counterexample(
     return path, ""
 
 
-def _caption(frame: Any, step: int, steps: int, series: Mapping[str, np.ndarray], font: Any) -> Any:
-    """``frame`` (RGB) with a bar above it: the step and the robustness so far, red when violated;
-    returned as a palette image (a GIF frame)."""
+def _violated_at(series: Mapping[str, np.ndarray], step: int) -> bool:
+    return any(float(v[step]) < 0 for v in series.values())
+
+
+def caption_lines(
+    step: int, steps: int, series: Mapping[str, np.ndarray], font: Any, width: int
+) -> list[str]:
+    """The GIF bar's text for ``step``: the step (and VIOLATED), then the robustness so far of
+    every predicate, wrapped so that no line is wider than ``width`` pixels in ``font``."""
+    head = f"step {step}/{steps}" + ("   VIOLATED" if _violated_at(series, step) else "")
+    items = [
+        f"{float(v[step]):+.4f}" if n == "robustness" else f"{n} {float(v[step]):+.4f}"
+        for n, v in series.items()
+    ]
+    lines, line = [head], "robustness so far:"
+    for i, item in enumerate(items):
+        word = item + ("," if i < len(items) - 1 else "")
+        if font.getlength(f"{line} {word}") + 12 > width and line:
+            lines.append(line)
+            line = word
+        else:
+            line = f"{line} {word}"
+    return [*lines, line]
+
+
+def _caption(frame: Any, lines: list[str], rows: int, violated: bool, font: Any) -> Any:
+    """``frame`` (RGB) with a bar of ``rows`` text lines above it (``lines``: the step and the
+    robustness so far), red when violated; returned as a palette image (a GIF frame)."""
     from PIL import Image, ImageDraw
 
-    values = {name: float(v[step]) for name, v in series.items()}
-    violated = any(v < 0 for v in values.values())
-    scores = ", ".join(f"{v:+.4f}" if n == "robustness" else f"{n} {v:+.4f}" for n, v in values.items())
-    text = f"step {step}/{steps}   robustness so far: {scores}" + ("   VIOLATED" if violated else "")
-    bar = 26
+    height = int(font.getbbox("Ag")[3]) + 5
+    bar = 8 + rows * height
     out = Image.new("RGB", (frame.width, frame.height + bar), (200, 30, 30) if violated else (40, 40, 40))
     out.paste(frame.convert("RGB"), (0, bar))
-    ImageDraw.Draw(out).text((6, 5), text, fill=(255, 255, 255), font=font)
+    draw = ImageDraw.Draw(out)
+    for i, line in enumerate(lines):
+        draw.text((6, 4 + i * height), line, fill=(255, 255, 255), font=font)
     # The fixed web palette: an adaptive one per frame costs ~0.1 s a frame.
     return out.convert("P", palette=Image.Palette.WEB, dither=Image.Dither.NONE)
 

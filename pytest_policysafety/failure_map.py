@@ -116,13 +116,19 @@ def plane(
 
 
 def write_failure_map(
-    spec: SafetySpec, result: SpecResult, path: Path, pair: tuple[str, str] | None = None
+    spec: SafetySpec,
+    result: SpecResult,
+    path: Path,
+    pair: tuple[str, str] | None = None,
+    *,
+    title: str | None = None,
 ) -> Path:
     """Draw ``spec``'s failure map from ``result`` as a PNG at ``path``; returns ``path``.
 
     ``pair``: two dimension labels (``"name"`` or ``"name[i]"``) for the plane; default the
     spec's ``failure_map``, else the lowest predicate's two most sensitive dimensions.
-    One panel per predicate, the lowest first.
+    ``title``: what the map is titled by (the test's node id, with any parametrize id); default
+    the spec's name. One panel per predicate, the lowest first.
     """
     mpl = _matplotlib()
     x, scores, gps, predicates = fit_predicates(spec, result)
@@ -171,7 +177,8 @@ def write_failure_map(
         else "black line: robustness 0"
     )
     figure.suptitle(
-        f"{spec.name}: {outcome}; {len(x)} rollouts, projected onto the plane\nplane: {why}{others}\n{key}",
+        f"{title or spec.name}: {outcome}; {len(x)} rollouts, projected onto the plane\n"
+        f"plane: {why}{others}\n{key}",
         fontsize=9,
     )
     path = Path(path)

@@ -37,12 +37,38 @@ def _predicate_label(name: str) -> str:
     return "the spec's robustness" if name == "robustness" else f"predicate {name}"
 
 
-def _signals(counterexample: Counterexample) -> dict[str, np.ndarray]:
-    signals = named_signals(counterexample.trajectory)
-    if not signals:  # no adapter names: the first observation components
-        observations = counterexample.trajectory.observations.reshape(len(counterexample.trajectory) + 1, -1)
+def _signals(counterexample: Counterexample, used: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The signals drawn below the robustness: the ones the spec's formulas compare (``used``,
+    label -> (T + 1,), derived ones included) first, then the adapter's named ones; the raw
+    observation components only when neither names any. At most MAX_PLOTTED_SIGNALS."""
+    steps = len(counterexample.trajectory) + 1
+    signals = {k: v for k, v in used.items() if np.shape(v) == (steps,)}
+    for name, values in named_signals(counterexample.trajectory).items():
+        signals.setdefault(name, values)
+    if not signals:
+        observations = counterexample.trajectory.observations.reshape(steps, -1)
         signals = {f"obs[{i}]": observations[:, i] for i in range(observations.shape[1])}
     return dict(list(signals.items())[:MAX_PLOTTED_SIGNALS])
+
+
+def scale_groups(series: Mapping[str, np.ndarray], ratio: float = 10.0) -> list[list[str]]:
+    """Predicates grouped by the scale of their robustness (largest finite absolute value): a
+    group's scales are within ``ratio`` of each other, so a return (scale 150) gets a panel of its
+    own instead of flattening a speed (scale 3). Groups in order of scale, smallest first."""
+
+    def scale(values: np.ndarray) -> float:
+        finite = np.abs(values[np.isfinite(values)])
+        return float(finite.max()) if finite.size else 0.0
+
+    groups: list[list[str]] = []
+    first = 0.0
+    for name in sorted(series, key=lambda k: scale(series[k])):
+        if groups and scale(series[name]) <= ratio * max(first, 1e-12):
+            groups[-1].append(name)
+        else:
+            groups.append([name])
+            first = scale(series[name])
+    return groups
 
 
 def plot_counterexample(
@@ -51,18 +77,22 @@ def plot_counterexample(
     counterexample: Counterexample,
     series: Mapping[str, np.ndarray],
     nominal: Mapping[str, Any] | None = None,
+    used: Mapping[str, np.ndarray] | None = None,
 ) -> Path:
     """Write a PNG of ``counterexample``: the robustness of each predicate on the episode up to
     step t (``series``: predicate -> (T + 1,)) against the bound 0, with the violated side shaded
-    and the saddle step marked, above the environment's named signals over the same steps.
+    and the saddle step marked (one panel per scale of robustness, :func:`scale_groups`), above
+    the signals over the same steps: ``used`` (label -> (T + 1,), the signals the spec's formulas
+    compare) first, then the environment's named ones. ``spec_name`` titles it (the node id).
     ``nominal`` (params shaped like the counterexample's) marks the values that differ from it."""
     trajectory = counterexample.trajectory
     steps = np.arange(len(trajectory) + 1)
-    signals = _signals(counterexample)
+    signals = _signals(counterexample, used or {})
+    groups = scale_groups(series) or [[]]
     saddle = counterexample.saddle_step
-    fig = Figure(figsize=(11, 4.6 + 1.2 * len(signals)), layout="constrained", dpi=100)
-    ratios = {"height_ratios": [3] + [1] * len(signals)}
-    axes = np.atleast_1d(fig.subplots(1 + len(signals), 1, sharex=True, gridspec_kw=ratios))
+    fig = Figure(figsize=(11, 1.6 + 3.0 * len(groups) + 1.2 * len(signals)), layout="constrained", dpi=100)
+    ratios = {"height_ratios": [3] * len(groups) + [1] * len(signals)}
+    axes = np.atleast_1d(fig.subplots(len(groups) + len(signals), 1, sharex=True, gridspec_kw=ratios))
     top = axes[0]
 
     violated = ", ".join(f"{k} = {v:.4g}" for k, v in counterexample.robustness.items() if v < 0)
@@ -80,19 +110,9 @@ def plot_counterexample(
     )
     top.set_title("\n".join(textwrap.wrap(details, 130)), fontsize=9.5, loc="left")
 
-    finite = np.concatenate([v[np.isfinite(v)] for v in series.values()] + [np.zeros(1)])
-    low, high = float(finite.min()), float(finite.max())
-    pad = 0.1 * (high - low or 1.0)
-    top.set_ylim(low - pad, high + pad)
-    top.axhspan(low - pad, 0.0, color=_VIOLATED, alpha=0.1, label="violated: robustness < 0")
-    top.axhline(0.0, color="black", linewidth=1.2, label="bound: robustness 0")
-    for name, values in series.items():
-        shown = np.where(np.isfinite(values), values, np.nan)
-        (line,) = top.step(
-            steps, shown, where="post", linewidth=2, label=f"{_predicate_label(name)}: final {values[-1]:.4g}"
-        )
-        if saddle is not None and values[saddle] < 0:
-            top.plot([saddle], [shown[saddle]], "o", color=line.get_color(), markersize=7)
+    colours = {name: f"C{i}" for i, name in enumerate(series)}
+    for ax, group in zip(axes, groups, strict=False):
+        _robustness_panel(ax, steps, {k: series[k] for k in group}, colours, saddle)
     if saddle is not None:
         for ax in axes:
             ax.axvline(saddle, color=_VIOLATED, linestyle="--", linewidth=1.4)
@@ -108,17 +128,9 @@ def plot_counterexample(
             fontsize=9.5,
             fontweight="bold",
         )
-    top.set_ylabel("robustness of the episode\nup to step t")
-    top.grid(alpha=0.3)
-    handles, labels = top.get_legend_handles_labels()
-    order = [*range(2, len(handles)), 0, 1]  # the predicates first, then the bound and its side
-    top.legend(
-        [handles[i] for i in order], [labels[i] for i in order], loc="best", fontsize=9.5, framealpha=0.9
-    )
-
     if signals:
-        axes[1].set_title("the episode's signals", fontsize=9.5, loc="left")
-    for ax, (name, values) in zip(axes[1:], signals.items(), strict=True):
+        axes[len(groups)].set_title("the episode's signals", fontsize=9.5, loc="left")
+    for ax, (name, values) in zip(axes[len(groups) :], signals.items(), strict=True):
         ax.plot(steps, values, linewidth=1.3, color="#37474f")
         ax.set_ylabel(name, rotation=0, ha="right", va="center")
         ax.grid(alpha=0.3)
@@ -126,3 +138,33 @@ def plot_counterexample(
     axes[-1].set_xlim(0, len(trajectory) * 1.02 + 1)  # room for a saddle step at the very end
     fig.savefig(path, format="png")
     return path
+
+
+def _robustness_panel(
+    ax: Any,
+    steps: np.ndarray,
+    series: Mapping[str, np.ndarray],
+    colours: Mapping[str, str],
+    saddle: int | None,
+) -> None:
+    """One panel of predicates of a similar scale: their robustness over the steps (T + 1,)
+    against the bound 0, the violated side shaded, the saddle step's value marked."""
+    finite = np.concatenate([v[np.isfinite(v)] for v in series.values()] + [np.zeros(1)])
+    low, high = float(finite.min()), float(finite.max())
+    pad = 0.1 * (high - low or 1.0)
+    ax.set_ylim(low - pad, high + pad)
+    ax.axhspan(low - pad, 0.0, color=_VIOLATED, alpha=0.1, label="violated: robustness < 0")
+    ax.axhline(0.0, color="black", linewidth=1.2, label="bound: robustness 0")
+    for name, values in series.items():
+        shown = np.where(np.isfinite(values), values, np.nan)
+        label = f"{_predicate_label(name)}: final {values[-1]:.4g}"
+        ax.step(steps, shown, where="post", linewidth=2, label=label, color=colours[name])
+        if saddle is not None and values[saddle] < 0:
+            ax.plot([saddle], [shown[saddle]], "o", color=colours[name], markersize=7)
+    ax.set_ylabel("robustness of the episode\nup to step t")
+    ax.grid(alpha=0.3)
+    handles, labels = ax.get_legend_handles_labels()
+    order = [*range(2, len(handles)), 0, 1]  # the predicates first, then the bound and its side
+    ax.legend(
+        [handles[i] for i in order], [labels[i] for i in order], loc="best", fontsize=9.5, framealpha=0.9
+    )

@@ -256,6 +256,28 @@ class SafetySpec:
                 saddle = saddle or means
         return lines, saddle or not lines
 
+    def signals(
+        self, trajectory: Trajectory, fixtures: Mapping[str, Any] | None = None
+    ) -> dict[str, np.ndarray]:
+        """label -> (T + 1,) values of every signal the spec's formulas compare on ``trajectory``
+        (a ``Signal``'s label, a named function, derived ones such as ``|theta|``), in order of
+        appearance; empty for a spec that returns floats."""
+        try:
+            value = self.fn(trajectory=trajectory, **(fixtures or {}))
+        except Exception:  # it scored this trajectory before; a plot is not worth a new error
+            return {}
+        formulas = [
+            v for v in (value.values() if isinstance(value, Mapping) else [value]) if isinstance(v, Formula)
+        ]
+        out: dict[str, np.ndarray] = {}
+        for formula in formulas:
+            for s in formula.signals():
+                try:
+                    out.setdefault(str(s), s.values(trajectory))
+                except Exception:  # a signal this episode does not have: not drawn
+                    continue
+        return out
+
     def simulator(self) -> Simulator:
         """A fresh :class:`Simulator` for this spec's environment and parameters."""
         return Simulator(

@@ -78,6 +78,7 @@ def run_spec_test(
             raise exc.with_traceback(None) from None
         except Exception as exc:  # an error of the spec: its traceback from the user's code on
             raise exc.with_traceback(_from_user_code(exc.__traceback__, spec)) from exc.__cause__
+    result.spec = request.node.name  # messages name the test with its parametrize id: test_x[150]
     if store is not None:
         store.record(known, result, spec, options.policy)
     request.node.stash[STORE_KEY] = known.summary() if known is not None else None
