@@ -100,6 +100,7 @@ def run_spec_test(
         raise exc.with_traceback(None) from None
     except Exception as exc:  # an error of the spec: its traceback from the user's code on
         raise exc.with_traceback(_from_user_code(exc.__traceback__, spec)) from exc.__cause__
+    result.spec = request.node.name  # messages name the test with its parametrize id: test_x[150]
     if store is not None:
         store.record(known, result, spec, policy_id)
     request.node.stash[STORE_KEY] = known.summary() if known is not None else None
@@ -139,7 +140,8 @@ def run_spec_test(
         notes = known.failure_notes(result, " ".join(parts))
     else:
         error = SafetySpecFailure(failure_message(result), result)
-        notes = failure_notes(result, " ".join(parts)) + (known.notes() if known is not None else [])
+        explain = lambda c: spec.explain(c.trajectory, c.robustness, fixtures)  # noqa: E731
+        notes = failure_notes(result, " ".join(parts), explain) + (known.notes() if known is not None else [])
     for note in notes:
         error.add_note(note)
     if artifacts is not None and artifacts.files:
