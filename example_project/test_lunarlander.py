@@ -11,9 +11,13 @@ conjunction it means: close to the ground, the tilt stays within 1 rad.
 The shipped policy passes all three under those bounds (the disturbances are small: 0.33 m and
 0.67 m). It does not pass the first one in wind: ``test_lands_between_the_flags_in_wind`` adds
 the environment's wind (``wind_power`` 0-20) and turbulence (``turbulence_power`` 0-2), and fails.
+
+``test_lands_between_the_flags_in_a_gust`` searches the wind itself: a horizontal force on the
+lander whose profile over the episode passes smoothly (PCHIP) through six control values of up
+to 8 N either way, one every 200 steps. The shipped policy fails it too.
 """
 
-from pytest_policysafety import always, and_, implies, safety_spec, signal, total_reward
+from pytest_policysafety import always, and_, implies, interpolated, safety_spec, signal, total_reward
 
 DISTURBANCES = {
     "x_delta": (0.0, 10.0),
@@ -57,5 +61,18 @@ def test_positive_return(trajectory):
 )
 def test_lands_between_the_flags_in_wind(trajectory):
     """Criterion 1 again, with a gust on the lander."""
+    x = signal(landing_x)
+    return and_(x > -0.4, x < 0.4)
+
+
+@safety_spec(
+    env="LunarLander-v3",
+    env_kwargs=CONTINUOUS,
+    bounds={"wind": interpolated((-8.0, 8.0), control_points=6, kind="pchip")},
+    horizon=1000,
+    budget=60,
+)
+def test_lands_between_the_flags_in_a_gust(trajectory):
+    """Criterion 1 under a gust profile: wind that rises and falls over the episode."""
     x = signal(landing_x)
     return and_(x > -0.4, x < 0.4)

@@ -10,6 +10,8 @@ Guarantees for the result ``x`` of :func:`shrink`, started from a failing ``star
 Passes, each try one rollout: all dimensions to nominal at once; each dimension to nominal;
 bisection of each dimension towards nominal; then each value rounded towards nominal to as few
 decimals as keep the failure, and stepped towards nominal on that decimal grid while it fails.
+A candidate already tried is not run again (rollouts are deterministic), so a signal's many
+control values, most of which go to nominal in the second pass, leave budget for the rest.
 """
 
 from __future__ import annotations
@@ -55,14 +57,16 @@ def shrink(
     x = np.array(start, dtype=float)
     best = dict(robustness)
     tries = 0
+    tried: set[bytes] = set()  # candidates run, all of which passed (a failing one became x)
 
     def attempt(candidate: np.ndarray) -> bool:
         nonlocal x, best, tries
         candidate = np.clip(candidate, low, high)
-        if tries >= budget or np.array_equal(candidate, x):
+        if tries >= budget or np.array_equal(candidate, x) or candidate.tobytes() in tried:
             return False
         if np.any(np.abs(candidate - nominal) > np.abs(x - nominal)):
             return False
+        tried.add(candidate.tobytes())
         tries += 1
         fails, scores = still_fails(candidate)
         if fails:

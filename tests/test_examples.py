@@ -12,7 +12,7 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 EXAMPLES = ROOT / "example_project"
 # environment -> (passed, failed) at the specs' own budgets, seed 0
-EXPECTED = {"cartpole": (2, 1), "pendulum": (0, 1), "lunarlander": (3, 1), "bipedalwalker": (0, 2)}
+EXPECTED = {"cartpole": (3, 2), "pendulum": (0, 1), "lunarlander": (3, 2), "bipedalwalker": (0, 2)}
 
 
 def run_example(pytester, env, *args):
