@@ -9,7 +9,9 @@ Configurations, each ``Simulator.rollout`` of the shipped policy at horizon 500:
 ``--baseline DIR`` also times ``plain`` with the package found in DIR (a checkout of the code
 before disturbances, e.g. ``git archive <commit> pytest_policysafety | tar -x -C DIR``), in a
 subprocess, alternating with this package's ``plain`` in another subprocess, so both see the
-same load. Every figure is the median of ``--repeats`` runs.
+same load. Every figure is the median of ``--repeats`` runs, in steps per CPU second of the
+process (``time.process_time``), which other processes on a shared machine disturb far less than
+wall time.
 
     python benchmarks/disturbance_throughput.py --steps 20000 --repeats 7 --baseline /tmp/base
 
@@ -34,7 +36,8 @@ HORIZON = 500
 
 
 def rate(config: str, steps: int) -> float:
-    """Steps per second of ``config``'s rollouts, over at least ``steps`` steps."""
+    """Steps per CPU second of ``config``'s rollouts, over at least ``steps`` steps (CPU time of
+    this process, not wall time: on a shared machine wall time mostly measures the others)."""
     import numpy as np
 
     from pytest_policysafety import load_policy
@@ -53,10 +56,11 @@ def rate(config: str, steps: int) -> float:
     actor = load_policy(POLICY).bind(sim.env.observation_space, sim.env.action_space)
     rng = np.random.default_rng(0)
     done = 0
-    started = time.perf_counter()
+    sim.rollout(actor, space.to_params(space.from_unit(rng.random(space.dim))), 0)  # warm-up
+    started = time.process_time()
     while done < steps:
         done += len(sim.rollout(actor, space.to_params(space.from_unit(rng.random(space.dim))), 0))
-    return done / (time.perf_counter() - started)
+    return done / (time.process_time() - started)
 
 
 def in_subprocess(package_root: Path, steps: int) -> float:
@@ -98,12 +102,12 @@ def main() -> None:
         "command": "python benchmarks/disturbance_throughput.py "
         f"--steps {args.steps} --repeats {args.repeats}" + (" --baseline DIR" if args.baseline else ""),
         "machine": "shared 2-core machine (other test runs alongside): compare rows, not absolutes",
-        "median_steps_per_s": medians,
-        "all_steps_per_s": rates,
+        "median_steps_per_cpu_s": medians,
+        "all_steps_per_cpu_s": rates,
     }
     path = ROOT / "benchmarks" / "results" / "disturbance_throughput.json"
     path.write_text(json.dumps(out, indent=1) + "\n")
-    print("| configuration | steps/s (median) | vs plain |")
+    print("| configuration | steps per CPU s (median) | vs plain |")
     print("|---|---|---|")
     for config, value in medians.items():
         print(f"| {config} | {value:,.0f} | {value / medians['plain']:.2f} |")
