@@ -139,7 +139,7 @@ def main() -> None:
         "date": date.today().isoformat(),
         "machine": "2 cores, shared with other engineers' test runs: overhead times are inflated",
         "command": f"python benchmarks/trust_region_prototype.py --seeds {args.seeds} --budget {args.budget} "
-        f"--design {args.design}",
+        f"--design {args.design} --problems {' '.join(args.problems)} --volume-samples {args.volume_samples}",
         "problems": problems,
     }
     (ROOT / "benchmarks" / "results" / "trust_region_prototype.json").write_text(

@@ -213,6 +213,22 @@ def test_lander_turbulence_turns_it_the_way_the_torque_points():
     assert spin(left) > 0.01 and spin(right) < -0.01
 
 
+def test_a_pchip_gust_profile_is_applied_step_by_step_as_interpolated():
+    pytest.importorskip("Box2D")
+    from scipy.interpolate import PchipInterpolator
+
+    gust = interpolated((-8.0, 8.0), control_points=4, kind="pchip")
+    sim = simulator("LunarLander-v3", {"wind": gust}, horizon=100, env_kwargs={"continuous": True})
+    zero = lambda obs: np.zeros(2, np.float32)  # noqa: E731
+    values = [0.0, 8.0, -8.0, 3.0]
+    windy = sim.rollout(zero, {"wind": values}, seed=4)
+    calm = sim.rollout(zero, {"wind": [0.0] * 4}, seed=4)
+    steps = len(windy)
+    expected = PchipInterpolator([0, 33, 66, 99], values)(np.arange(steps))
+    np.testing.assert_array_equal(windy.disturbances["wind"], expected)
+    assert windy.signal("vx")[30] > calm.signal("vx")[30] + 0.01  # the early gust blew it right
+
+
 def test_walker_hull_push_moves_the_hull_the_way_it_points():
     pytest.importorskip("Box2D")
     sim = simulator(
