@@ -46,7 +46,7 @@ class Simulator:
     nothing carries over from an earlier episode. An exception from ``env.reset`` or
     ``env.step``, or a NaN observation or reward, raises :class:`EnvironmentFault` with the params,
     seed and step (the earliest fault of the episode). Disturbances (:mod:`.disturbances`) are
-    applied before every step; a spec without any steps exactly as it would without this feature.
+    applied before every step; a spec without disturbances runs the plain step loop, unchanged.
     """
 
     def __init__(

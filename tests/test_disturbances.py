@@ -396,3 +396,17 @@ def test_a_push_counterexample_is_reported_stored_replayed_and_drawn_over_time(
     second = pytester.runpytest(*args)  # the store replays the push counterexamples first
     second.assert_outcomes(failed=1)
     second.stdout.fnmatch_lines(["*KNOWN counterexample*"])
+
+
+def test_a_signal_s_nominal_is_no_disturbance_or_one_number_for_every_control_value():
+    push = piecewise_constant((-4.0, 4.0), segments=3)
+    default = safety_spec(env="CartPole-v1", bounds={"push": push}, horizon=30)(lambda trajectory: 1.0)
+    assert default.safety_spec.nominal.tolist() == [0.0, 0.0, 0.0]
+    given = safety_spec(env="CartPole-v1", bounds={"push": push}, horizon=30, nominal={"push": 1.5})(
+        lambda trajectory: 1.0
+    )
+    assert given.safety_spec.nominal.tolist() == [1.5, 1.5, 1.5]
+    offsets = safety_spec(
+        env="Pendulum-v1", bounds={"action_offset": piecewise_constant((0.5, 1.0), segments=2)}, horizon=30
+    )(lambda trajectory: 1.0)
+    assert offsets.safety_spec.nominal.tolist() == [0.5, 0.5]  # 0, clipped into the bounds

@@ -86,9 +86,8 @@ class EnvAdapter:
                         f"episode {varying}",
                     )
                 continue
-            if info.varies and info.size == 1 and not p.vector and len(p.signals) == 1:
-                pass  # a constant or one signal of control values
-            elif info.size != p.size or (info.size > 1) != p.vector:
+            one_signal = info.varies and info.size == 1 and not p.vector  # a constant, or one signal
+            if not one_signal and (info.size != p.size or (info.size > 1) != p.vector):
                 shape = f"a list of {info.size} (low, high) pairs" if info.size > 1 else "(low, high)"
                 raise SpecError(spec_name, f"parameter {p.name!r} takes {shape}")
             lo, hi = info.valid
