@@ -48,7 +48,7 @@ class Simulator:
     ``env.step``, a NaN or infinite observation or reward, or an episode still running after
     ``timeout`` seconds raises :class:`EnvironmentFault` with the params, seed and step (the
     earliest fault of the episode). Disturbances (:mod:`.disturbances`) are applied before every
-    step; a spec without any steps exactly as it would without this feature.
+    step; a spec without disturbances runs the plain step loop, unchanged.
     """
 
     def __init__(
