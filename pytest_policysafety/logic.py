@@ -423,15 +423,29 @@ def _at(phi: Formula, trajectory: Trajectory, t: int) -> str:
     return f"{values} (needs {phi})" if isinstance(phi, Predicate) else values
 
 
+def safety_property(phi: Formula, trajectory: Trajectory) -> bool:
+    """Whether the first violated prefix of ``trajectory`` (the saddle step) can say where ``phi``
+    fails: True for ``always`` and conjunctions of safety properties; False for goals
+    (``eventually``, ``until``) and predicates on a value of the whole episode (constant over
+    time, such as the return), whose early prefixes are violated before anything went wrong."""
+    if isinstance(phi, Junction) and phi.conjunction:
+        return all(safety_property(f, trajectory) for f in phi.operands)
+    if isinstance(phi, Until) or (isinstance(phi, Temporal) and not phi.universal):
+        return False
+    if isinstance(phi, Predicate):
+        values = phi.signal.values(trajectory)
+        return not np.all(values == values[0])
+    return True
+
+
 def explain(phi: Formula, trajectory: Trajectory) -> tuple[str, bool]:
     """Where and how ``phi`` is violated on ``trajectory``, in words with the signals' values, and
-    whether the spec's saddle step (its first violated prefix) means something for it: True for
-    safety properties (``always``), False for goals (``eventually``, ``until``) and for predicates
-    read once at step 0 (a return threshold), whose sentence says instead what the step means."""
+    :func:`safety_property` of ``phi``: whether the saddle step means something for it (for the
+    others the sentence says what their step means)."""
     steps = len(trajectory)
     if isinstance(phi, Junction) and phi.conjunction:
-        parts = [explain(f, trajectory) for f in phi.operands if f.robustness(trajectory) < 0]
-        return "; ".join(text for text, _ in parts), any(saddle for _, saddle in parts)
+        parts = [explain(f, trajectory)[0] for f in phi.operands if f.robustness(trajectory) < 0]
+        return "; ".join(parts), safety_property(phi, trajectory)
     if isinstance(phi, Predicate):
         values = phi.signal.values(trajectory)
         if np.all(values == values[0]):  # a property of the episode, as the return is
@@ -499,6 +513,7 @@ __all__ = [
     "empty_window",
     "eventually",
     "explain",
+    "safety_property",
     "implies",
     "not_",
     "or_",

@@ -18,7 +18,7 @@ import numpy as np
 
 from .adapters import adapter_for
 from .errors import SpecError
-from .logic import Formula, empty_window, explain
+from .logic import Formula, empty_window, explain, safety_property
 from .rollout import EnvSource, Setup, Simulator
 from .space import ParameterSpace, Params
 from .trajectory import Trajectory, UnknownSignal
@@ -241,20 +241,23 @@ class SafetySpec:
     ) -> tuple[list[str], bool]:
         """Lines saying how each violated predicate that the spec returned as a formula fails on
         ``trajectory`` (``robustness``: its scores), with its signals' values; and whether the
-        saddle step means something for them (see :func:`~.logic.explain`). Predicates returned as
-        floats get no line; with no line at all, the saddle step is kept."""
+        saddle step means something: False when any formula the spec returned is a goal or an
+        episode value (:func:`~.logic.safety_property`), since its early prefixes are negative
+        and decide the saddle step. Predicates returned as floats get no line."""
         try:
             value = self.fn(trajectory=trajectory, **(fixtures or {}))
         except Exception:  # it scored this trajectory before; a note is not worth a new error
             return [], True
         items = list(value.items()) if isinstance(value, Mapping) else [("robustness", value)]
-        lines, saddle = [], False
+        lines, saddle = [], True
         for name, v in items:
-            if isinstance(v, Formula) and robustness.get(str(name), 0.0) < 0:
-                text, means = explain(v, trajectory)
+            if not isinstance(v, Formula):
+                continue
+            saddle = saddle and safety_property(v, trajectory)
+            if robustness.get(str(name), 0.0) < 0:
+                text = explain(v, trajectory)[0]
                 lines.append(f"{name}: {text}" if isinstance(value, Mapping) else text)
-                saddle = saddle or means
-        return lines, saddle or not lines
+        return lines, saddle
 
     def signals(
         self, trajectory: Trajectory, fixtures: Mapping[str, Any] | None = None

@@ -183,6 +183,8 @@ def test_explain_says_where_each_kind_of_formula_fails_with_the_signal_values():
     trajectory = trace(np.array([0.0, 0.8, 0.5, 3.0]), np.array([0.0, 0.0, 2.5, 0.0]))
     a, b = signal("a"), signal("b")
     assert explain(always(a < 2), trajectory) == ("a < 2 first fails at step 3: a = 3 (needs a < 2)", True)
+    assert explain(and_(always(a < 2), always(b < 9)), trajectory)[1] is True
+    assert explain(and_(always(a < 2), eventually(b > 9)), trajectory)[1] is False
     assert explain(eventually(b > 3, (1, 9)), trajectory) == (
         "b > 3 never holds within steps 1-3 (the window (1, 9) clipped to the episode); closest at step 2: "
         "b = 2.5 (needs b > 3)",

@@ -95,7 +95,32 @@ def test_failure_notes_say_what_the_step_means_for_each_kind_of_predicate(pytest
             "*    short: the running return crossed 5 at step 6: return = * after * steps (needs total_reward < 5)",
             "*    long: return = * after * steps (needs total_reward > 600); the running return satisfied it at no step 0-*",
             "*    hold: x > 5 never holds within steps 0-*; closest at step *: x = * (needs x > 5)",
-            "*    saddle step: 0 of * steps (first step at which the spec is violated)",
+            "*Most severe counterexample*",
+        ]
+    )
+    # the goals' early prefixes are negative from step 0, so a saddle step would say nothing
+    assert "saddle step:" not in result.stdout.str()
+
+
+def test_a_spec_of_safety_properties_keeps_its_saddle_step_line(pytester, cartpole_policy_path):
+    pytester.makepyfile(
+        test_specs="""
+from pytest_policysafety import always, and_, safety_spec, signal
+
+HEAVY = {"masspole": (0.2, 0.25), "length": (0.7, 0.75), "force_mag": (7.0, 7.5)}
+
+@safety_spec(env="CartPole-v1", bounds=HEAVY, budget=2, shrink_budget=0)
+def test_safe(trajectory):
+    x, theta = signal("x"), signal("theta")
+    return {"upright": always(abs(theta) < 0.2), "on_track": always(and_(x > -2.4, x < 2.4))}
+"""
+    )
+    result = pytester.runpytest(f"--policy={cartpole_policy_path}", "--safety-store=none")
+    result.assert_outcomes(failed=1)
+    result.stdout.fnmatch_lines(
+        [
+            "*    upright: |theta| < 0.2 first fails at step *: |theta| = * (needs |theta| < 0.2)",
+            "*    saddle step: * of * steps (first step at which the spec is violated)",
         ]
     )
 
