@@ -83,8 +83,9 @@ def plot_counterexample(
     """Write a PNG of ``counterexample``: the robustness of each predicate on the episode up to
     step t (``series``: predicate -> (T + 1,)) against the bound 0, with the violated side shaded
     and the saddle step marked (one panel per scale of robustness, :func:`scale_groups`), above
-    the disturbances applied during the episode (if any), then the signals over the same steps: ``used`` (label -> (T + 1,), the signals the spec's formulas
-    compare) first, then the environment's named ones. ``spec_name`` titles it (the node id).
+    the disturbances applied during the episode (if any), then the signals over the same steps:
+    ``used`` (label -> (T + 1,), the signals the spec's formulas compare) first, then the
+    environment's named ones. ``spec_name`` titles it (the node id).
     ``nominal`` (params shaped like the counterexample's) marks the values that differ from it."""
     trajectory = counterexample.trajectory
     steps = np.arange(len(trajectory) + 1)
