@@ -28,7 +28,6 @@ import numpy as np
 from scipy.stats import beta
 
 from .result import Counterexample, SpecResult
-from .search.regions import FailureRegions
 from .spec import SafetySpec
 from .trajectory import Trajectory
 from .uncertainty import UncertaintyModel
@@ -141,7 +140,6 @@ def certify_search(
     spec: SafetySpec,
     run: Callable[[list[np.ndarray]], Iterator[tuple[Trajectory, dict[str, float]]]],
     result: SpecResult,
-    regions: FailureRegions,
     rate: float,
     confidence: float,
 ) -> None:
@@ -149,24 +147,19 @@ def certify_search(
 
     ``run(xs)`` rolls out the box points ``xs`` (each (dim,)) and yields (trajectory, robustness)
     for each, in order (in parallel where the search's rollouts are).
-    Every failing certification rollout joins ``result.failures`` (and ``result.counterexamples``
-    when it lies in a new region of ``regions``), so the spec fails and the failure is shrunk and
-    reported like one the search found.
+    Every failing certification rollout joins ``result.failures``, so the spec fails
+    and the failure is grouped into modes, shrunk and reported like one the search found.
     """
     started = time.perf_counter()
 
     def rollouts(points: np.ndarray) -> list[dict[str, float]]:
         scores = []
-        xs = list(points)
-        for i, (x, (trajectory, robustness)) in enumerate(zip(xs, run(xs), strict=True), start=1):
+        for i, (trajectory, robustness) in enumerate(run(list(points)), start=1):
             if min(robustness.values()) < 0:
-                region, new = regions.add(spec.space.to_unit(x))
                 failure = Counterexample(
-                    trajectory.params, robustness, None, trajectory, region, None, certification=i
+                    trajectory.params, robustness, None, trajectory, None, None, certification=i
                 )
                 result.failures.append(failure)
-                if new:
-                    result.counterexamples.append(failure)
             scores.append(robustness)
         return scores
 

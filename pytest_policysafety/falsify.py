@@ -1,4 +1,4 @@
-"""Falsify one spec against one policy: search, record, count distinct failures, shrink."""
+"""Falsify one spec against one policy: search, record, group failures into modes, shrink."""
 
 from __future__ import annotations
 
@@ -12,6 +12,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from .errors import EnvironmentFault, SpecError
+from .modes import group_into_modes, represent_by
 from .policies import Policy
 from .result import Counterexample, Evaluation, SpecResult
 from .search import SEARCH_NAMES
@@ -168,13 +169,11 @@ def _search(
             )
             result.evaluations.append(evaluation)
             if evaluation.failed:
-                region, new = regions.add(space.to_unit(x))
+                regions.add(space.to_unit(x))
                 failure = Counterexample(
-                    trajectory.params, robustness, None, trajectory, region, evaluation.index
+                    trajectory.params, robustness, None, trajectory, None, evaluation.index
                 )
                 result.failures.append(failure)
-                if new:
-                    result.counterexamples.append(failure)
             out.append(robustness)
             if progress is not None:
                 lowest = min(lowest, evaluation.lowest)
@@ -188,6 +187,8 @@ def _search(
         pass
     except KeyboardInterrupt:
         result.interrupted = True
+        if result.failures:  # what was found before Ctrl-C, grouped (one GP fit per predicate)
+            group_into_modes(result, spec.space, lambda c: c)
         raise SearchInterrupted(result) from None
     finally:
         total = time.perf_counter() - search_started
@@ -198,7 +199,7 @@ def _search(
         from .certify import certify_search
 
         try:
-            certify_search(spec, run, result, regions, certify, confidence)
+            certify_search(spec, run, result, certify, confidence)
         except EnvironmentFault as fault:  # a finding, like one in the search
             result.fault = fault
 
@@ -206,13 +207,12 @@ def _search(
         with_saddle = lambda c: dataclasses.replace(  # noqa: E731
             c, saddle_step=spec.saddle_step(c.trajectory, fixtures)
         )
-        result.counterexamples = [with_saddle(c) for c in result.counterexamples]
-        severe = min(result.failures, key=lambda c: min(c.robustness.values()))
-        result.most_severe = with_saddle(severe)
+        group_into_modes(result, spec.space, with_saddle)
         if result.fault is None:
             result.shrunk, result.shrink_tries, result.timing["shrink_s"] = _shrink(
                 spec, result.most_severe, lambda x: next(run([x])), fixtures
             )
+            represent_by(result, result.shrunk, result.most_severe.region)
 
 
 def _shrink(spec, severe: Counterexample, run, fixtures) -> tuple[Counterexample, int, float]:

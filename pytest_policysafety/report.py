@@ -33,21 +33,27 @@ def write_report(
 
 def spec_figures(record: dict[str, Any]) -> dict[str, str | int | float | None]:
     """One spec's figures, as the summary table and the JUnit XML properties show them:
-    outcome, rollouts, failing, distinct, lowest_robustness (None without rollouts), time_s."""
-    lows = [v for e in record["history"] for v in e["robustness"].values()]
+    outcome, rollouts and failing (each counting the search's and certification's), distinct and
+    modes (both the number of failure modes), lowest_robustness (of the search and of every
+    failure; None without rollouts), time_s."""
+    rows = [e["robustness"] for e in record["history"]]
+    rows += [record["most_severe"]["robustness"]] if record.get("most_severe") else []
+    lows = [v for r in rows for v in r.values()]
+    certificate = record.get("certificate") or {}
     return {
         "outcome": "interrupted" if record.get("interrupted") else record["outcome"],
-        "rollouts": record["evaluations"],
-        "failing": record["failing_evaluations"],
+        "rollouts": record["evaluations"] + certificate.get("rollouts", 0),
+        "failing": record["failing_evaluations"] + certificate.get("failures", 0),
         "distinct": record["distinct_counterexamples"],
+        "modes": len(record.get("failure_modes", [])),
         "lowest_robustness": min(lows) if lows else None,
         "time_s": round(sum(record["timing"].values()), 3),
     }
 
 
 def summary_lines(records: Iterable[dict[str, Any]]) -> list[str]:
-    """A table: spec, outcome, rollouts, failing, distinct, lowest robustness, time."""
-    rows = [("spec", "outcome", "rollouts", "failing", "distinct", "lowest robustness", "time s")]
+    """A table: spec, outcome, rollouts, failing, modes, lowest robustness, time."""
+    rows = [("spec", "outcome", "rollouts", "failing", "modes", "lowest robustness", "time s")]
     for r in sorted(records, key=lambda r: r["nodeid"]):
         f = spec_figures(r)
         lowest = f["lowest_robustness"]
@@ -57,7 +63,7 @@ def summary_lines(records: Iterable[dict[str, Any]]) -> list[str]:
                 str(f["outcome"]),
                 str(f["rollouts"]),
                 str(f["failing"]),
-                str(f["distinct"]),
+                str(f["modes"]),
                 "-" if lowest is None else f"{lowest:.4g}",
                 f"{f['time_s']:.1f}",
             )

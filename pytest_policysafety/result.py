@@ -36,7 +36,8 @@ class Evaluation:
 
 @dataclass(frozen=True)
 class Counterexample:
-    """A failing rollout with its trajectory; ``region``: index of its distinct failure region.
+    """A failing rollout with its trajectory; ``region``: index of its failure mode in
+    ``SpecResult.failure_modes`` (None until the modes are grouped, after the search).
 
     ``evaluation``: its 1-based index among the search's rollouts; ``certification``: among the
     certification rollouts, when certification found it.
@@ -71,12 +72,40 @@ class Counterexample:
         return out
 
 
+@dataclass(frozen=True)
+class FailureMode:
+    """Failing rollouts that one failure region connects (docs/falsification.md, "Failure modes").
+
+    ``count``: its failing rollouts; ``representative``: the shrunk counterexample when it came
+    from this mode, else the mode's most severe failure; ``lower``/``upper``: the box its
+    failures span, in parameter units; ``predicates``: those some failure of it violates, in the
+    spec's order.
+    """
+
+    count: int
+    representative: Counterexample
+    lower: Params
+    upper: Params
+    predicates: list[str]
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "count": self.count,
+            "params": self.representative.params,
+            "robustness": self.representative.robustness,
+            "lower": self.lower,
+            "upper": self.upper,
+            "predicates": self.predicates,
+        }
+
+
 @dataclass
 class SpecResult:
     """Outcome of one spec against one policy.
 
     ``evaluations``: every search rollout, in order (``len == budget`` for BO and random).
-    ``counterexamples``: the first failure of each distinct region, in order of discovery.
+    ``failure_modes``: the failing rollouts grouped into modes, largest first.
+    ``counterexamples``: each failure mode's representative, in the order of ``failure_modes``.
     ``failures``: every failing rollout of the search, then of certification, with its trajectory.
     ``shrunk``: the shrunk form of the most severe failure, or None when nothing failed.
     ``fault``: the environment fault that ended the search early (a finding), or None.
@@ -92,6 +121,7 @@ class SpecResult:
     evaluations: list[Evaluation] = field(default_factory=list)
     counterexamples: list[Counterexample] = field(default_factory=list)
     failures: list[Counterexample] = field(default_factory=list)
+    failure_modes: list[FailureMode] = field(default_factory=list)
     most_severe: Counterexample | None = None
     shrunk: Counterexample | None = None
     shrink_tries: int = 0
@@ -123,9 +153,15 @@ class SpecResult:
         return next((e.index for e in self.evaluations if e.failed), None)
 
     @property
+    def failing_rollouts(self) -> int:
+        """Every failing rollout: the search's and certification's."""
+        return self.failing_evaluations + (self.certificate.failures if self.certificate else 0)
+
+    @property
     def lowest(self) -> tuple[str, float] | None:
-        """(predicate, value) of the lowest robustness seen in the search."""
-        pairs = [(k, v) for e in self.evaluations for k, v in e.robustness.items()]
+        """(predicate, value) of the lowest robustness seen in the search or certification."""
+        rows = [e.robustness for e in self.evaluations] + [c.robustness for c in self.failures]
+        pairs = [(k, v) for r in rows for k, v in r.items()]
         return min(pairs, key=lambda p: p[1]) if pairs else None
 
     def to_json(self) -> dict[str, Any]:
@@ -138,8 +174,9 @@ class SpecResult:
             "evaluations": len(self.evaluations),
             "first_failure_at": self.first_failure_at,
             "failing_evaluations": self.failing_evaluations,
-            "distinct_counterexamples": len(self.counterexamples),
+            "distinct_counterexamples": len(self.failure_modes),
             "distinct_radius": self.distinct_radius,
+            "failure_modes": [m.to_json() for m in self.failure_modes],
             "counterexamples": [c.to_json() for c in self.counterexamples],
             "most_severe": self.most_severe.to_json() if self.most_severe else None,
             "shrunk": ({**self.shrunk.to_json(), "tries": self.shrink_tries} if self.shrunk else None),
@@ -195,9 +232,15 @@ def failure_message(result: SpecResult) -> str:
             f"{len(result.failures)} failing rollouts of {len(result.evaluations)} before it"
         )
     return (
-        f"safety spec {result.spec!r} violated: {violated_predicates(result)}; {_failing(result)}, "
-        f"{len(result.counterexamples)} distinct"
+        f"safety spec {result.spec!r} violated: {violated_predicates(result)}; "
+        f"{_failing(result)}{_in_modes(result)}"
     )
+
+
+def _in_modes(result: SpecResult) -> str:
+    """`` in 3 failure modes``: how many modes the failing rollouts fall into."""
+    n = len(result.failure_modes)
+    return f" in {n} failure mode{'' if n == 1 else 's'}"
 
 
 def _failing(result: SpecResult) -> str:
@@ -234,17 +277,32 @@ def failure_notes(result: SpecResult, reproduce: str | None) -> list[str]:
         notes.append(f"Most severe counterexample ({where}):\n" + "\n".join(_describe(severe)))
     first = result.first_failure_at
     notes.append(
-        f"{_failing(result)} ({result.search} search, seed {result.seed}), "
-        f"{len(result.counterexamples)} distinct (failures closer than {result.distinct_radius:g} x the "
-        "unit cube's diagonal count once)"
+        f"{_failing(result)} ({result.search} search, seed {result.seed}){_in_modes(result)}"
         + (f"; first failure at rollout {first}" if first is not None else "")
     )
+    notes.extend(_mode_note(result, i) for i in range(len(result.failure_modes)))
     if result.certificate is not None:
         notes.append(f"Certification: {result.certificate.claim()}")
     notes.extend(fault_notes(result))
     if reproduce:
         notes.append(f"Reproduce: {reproduce}")
     return notes
+
+
+def _mode_note(result: SpecResult, i: int) -> str:
+    """Failure mode ``i``: its size, predicates, representative (ready to paste) and box."""
+    mode = result.failure_modes[i]
+    c = mode.representative
+    which = "the shrunk counterexample" if c is result.shrunk else "its most severe failure"
+    return (
+        f"Failure mode {i + 1} of {len(result.failure_modes)}: {mode.count} failing rollout"
+        f"{'' if mode.count == 1 else 's'}, violating {', '.join(map(repr, mode.predicates))}; "
+        f"representative ({which}):\n"
+        f"    params = {format_params(c.params)}\n"
+        f"    robustness: {_format_robustness(c.robustness)}\n"
+        f"    its failures span lower = {format_params(mode.lower)}\n"
+        f"                      upper = {format_params(mode.upper)}"
+    )
 
 
 def fault_notes(result: SpecResult) -> list[str]:
@@ -266,8 +324,11 @@ def passed_summary(result: SpecResult) -> str:
             f"no counterexample in {len(result.evaluations)} {kind} rollouts; "
             f"{result.certificate.claim()}; seed {result.seed}{low}"
         )
-    return f"{len(result.evaluations)} rollouts, {result.search} search, seed {result.seed}{low}"
+    kind = _SEARCH_NAMES.get(result.search, result.search)
+    return f"no violation in {len(result.evaluations)} {kind} rollouts, seed {result.seed}{low}"
 
 
 #: How the claim of a certified pass names the search's rollouts.
 _SEARCH_WORDS = {"bo": "guided", "random": "random", "hypothesis": "Hypothesis"}
+#: How a pass names the search's rollouts.
+_SEARCH_NAMES = {"bo": "BO", "random": "random", "hypothesis": "Hypothesis"}

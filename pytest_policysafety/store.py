@@ -1,4 +1,4 @@
-"""The counterexample store: every counterexample found, kept as reviewable JSON and replayed first.
+"""The counterexample store: a spec's failure modes, kept as reviewable JSON and replayed first.
 
 Layout, under the store directory (default ``<rootdir>/.policysafety``): one file per spec, named
 from the test's node id, not from the spec's body, so entries survive editing the body::
@@ -8,8 +8,9 @@ from the test's node id, not from the spec's body, so entries survive editing th
 
 Each file is ``{"format": 1, "nodeid", "spec", "counterexamples": [entry, ...]}``, pretty-printed
 with sorted keys, entries in the order they were first found. An entry is one failing rollout:
-``params``, ``episode_seed``, ``robustness`` and ``saddle_step`` as found, ``kind`` (``distinct``
-or ``shrunk``), ``found_by`` (search and seed), ``policy`` (file name and sha256), the spec's
+``params``, ``episode_seed``, ``robustness`` and ``saddle_step`` as found, ``kind`` (``mode``: a
+failure mode's representative, ``shrunk``, ``most_severe``; files written before failure modes
+also hold ``distinct``), ``found_by`` (search and seed), ``policy`` (file name and sha256), the spec's
 ``bounds`` at the time, ``first_seen`` and ``last_seen`` (UTC). Entries with the same params and
 episode seed are one entry.
 
@@ -22,6 +23,7 @@ lose no entry.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import functools
 import hashlib
 import json
@@ -38,9 +40,9 @@ from typing import Any
 import pytest
 
 from .errors import PolicyError, SpecError
+from .modes import group_into_modes, represent_by
 from .policies import Policy
 from .result import Counterexample, Evaluation, SpecResult, format_params, violated_predicates
-from .search.regions import FailureRegions
 from .spec import SafetySpec
 from .trajectory import Trajectory
 
@@ -118,6 +120,10 @@ class KnownCounterexamples:
     replay_s: float = 0.0
     horizon: int = 0
     added: int = 0
+    #: failure modes this run's search added (its entries: ``added``)
+    new_modes: int = 0
+    #: failure modes the still-failing stored counterexamples fall into
+    known_modes: int = 0
     write_error: str | None = None
 
     @property
@@ -137,6 +143,8 @@ class KnownCounterexamples:
                 for entry, reason in self.out_of_bounds
             ],
             "added": self.added,
+            "known_modes": self.known_modes,
+            "new_modes": self.new_modes,
             "replay_s": round(self.replay_s, 6),
             "write_error": self.write_error,
         }
@@ -153,7 +161,10 @@ class KnownCounterexamples:
         if self.out_of_bounds:
             notes.append(self._out_of_bounds_text())
         if self.added:
-            notes.append(f"{self.added} new counterexample(s) added to the store: {self.shown_path}")
+            notes.append(
+                f"{self.new_modes} new failure mode(s) added to the store, in {self.added} entries (each "
+                f"mode's representative, the shrunk and the most severe counterexample): {self.shown_path}"
+            )
         if self.write_error:
             notes.append(f"could not write the counterexample store: {self.write_error}")
         return notes
@@ -188,8 +199,9 @@ class KnownCounterexamples:
         """The spec's result when a stored counterexample still fails: no search was run.
 
         ``evaluations`` are the replays (one per replayed entry), ``failures`` the still-failing
-        ones, ``counterexamples`` the distinct among them, ``shrunk`` the first still-failing
-        entry stored as shrunk (or None), ``most_severe`` the lowest; saddle steps recomputed.
+        ones, grouped into ``failure_modes`` (``counterexamples``: their representatives),
+        ``shrunk`` the first still-failing entry stored as shrunk (or None), ``most_severe`` the
+        lowest; saddle steps recomputed.
         """
         failing = self.still_failing
         assert failing, "as_result needs a stored counterexample that still fails"
@@ -203,14 +215,12 @@ class KnownCounterexamples:
             episode_seed=failing[0].trajectory.seed,
         )
         result.timing["rollout_s"] = self.replay_s
-        regions = FailureRegions(spec.space.dim, spec.distinct_radius)
         saddled: dict[int, Counterexample] = {}
 
         def with_saddle(c: Counterexample) -> Counterexample:  # each replay's saddle step once
             if c.evaluation not in saddled:
-                saddle = spec.saddle_step(c.trajectory, fixtures)
-                saddled[c.evaluation] = Counterexample(
-                    c.params, c.robustness, saddle, c.trajectory, c.region, c.evaluation
+                saddled[c.evaluation] = dataclasses.replace(
+                    c, saddle_step=spec.saddle_step(c.trajectory, fixtures)
                 )
             return saddled[c.evaluation]
 
@@ -218,22 +228,25 @@ class KnownCounterexamples:
             result.evaluations.append(
                 Evaluation(index, replayed.trajectory.params, replayed.robustness, replayed.elapsed_s)
             )
-            if not replayed.failed:
-                continue
-            x = spec.space.to_vector(replayed.trajectory.params)
-            region, new = regions.add(spec.space.to_unit(x))
-            failure = Counterexample(
-                replayed.trajectory.params, replayed.robustness, None, replayed.trajectory, region, index
-            )
-            result.failures.append(failure)
-            if new:
-                result.counterexamples.append(with_saddle(failure))
-        severe = min(result.failures, key=lambda c: min(c.robustness.values()))
-        result.most_severe = with_saddle(severe)
+            if replayed.failed:
+                result.failures.append(
+                    Counterexample(
+                        replayed.trajectory.params,
+                        replayed.robustness,
+                        None,
+                        replayed.trajectory,
+                        None,
+                        index,
+                    )
+                )
+        group_into_modes(result, spec.space, with_saddle)
+        self.known_modes = len(result.failure_modes)
         shrunk = next((r for r in failing if r.entry.get("kind") == "shrunk"), None)
         if shrunk is not None:
             index = self.replayed.index(shrunk) + 1
-            result.shrunk = with_saddle(next(c for c in result.failures if c.evaluation == index))
+            failure = next(c for c in result.failures if c.evaluation == index)
+            result.shrunk = with_saddle(failure)
+            represent_by(result, result.shrunk, failure.region)
         return result
 
     def failure_message(self, result: SpecResult) -> str:
@@ -241,7 +254,8 @@ class KnownCounterexamples:
         return (
             f"safety spec {result.spec!r} violated by a KNOWN counterexample from the store "
             f"({self.shown_path}): {violated_predicates(result)}; {len(self.still_failing)} of "
-            f"{len(self.replayed)} stored counterexamples still fail; no search was run"
+            f"{len(self.replayed)} stored counterexamples still fail, in {len(result.failure_modes)} known "
+            f"failure mode{'' if len(result.failure_modes) == 1 else 's'}; 0 new: no search was run"
         )
 
     def failure_notes(self, result: SpecResult, reproduce: str | None) -> list[str]:
@@ -380,38 +394,40 @@ class CounterexampleStore:
     def record(
         self, known: KnownCounterexamples, result: SpecResult, spec: SafetySpec, policy_path: str | None
     ) -> None:
-        """Keep what this run found: the stored entries that still fail are marked seen now; else
-        the search's distinct and shrunk counterexamples are added (``known.added`` counts the new
-        ones). Writes nothing when nothing failed; a write error goes to ``known.write_error`` and
-        a :class:`StoreWarning`, not over the spec's own outcome.
+        """Keep what this run's search found: one entry per failure mode (its representative),
+        plus the shrunk and the most severe counterexample (``kind`` ``mode``, ``shrunk``,
+        ``most_severe``); ``known.added`` counts the entries, ``known.new_modes`` the modes.
+
+        Writes nothing when nothing failed, when a stored counterexample failed the spec (no
+        search ran, nothing new was found) or when every entry is already stored: the file
+        changes only when something is added. A write error goes to ``known.write_error`` and a
+        :class:`StoreWarning`, not over the spec's own outcome.
         """
-        if result.passed:
+        if result.passed or known.still_failing:
             return
+        found = [c for c in [*result.counterexamples, result.shrunk, result.most_severe] if c is not None]
         now = datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
-        if known.still_failing:
-            seen, new = {_key(r.entry) for r in known.still_failing}, []
-        else:
-            found = [(c, "distinct") for c in result.counterexamples]
-            if result.shrunk is not None:
-                found.append((result.shrunk, "shrunk"))
-            policy = _policy_identity(policy_path)
-            seen, new = set(), [_entry(c, kind, result, spec, policy, now) for c, kind in found]
+        policy = _policy_identity(policy_path)
         try:
             with _locked(self.root):
                 entries = self.entries(spec.name)
-                by_key = {_key(e): e for e in entries}
-                for key in seen & by_key.keys():
-                    by_key[key]["last_seen"] = now
-                for entry in new:
-                    kept = by_key.get(_key(entry))
-                    if kept is None:
+                stored = {_key(e) for e in entries}
+                for c in found:
+                    kind = (
+                        "shrunk"
+                        if c is result.shrunk
+                        else "most_severe"
+                        if c is result.most_severe
+                        else "mode"
+                    )
+                    entry = _entry(c, kind, result, spec, policy, now)
+                    if _key(entry) not in stored:  # the most severe may be a mode's representative
                         entries.append(entry)
-                        by_key[_key(entry)] = entry
+                        stored.add(_key(entry))
                         known.added += 1
-                    else:  # found again (the shrunk point may be a distinct one): one entry
-                        kept["last_seen"] = now
-                        if entry["kind"] == "shrunk":
-                            kept["kind"] = "shrunk"
+                if not known.added:
+                    return
+                known.new_modes = len(result.failure_modes)
                 document = {
                     "format": FORMAT,
                     "nodeid": self.nodeid,

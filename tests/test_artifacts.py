@@ -173,12 +173,12 @@ def test_the_summary_table_has_every_figure(session):
     lines = run.stdout.splitlines()
     header = next(i for i, line in enumerate(lines) if line.startswith("spec "))
     assert lines[header].split() == [
-        "spec", "outcome", "rollouts", "failing", "distinct", "lowest", "robustness", "time", "s",
+        "spec", "outcome", "rollouts", "failing", "modes", "lowest", "robustness", "time", "s",
     ]  # fmt: skip
     heavy = report[HEAVY_ID]
     row = next(line for line in lines[header:] if line.startswith(HEAVY_ID)).split()
     lowest = min(v for e in heavy["history"] for v in e["robustness"].values())
-    assert row[1:6] == ["failed", "10", str(heavy["failing_evaluations"]), str(heavy["distinct_counterexamples"]), f"{lowest:.4g}"]  # fmt: skip
+    assert row[1:6] == ["failed", "10", str(heavy["failing_evaluations"]), str(len(heavy["failure_modes"])), f"{lowest:.4g}"]  # fmt: skip
 
 
 def _properties(junit: Path) -> dict[str, str]:
@@ -196,6 +196,11 @@ def test_junit_xml_has_the_figures_as_testsuite_properties(session):
     assert properties[prefix + "rollouts"] == "10"
     assert properties[prefix + "failing"] == str(heavy["failing_evaluations"])
     assert properties[prefix + "distinct"] == str(heavy["distinct_counterexamples"])
+    assert (
+        properties[prefix + "modes"]
+        == str(len(heavy["failure_modes"]))
+        == str(heavy["distinct_counterexamples"])
+    )
     lowest = min(v for e in heavy["history"] for v in e["robustness"].values())
     assert float(properties[prefix + "lowest_robustness"]) == lowest
     assert float(properties[prefix + "time_s"]) > 0

@@ -286,7 +286,7 @@ def test_a_failed_certification_fails_the_test_and_says_how_to_reproduce(pyteste
     result.stdout.fnmatch_lines(
         [
             "*SafetySpecFailure: safety spec 'test_comb' violated: *; 0 failing rollouts of 3 and * of "
-            "230 certification rollouts, * distinct",
+            "230 certification rollouts in * failure mode*",
             "*Certification: * of 230 certification rollouts failed under uniform uncertainty over the "
             "bounds: failure rate < *% with 90% confidence, not < 1%",
             "*Reproduce: pytest * --safety-certify=0.01 --safety-confidence=0.9 'test_planted.py::test_comb'",

@@ -34,14 +34,22 @@ def test_budget_is_honoured_and_every_evaluation_recorded(result):
     assert result.first_failure_at == next(e.index for e in result.evaluations if e.failed)
 
 
-def test_the_heavy_pole_spec_really_fails_and_distinct_failures_are_far_apart(result):
+def test_the_heavy_pole_spec_really_fails_and_its_failures_fall_into_modes(result):
     assert result.failures, "the committed policy should tilt the pole past 0.2 rad somewhere"
+    modes = result.failure_modes
+    assert 1 <= len(modes) == len(result.counterexamples) <= len(result.failures)
+    assert sum(m.count for m in modes) == len(result.failures)
+    assert [m.count for m in modes] == sorted((m.count for m in modes), reverse=True)
     space = upright.safety_spec.space
-    centres = np.array([space.to_unit(space.to_vector(c.params)) for c in result.counterexamples])
-    radius = upright.safety_spec.distinct_radius * np.sqrt(space.dim)
-    distances = np.linalg.norm(centres[:, None] - centres[None], axis=2)[np.triu_indices(len(centres), 1)]
-    assert np.all(distances >= radius)
-    assert 1 <= len(result.counterexamples) <= len(result.failures)
+    for i, mode in enumerate(modes):
+        members = [c for c in result.failures if c.region == i]
+        assert len(members) == mode.count
+        low, high = space.to_vector(mode.lower), space.to_vector(mode.upper)
+        assert all(np.all((low <= x) & (x <= high)) for x in (space.to_vector(c.params) for c in members))
+        assert set(mode.predicates) == {k for c in members for k in c.violated}
+        assert mode.representative is result.counterexamples[i]
+    # the shrunk counterexample represents the mode of the most severe failure
+    assert modes[result.most_severe.region].representative is result.shrunk
 
 
 def test_every_counterexample_replays_bit_for_bit(result, cartpole_policy):

@@ -10,7 +10,7 @@ from pytest_policysafety.search import gp as gp_module
 from pytest_policysafety.search.acquisition import expected_improvement, maximise
 from pytest_policysafety.search.bo import BayesianSearch, RandomSearch
 from pytest_policysafety.search.gp import REFIT_POINTS, PredicateGP, log_marginal_likelihood
-from pytest_policysafety.search.regions import FailureRegions
+from pytest_policysafety.search.regions import FailureRegions, group_failures
 
 
 def branin(u):
@@ -203,20 +203,29 @@ def test_bo_reaches_a_rare_low_region_of_branin_in_fewer_evaluations_than_random
     assert np.median(bo) <= 40
 
 
-def test_region_removal_makes_later_failures_distinct():
+def test_region_removal_leaves_a_found_basin_for_the_others_and_each_basin_is_one_mode():
     regions = FailureRegions(2, 0.1)
-    found = []
+    points, values = [], []
 
     def evaluate(us):
         out = []
         for u in us:
             value = float(branin(u)) - 2.0  # three separate basins fail
             if value < 0:
-                found.append(regions.add(u))
+                regions.add(u)
+            points.append(u)
+            values.append({"f": value})
             out.append({"f": value})
         return out
 
     BayesianSearch().run(evaluate, regions, 80, seed=0)
-    new = [is_new for _, is_new in found]
-    assert regions.distinct >= 3  # all three basins, not 80 copies of one
-    assert sum(new) == regions.distinct
+    minima = np.array([[-np.pi, 12.275], [np.pi, 2.275], [9.42478, 2.475]])
+    minima = (minima - [-5.0, 0.0]) / 15.0  # Branin's box [-5, 10] x [0, 15] in the unit square
+    x = np.array(points)
+    failing = [i for i, v in enumerate(values) if v["f"] < 0]
+    basin = np.linalg.norm(x[:, None, :] - minima[None], axis=-1).argmin(1)
+    assert {int(basin[i]) for i in failing} == {0, 1, 2}  # all three basins, not 80 points in one
+    modes = group_failures(x, values, seed=0)
+    assert len(modes) == 3  # one mode per basin
+    assert sorted(int(i) for m in modes for i in m) == failing
+    assert all(len({int(basin[i]) for i in m}) == 1 for m in modes)

@@ -40,13 +40,18 @@ def test_failing_spec_fails_with_the_counterexample_in_the_notes(specs, cartpole
     result.assert_outcomes(passed=1, failed=1)
     result.stdout.fnmatch_lines(
         [
-            "*SafetySpecFailure: safety spec 'test_heavy_pole' violated: 'angle' (-*); * failing rollouts of 30, * distinct",
+            "*SafetySpecFailure: safety spec 'test_heavy_pole' violated: 'angle' (-*); * failing rollouts of 30 in * failure mode*",
             "*Shrunk counterexample (* shrinking rollouts):",
             "*    params = {'masspole': *, 'length': *, 'force_mag': *, 'state': [[]*]}",
             "*    robustness: angle=-* (violated)",
             "*    saddle step: * of * steps (first step at which the spec is violated)",
             "*Most severe counterexample (rollout * of 30):",
-            "* failing rollouts of 30 (bo search, seed 0), * distinct*first failure at rollout *",
+            "* failing rollouts of 30 (bo search, seed 0) in * failure mode*; first failure at rollout *",
+            "*Failure mode 1 of *: * failing rollout*, violating 'angle'; representative (*):",
+            "*    params = {'masspole': *, 'length': *, 'force_mag': *, 'state': [[]*]}",
+            "*    robustness: angle=-* (violated)*",
+            "*    its failures span lower = {'masspole': *",
+            "*                      upper = {'masspole': *",
             f"*Reproduce: pytest --policy={cartpole_policy_path} --safety-seed=0 'test_specs.py::test_heavy_pole'",
         ]
     )
@@ -56,7 +61,7 @@ def test_passing_spec_says_what_was_tried_in_verbose_output(specs, cartpole_poli
     result = specs.runpytest(f"--policy={cartpole_policy_path}", "-v", "-k", "on_track")
     result.assert_outcomes(passed=1)
     result.stdout.fnmatch_lines(
-        ["*test_on_track PASSED (30 rollouts, bo search, seed 0, lowest robustness * (momentum))*"]
+        ["*test_on_track PASSED (no violation in 30 BO rollouts, seed 0, lowest robustness * (momentum))*"]
     )
     result.stdout.fnmatch_lines(["*policysafety*", "*test_specs.py::test_on_track*passed*30*0*0*"])
 
@@ -81,6 +86,7 @@ def test_json_report_has_the_contracted_fields(specs, cartpole_policy_path, tmp_
             "first_failure_at",
             "failing_evaluations",
             "distinct_counterexamples",
+            "failure_modes",
             "counterexamples",
             "shrunk",
             "history",
@@ -88,14 +94,28 @@ def test_json_report_has_the_contracted_fields(specs, cartpole_policy_path, tmp_
         ):
             assert key in spec
         assert spec["budget"] == spec["evaluations"] == len(spec["history"]) == 30
-        assert set(spec["timing"]) == {"rollout_s", "search_s", "shrink_s"}
+        assert set(spec["timing"]) - {"modes_s"} == {"rollout_s", "search_s", "shrink_s"}
         for entry in spec["history"]:
             assert set(entry) >= {"params", "robustness", "elapsed_s"}
             assert isinstance(entry["params"]["masspole"], float)
             assert isinstance(entry["params"]["state"], list) and len(entry["params"]["state"]) == 4
     assert passed["outcome"] == "passed" and passed["shrunk"] is None and passed["first_failure_at"] is None
     assert failed["outcome"] == "failed" and failed["failing_evaluations"] > 0
-    assert failed["distinct_counterexamples"] == len(failed["counterexamples"]) >= 1
+    assert (
+        failed["distinct_counterexamples"]
+        == len(failed["counterexamples"])
+        == len(failed["failure_modes"])
+        >= 1
+    )
+    modes = failed["failure_modes"]
+    assert sum(m["count"] for m in modes) == failed["failing_evaluations"]
+    assert [m["count"] for m in modes] == sorted((m["count"] for m in modes), reverse=True)
+    assert any(m["params"] == failed["shrunk"]["params"] for m in modes)
+    for mode in modes:
+        assert set(mode) == {"count", "params", "robustness", "lower", "upper", "predicates"}
+        assert mode["predicates"] == ["angle"] and mode["robustness"]["angle"] < 0
+        assert mode["lower"]["masspole"] <= mode["upper"]["masspole"]
+    assert passed["failure_modes"] == [] and passed["distinct_counterexamples"] == 0
     assert failed["first_failure_at"] == 1 + next(
         i for i, e in enumerate(failed["history"]) if min(e["robustness"].values()) < 0
     )

@@ -97,13 +97,15 @@ def test_under_xdist_every_failing_spec_is_stored_and_the_next_run_fails_it_as_k
     for name in ("test_heavy_pole", "test_tilt_015", "test_tilt_010"):
         record = record_of(first, name)
         entries = stored(store / f"{name}.json")
-        found = [c["params"] for c in record["counterexamples"]] + [record["shrunk"]["params"]]
+        found = [c["params"] for c in record["counterexamples"]]
+        found += [record["shrunk"]["params"], record["most_severe"]["params"]]
+        assert len(entries) <= len(record["failure_modes"]) + 2  # one per mode, the shrunk, the most severe
         assert sorted(key(e["params"]) for e in entries) == sorted({key(p) for p in found})
         assert record["store"]["added"] == len(entries) and record["store"]["replayed"] == 0
         for entry in entries:
             assert entry["policy"] == {"file": "cartpole.zip", "sha256": digest}
             assert entry["episode_seed"] == 0 and entry["found_by"] == {"search": "bo", "seed": 0}
-            assert entry["kind"] in ("distinct", "shrunk") and entry["robustness"]["angle"] < 0
+            assert entry["kind"] in ("mode", "shrunk", "most_severe") and entry["robustness"]["angle"] < 0
             assert entry["bounds"]["state"] == [[-0.05, 0.05]] * 4
         counts[name] = len(entries)
     assert record_of(first, "test_lenient")["store"]["added"] == 0

@@ -22,7 +22,7 @@ from scipy.stats import qmc
 
 from .acquisition import expected_improvement, maximise
 from .gp import PredicateGP
-from .regions import FailureRegions
+from .regions import REMOVAL_MARGIN, FailureRegions, FoundModes
 
 Evaluate = Callable[[np.ndarray], list[dict[str, float]]]
 """Evaluates a batch of points of the unit cube (q, dim); returns their robustness, in order."""
@@ -78,15 +78,27 @@ class BayesianSearch:
             optimise = len(xs) - last_refit >= self.refit_every
             if optimise:
                 last_refit = len(xs)
-            allowed_seen = regions.allowed(x)
             names = list(ys[0])
             observed = {k: np.array([r[k] for r in ys]) for k in names}
+            for k in names:
+                gps.setdefault(k, PredicateGP(dim, seed)).fit(x, observed[k], optimise=optimise)
+            # the GPs' estimate of the modes found so far; it follows the fantasies of a batch
+            found = FoundModes(
+                [(gps[k], x[observed[k] < 0]) for k in names],
+                [REMOVAL_MARGIN * gps[k].y_scale for k in names],
+            )
+
+            def allowed(u: np.ndarray, found: FoundModes = found) -> np.ndarray:
+                allowed = regions.allowed(u)
+                allowed[allowed] = ~found.contains(u[allowed])
+                return allowed
+
+            allowed_seen = allowed(x)
             best = {}
             for k in names:
-                gp = gps.setdefault(k, PredicateGP(dim, seed))
-                gp.fit(x, observed[k], optimise=optimise)
-                y = observed[k]
-                best[k] = float(y[allowed_seen].min()) if allowed_seen.any() else 0.0
+                best[k] = float(observed[k][allowed_seen].min()) if allowed_seen.any() else 0.0
+                if (observed[k] < 0).any():  # a mode is found: improving means a new failure
+                    best[k] = min(best[k], 0.0)
             picks: list[np.ndarray] = []
             believed: dict[str, list[float]] = {k: [] for k in names}
             for _ in range(min(self.batch, budget - len(xs))):
@@ -95,7 +107,7 @@ class BayesianSearch:
                     for k in names:
                         gps[k].fit(fantasy_x, np.append(observed[k], believed[k]), optimise=False)
                 acquisition = _scaled_ei([(gps[k], best[k]) for k in names])
-                u = maximise(acquisition, sobol_points(dim, self.candidates, rng), regions.allowed, rng)
+                u = maximise(acquisition, sobol_points(dim, self.candidates, rng), allowed, rng)
                 if u is None:  # every candidate lies in a failure region: sample anywhere
                     u = rng.random(dim)
                 for k in names:

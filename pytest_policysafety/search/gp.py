@@ -208,6 +208,13 @@ class PredicateGP:
         var = np.maximum(amplitude - np.einsum("ij,ij->j", v, v), 1e-18)
         return self._mean + self._sd * mean, self._sd * np.sqrt(var)
 
+    def predict_mean(self, x: np.ndarray) -> np.ndarray:
+        """Posterior mean (m,) at ``x`` (m, dim), in y's units: :meth:`predict`'s mean without the
+        variance's triangular product (O(m n) instead of O(m n^2))."""
+        assert self._x is not None, "fit before predict"
+        k_star = _matern52_scaled(x * (_SQRT5 / self.length_scales), self._scaled_x, self._scaled_norms)
+        return self._mean + self._sd * self.amplitude * (k_star @ self._alpha)
+
     def _refit(self, x: np.ndarray, z: np.ndarray) -> None:
         n = len(x)
         if n > REFIT_POINTS:
