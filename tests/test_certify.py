@@ -26,7 +26,8 @@ from pytest_policysafety import (
     safety_spec,
     truncated_normal,
 )
-from pytest_policysafety.result import failure_message, failure_notes, passed_summary
+from pytest_policysafety.report import spec_figures
+from pytest_policysafety.result import failure_message, failure_notes, passed_summary, spec_record
 from pytest_policysafety.space import ParameterSpace
 
 LOW, HIGH = 0.05, 0.15
@@ -237,7 +238,16 @@ def test_a_rate_above_the_target_is_refused_and_its_failures_are_counterexamples
     section = result.to_json()
     assert section["outcome"] == "failed" and section["certificate"]["holds"] is False
     assert section["failing_evaluations"] == 0 and section["evaluations"] == 3
-    assert all("certification" in c for c in section["counterexamples"])
+    # each mode is represented by a certification rollout, or by the shrunk counterexample
+    assert all(
+        "certification" in c or c["params"] == section["shrunk"]["params"] for c in section["counterexamples"]
+    )
+    assert sum(m["count"] for m in section["failure_modes"]) == certificate.failures
+    # the summary table counts certification's failing rollouts and their robustness
+    figures = spec_figures(spec_record("test_comb", result))
+    assert figures["failing"] == certificate.failures and figures["rollouts"] == 3 + 299
+    assert figures["lowest_robustness"] == min(result.most_severe.robustness.values()) < 0
+    assert figures["modes"] == len(result.failure_modes) >= 1
 
 
 def test_no_certification_after_a_search_that_failed(cartpole_policy):

@@ -92,10 +92,11 @@ def test_a_different_seed_searches_differently(result, cartpole_policy):
     assert [e.params for e in other.evaluations] != [e.params for e in result.evaluations]
 
 
-def test_timing_separates_rollouts_search_and_shrinking(result):
+def test_timing_separates_rollouts_search_grouping_and_shrinking(result):
     timing = result.timing
-    assert set(timing) == {"rollout_s", "search_s", "shrink_s"}
+    assert set(timing) == {"rollout_s", "search_s", "modes_s", "shrink_s"}  # the spec fails
     assert timing["rollout_s"] > 0 and timing["search_s"] >= 0 and timing["shrink_s"] > 0
+    assert timing["modes_s"] > 0
     elapsed = [e.elapsed_s for e in result.evaluations]
     assert elapsed == sorted(elapsed)
 

@@ -178,7 +178,9 @@ def test_entries_survive_editing_the_body_and_out_of_bounds_ones_are_reported_no
     result, record = run(spec_source(limit=0.5), "-v")
     result.assert_outcomes(passed=1)
     result.stdout.fnmatch_lines(
-        [f"*PASSED (15 rollouts*; store: {len(entries)} replayed, {len(entries)} now pass)*"]
+        [
+            f"*PASSED (no violation in 15 BO rollouts*; store: {len(entries)} replayed, {len(entries)} now pass)*"
+        ]
     )
     assert record["store"]["now_passing"] == len(entries) and path.read_bytes() == before
 

@@ -7,10 +7,11 @@ predicates' GPs (:class:`.gp.PredicateGP`, ARD Matern-5/2).
 when ``mu(a + t (b - a)) < c`` at each of the :data:`SEGMENT_POINTS` evenly spaced interior
 points ``t = 1 / (S + 1), ..., S / (S + 1)`` of the segment between them.
 
-**Failure modes** (:func:`group_failures`). With ``rho(u) = min_k mu_k(u)`` over the predicates
-that some failure violates (each GP fitted, hyperparameters optimised, on every evaluation), two
-failures are one mode when they are connected below 0 by ``rho``; modes are the connected
-components (single linkage, by union-find) of that relation. Only each failure's
+**Failure modes** (:func:`group_failures`). With one GP per predicate that some failure violates
+(fitted, hyperparameters optimised, on every evaluation), two failures are one mode when at each
+of the segment's interior points some predicate has ``mu_k < sigma_k`` (its posterior mean below
+one posterior standard deviation: the GP does not rule out a failure there); modes are the
+connected components (single linkage, by union-find) of that relation. Only each failure's
 :data:`NEIGHBOURS` nearest failures are tested, in the metric ``||(a - b) / l||`` with ``l`` the
 smallest length scale per dimension over those GPs, so that a parameter the predicates ignore
 (a long length scale) does not keep two failures of one mode apart.
@@ -61,6 +62,24 @@ def connected_below(mean: Mean, a: np.ndarray, b: np.ndarray, level: float | np.
     return (values.reshape(p, SEGMENT_POINTS) < level).all(1)
 
 
+def connected_failing(gps: Sequence[PredicateGP], a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """For segments from ``a`` (p, dim) to ``b`` (p, dim): True (p,) where, at every one of the
+    :data:`SEGMENT_POINTS` interior points, some GP's posterior mean is below one posterior
+    standard deviation (``mu_k < sigma_k``): no predicate's GP rules out, at one standard
+    deviation, that the segment stays in the failure region."""
+    p, dim = a.shape
+    if not p:
+        return np.zeros(0, dtype=bool)
+    t = np.arange(1, SEGMENT_POINTS + 1) / (SEGMENT_POINTS + 1)
+    samples = (a[:, None, :] + t[None, :, None] * (b - a)[:, None, :]).reshape(-1, dim)
+    inside = np.zeros(len(samples), dtype=bool)
+    for gp in gps:
+        for i in range(0, len(samples), _CHUNK):
+            mean, std = gp.predict(samples[i : i + _CHUNK])
+            inside[i : i + _CHUNK] |= mean < std
+    return inside.reshape(p, SEGMENT_POINTS).all(1)
+
+
 def group_failures(points: np.ndarray, robustness: Sequence[dict[str, float]], seed: int) -> list[np.ndarray]:
     """The failure modes among evaluated ``points`` (n, dim) of the unit cube.
 
@@ -82,9 +101,6 @@ def group_failures(points: np.ndarray, robustness: Sequence[dict[str, float]], s
         gp.fit(unique, y[first, k], optimise=True)
         gps.append(gp)
 
-    def rho(u: np.ndarray) -> np.ndarray:
-        return np.min([gp.predict_mean(u) for gp in gps], axis=0)
-
     f = x[failing]
     scaled = f / np.min([gp.length_scales for gp in gps], axis=0)
     _, neighbours = cKDTree(scaled).query(scaled, k=min(NEIGHBOURS + 1, len(f)))
@@ -93,7 +109,7 @@ def group_failures(points: np.ndarray, robustness: Sequence[dict[str, float]], s
         axis=0,
     )
     pairs = pairs[pairs[:, 0] != pairs[:, 1]]
-    joined = pairs[connected_below(rho, f[pairs[:, 0]], f[pairs[:, 1]], 0.0)]
+    joined = pairs[connected_failing(gps, f[pairs[:, 0]], f[pairs[:, 1]])]
     parent = np.arange(len(f))
 
     def root(i: int) -> int:
