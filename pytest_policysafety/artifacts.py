@@ -1,8 +1,8 @@
 """What a reviewer opens for a failing spec (``--safety-artifacts DIR``).
 
 For each failing spec, a folder ``DIR/<nodeid, made safe>/`` holds the shrunk counterexample as
-``shrunk.*`` and, in ``counterexamples/``, the most severe one (``most_severe.*``) and the first
-of each distinct failure region (``distinct_1.*`` ... in order of discovery). Per counterexample:
+``shrunk.*`` and, in ``counterexamples/``, the most severe one (``most_severe.*``) and the
+representative of each failure mode (``distinct_1.*`` ..., largest mode first). Per counterexample:
 
 * ``.npz``: ``observations`` (T + 1, *obs_shape), ``actions`` (T, *action_shape), ``rewards``
   (T,), ``robustness`` (T + 1, P) with the predicate names in ``predicates`` (P,), and each
@@ -66,7 +66,7 @@ class SpecArtifacts:
         """The exception note pointing a reader at the files."""
         names = ", ".join(p.name for p in self.files if p.parent == self.folder)
         if any(p.parent != self.folder for p in self.files):
-            names += ", counterexamples/ (the most severe and each distinct one)"
+            names += ", counterexamples/ (the most severe and each failure mode's representative)"
         lines = [f"Artifacts in {self.folder}: {names}"]
         lines += [f"    {problem}" for problem in self.problems]
         return "\n".join(lines)

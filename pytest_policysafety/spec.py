@@ -250,9 +250,9 @@ def safety_spec(
         seed: seeds the search and every episode's ``reset`` (``--safety-seed`` overrides it).
         env_kwargs: keyword arguments for ``gymnasium.make``.
         shrink_budget: rollouts (0 or more) the shrinker may spend on the most severe failure.
-        distinct_radius: two failures are the same counterexample when they lie within this
-            distance of each other in the unit cube, scaled by ``sqrt(dim)`` (a fraction of the
-            cube's diagonal).
+        distinct_radius: BO's region removal skips every point within this distance of a
+            failure in the unit cube, scaled by ``sqrt(dim)`` (a fraction of the cube's
+            diagonal), besides the found failure modes themselves (docs/falsification.md).
         uncertainty: name -> distribution of that parameter for ``--safety-certify``: a
             :func:`truncated_normal`, or a ``scipy.stats`` frozen continuous distribution, truncated
             to the bounds (for a vector parameter one for every component, or a list of one per
