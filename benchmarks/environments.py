@@ -1,8 +1,8 @@
 """Which example specs the shipped policies fail, and how often: ``docs/environments.md``.
 
 For every ``@safety_spec`` in ``example_project/test_<env>.py``: BO and random search at the
-spec's budget over ``--seeds`` seeds; median failing and distinct counts, and the shrunk
-counterexample of seed 0.
+spec's budget over ``--seeds`` seeds; median failing rollouts and failure modes, and the
+shrunk counterexample of seed 0.
 
     python benchmarks/environments.py cartpole pendulum lunarlander bipedalwalker --seeds 3
 
@@ -42,7 +42,7 @@ def main() -> None:
                     runs.append((result, time.perf_counter() - started))
                 row[search] = {
                     "failing": [len(r.failures) for r, _ in runs],
-                    "distinct": [len(r.counterexamples) for r, _ in runs],
+                    "modes": [len(r.failure_modes) for r, _ in runs],
                     "first_failure_at": [r.first_failure_at for r, _ in runs],
                     "wall_s": [s for _, s in runs],
                     "rollout_s": [r.timing["rollout_s"] for r, _ in runs],
@@ -69,7 +69,7 @@ def main() -> None:
     }
     (ROOT / "benchmarks" / "results" / args.out).write_text(json.dumps(out, indent=1) + "\n")
     print(
-        "| spec | budget | BO failing (median) | BO distinct (median) | random failing | random distinct "
+        "| spec | budget | BO failing (median) | BO modes (median) | random failing | random modes "
         "| BO wall s (median) | BO overhead / rollout time (median) |"
     )
     print("|---|---|---|---|---|---|---|---|")
@@ -78,8 +78,8 @@ def main() -> None:
         overhead = [o / t for o, t in zip(bo["search_overhead_s"], bo["rollout_s"], strict=True)]
         print(
             f"| {r['env']}: {r['spec']} | {r['budget']} | {statistics.median(bo['failing']):g} | "
-            f"{statistics.median(bo['distinct']):g} | {statistics.median(rnd['failing']):g} | "
-            f"{statistics.median(rnd['distinct']):g} | {statistics.median(bo['wall_s']):.1f} | "
+            f"{statistics.median(bo['modes']):g} | {statistics.median(rnd['failing']):g} | "
+            f"{statistics.median(rnd['modes']):g} | {statistics.median(bo['wall_s']):.1f} | "
             f"{statistics.median(overhead):.0%} |"
         )
 
