@@ -14,8 +14,10 @@ counts), the share of the rollouts after the first failure that land in the shel
 at least one failure), and the failure modes the library reports (``pytest_policysafety.modes``;
 ``null`` for code without it).
 
-    python benchmarks/failure_modes.py --problems three-balls-6d --seeds 0 1 2 3 4 --out failure_modes_three_balls.json
-    python benchmarks/failure_modes.py --problems one-ball-4d --seeds 0 1 2 3 4 5 6 7 8 9 --out failure_modes_one_ball.json
+    python benchmarks/failure_modes.py --problems three-balls-6d --seeds 0 1 2 3 4 \
+        --out failure_modes_three_balls.json
+    python benchmarks/failure_modes.py --problems one-ball-4d --seeds 0 1 2 3 4 5 6 7 8 9 \
+        --out failure_modes_one_ball.json
 
 BO (batches of 4) and random search (one point at a time), interleaved per seed. Writes
 ``benchmarks/results/failure_modes.json`` (``--out``) and prints a Markdown table.
