@@ -29,7 +29,6 @@ from scipy.stats import beta
 
 from .errors import EnvironmentFault
 from .result import Counterexample, SpecResult
-from .search.regions import FailureRegions
 from .spec import SafetySpec
 from .trajectory import Trajectory
 from .uncertainty import UncertaintyModel
@@ -142,7 +141,6 @@ def certify_search(
     spec: SafetySpec,
     run: Callable[[list[np.ndarray]], Iterator[tuple[Trajectory, dict[str, float]]]],
     result: SpecResult,
-    regions: FailureRegions,
     rate: float,
     confidence: float,
 ) -> None:
@@ -150,10 +148,10 @@ def certify_search(
 
     ``run(xs)`` rolls out the box points ``xs`` (each (dim,)) and yields (trajectory, robustness)
     for each, in order (in parallel where the search's rollouts are).
-    Every failing certification rollout joins ``result.failures`` (and ``result.counterexamples``
-    when it lies in a new region of ``regions``), so the spec fails and the failure is shrunk and
-    reported like one the search found. An :class:`EnvironmentFault` propagates with its
-    ``phase`` ("certification") and ``evaluation`` (the 1-based certification rollout) set.
+    Every failing certification rollout joins ``result.failures``, so the spec fails and the
+    failure is grouped into modes, shrunk and reported like one the search found. An
+    :class:`EnvironmentFault` propagates with its ``phase`` ("certification") and ``evaluation``
+    (the 1-based certification rollout) set.
     """
     started = time.perf_counter()
 
@@ -168,13 +166,10 @@ def certify_search(
                 fault.phase, fault.evaluation = "certification", i
                 raise
             if min(robustness.values()) < 0:
-                region, new = regions.add(spec.space.to_unit(x))
                 failure = Counterexample(
-                    trajectory.params, robustness, None, trajectory, region, None, certification=i
+                    trajectory.params, robustness, None, trajectory, None, None, certification=i
                 )
                 result.failures.append(failure)
-                if new:
-                    result.counterexamples.append(failure)
             scores.append(robustness)
         return scores
 

@@ -1,4 +1,4 @@
-"""Falsify one spec against one policy: search, record, count distinct failures, shrink."""
+"""Falsify one spec against one policy: search, record, group failures into modes, shrink."""
 
 from __future__ import annotations
 
@@ -12,6 +12,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from .errors import EnvironmentFault, SpecError
+from .modes import group_into_modes, represent_by
 from .policies import Policy
 from .result import Counterexample, Evaluation, SpecResult
 from .search import SEARCH_NAMES
@@ -137,6 +138,8 @@ def find_counterexamples(
             _search(spec, rollouts, result, search, batch, fixtures, progress, certify, confidence)
         except KeyboardInterrupt as interrupt:  # leaving the block terminates the workers, without waiting
             result.interrupted = True
+            if result.failures and not result.failure_modes:  # what was found before it, grouped
+                group_into_modes(result, spec.space, lambda c: c)
             result.worker_faults = rollouts.faults
             raise SearchInterrupted(result, str(interrupt)) from None
         result.worker_faults = rollouts.faults
@@ -192,13 +195,11 @@ def _search(
             )
             result.evaluations.append(evaluation)
             if evaluation.failed:
-                region, new = regions.add(space.to_unit(x))
+                regions.add(space.to_unit(x))
                 failure = Counterexample(
-                    trajectory.params, robustness, None, trajectory, region, evaluation.index
+                    trajectory.params, robustness, None, trajectory, None, evaluation.index
                 )
                 result.failures.append(failure)
-                if new:
-                    result.counterexamples.append(failure)
             out.append(robustness)
             if progress is not None:
                 lowest = min(lowest, evaluation.lowest)
@@ -220,18 +221,17 @@ def _search(
 
         result.phase = "certification"
         try:
-            certify_search(spec, run, result, regions, certify, confidence)
+            certify_search(spec, run, result, certify, confidence)
         except EnvironmentFault as fault:  # a finding, like one in the search
             result.record_fault(fault)
 
     if result.failures:
         result.phase = "saddle steps"
-        result.counterexamples = [_with_saddle(spec, c, fixtures) for c in result.counterexamples]
-        severe = min(result.failures, key=lambda c: min(c.robustness.values()))
-        result.most_severe = _with_saddle(spec, severe, fixtures)
+        group_into_modes(result, spec.space, lambda c: _with_saddle(spec, c, fixtures))
         if result.fault is None:  # after a fault, shrinking would run the faulty simulator again
             result.phase = "shrinking"
             _shrink(spec, result, lambda x: next(run([x])), fixtures)
+            represent_by(result, result.shrunk, result.most_severe.region)
     result.phase = "done"
 
 

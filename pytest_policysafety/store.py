@@ -1,4 +1,4 @@
-"""The counterexample store: every counterexample found, kept as reviewable JSON and replayed first.
+"""The counterexample store: a spec's failure modes, kept as reviewable JSON and replayed first.
 
 Layout, under the store directory (default ``<rootdir>/.policysafety``): one file per spec, named
 from the test's node id, not from the spec's body, so entries survive editing the body::
@@ -8,12 +8,13 @@ from the test's node id, not from the spec's body, so entries survive editing th
 
 Each file is ``{"format": 1, "nodeid", "spec", "counterexamples": [entry, ...]}``, pretty-printed
 with sorted keys, entries in the order they were first found. An entry is one failing rollout:
-``params``, ``episode_seed``, ``robustness`` and ``saddle_step`` as found, ``kind`` (``distinct``
-or ``shrunk``), ``found_by`` (search and seed), ``policy`` (file name and sha256, or
-``{"fixture": "<file>::safety_policy"}`` for a policy given in code), the spec's
-``bounds`` at the time and ``first_seen`` (UTC; files written by earlier versions also hold
-a ``last_seen``, kept as it was). Entries with the same params and episode seed are one entry. A run
-that adds nothing writes nothing: replaying the store leaves it byte for byte unchanged.
+``params``, ``episode_seed``, ``robustness`` and ``saddle_step`` as found, ``kind`` (``mode``: a
+failure mode's representative, ``shrunk``, ``most_severe``; files written before failure modes
+also hold ``distinct``), ``found_by`` (search and seed), ``policy`` (file name and sha256, or
+``{"fixture": "<file>::safety_policy"}`` for a policy given in code), the spec's ``bounds`` at the
+time and ``first_seen`` (UTC; files written by earlier versions also hold a ``last_seen``, kept as
+it was). Entries with the same params and episode seed are one entry. A run that adds nothing
+writes nothing: replaying the store leaves it byte for byte unchanged.
 
 Writes are atomic (a temporary file, fsynced, then ``os.replace``): a reader, or a run after an
 interruption, sees the old file or the new one, never a torn one. Each read-modify-write holds an
@@ -24,6 +25,7 @@ lose no entry.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import functools
 import hashlib
 import json
@@ -40,9 +42,9 @@ from typing import Any
 import pytest
 
 from .errors import EnvironmentFault, PolicyError, SpecError
+from .modes import group_into_modes, represent_by
 from .policies import Policy
 from .result import Counterexample, Evaluation, SpecResult, format_params, violated_predicates
-from .search.regions import FailureRegions
 from .spec import SafetySpec
 from .trajectory import Trajectory
 
@@ -134,6 +136,10 @@ class KnownCounterexamples:
     replay_s: float = 0.0
     horizon: int = 0
     added: int = 0
+    #: failure modes this run's search added (its entries: ``added``)
+    new_modes: int = 0
+    #: failure modes the still-failing stored counterexamples fall into
+    known_modes: int = 0
     write_error: str | None = None
     faults: list[tuple[dict[str, Any], EnvironmentFault]] = field(default_factory=list)
     interrupted: bool = False
@@ -165,6 +171,8 @@ class KnownCounterexamples:
                 for entry, fault in self.faults
             ],
             "added": self.added,
+            "known_modes": self.known_modes,
+            "new_modes": self.new_modes,
             "replay_s": round(self.replay_s, 6),
             "write_error": self.write_error,
         }
@@ -181,7 +189,10 @@ class KnownCounterexamples:
         if self.out_of_bounds:
             notes.append(self._out_of_bounds_text())
         if self.added:
-            notes.append(f"{self.added} new counterexample(s) added to the store: {self.shown_path}")
+            notes.append(
+                f"{self.new_modes} new failure mode(s) added to the store, in {self.added} entries (each "
+                f"mode's representative, the shrunk and the most severe counterexample): {self.shown_path}"
+            )
         if self.write_error:
             notes.append(f"could not write the counterexample store: {self.write_error}")
         return notes
@@ -217,9 +228,10 @@ class KnownCounterexamples:
         counterexample still fails or faults, or the replay was interrupted.
 
         ``evaluations`` are the replays (one per replayed entry), ``failures`` the still-failing
-        ones, ``counterexamples`` the distinct among them, ``shrunk`` the first still-failing
-        entry stored as shrunk (or None), ``most_severe`` the lowest (None when none fails);
-        saddle steps recomputed. ``faults`` (and ``fault``, the first) are the replays' faults.
+        ones, grouped into ``failure_modes`` (``counterexamples``: their representatives),
+        ``shrunk`` the first still-failing entry stored as shrunk (or None), ``most_severe`` the
+        lowest (None when none fails); saddle steps recomputed. ``faults`` (and ``fault``, the
+        first) are the replays' faults.
         """
         failing = self.still_failing
         seeds = [r.trajectory.seed for r in failing] + [f.seed for _, f in self.faults]
@@ -237,14 +249,12 @@ class KnownCounterexamples:
         for _, fault in self.faults:
             result.record_fault(fault)
         result.timing["rollout_s"] = self.replay_s
-        regions = FailureRegions(spec.space.dim, spec.distinct_radius)
         saddled: dict[int, Counterexample] = {}
 
         def with_saddle(c: Counterexample) -> Counterexample:  # each replay's saddle step once
             if c.evaluation not in saddled:
-                saddle = spec.saddle_step(c.trajectory, fixtures)
-                saddled[c.evaluation] = Counterexample(
-                    c.params, c.robustness, saddle, c.trajectory, c.region, c.evaluation
+                saddled[c.evaluation] = dataclasses.replace(
+                    c, saddle_step=spec.saddle_step(c.trajectory, fixtures)
                 )
             return saddled[c.evaluation]
 
@@ -252,24 +262,27 @@ class KnownCounterexamples:
             result.evaluations.append(
                 Evaluation(index, replayed.trajectory.params, replayed.robustness, replayed.elapsed_s)
             )
-            if not replayed.failed:
-                continue
-            x = spec.space.to_vector(replayed.trajectory.params)
-            region, new = regions.add(spec.space.to_unit(x))
-            failure = Counterexample(
-                replayed.trajectory.params, replayed.robustness, None, replayed.trajectory, region, index
-            )
-            result.failures.append(failure)
-            if new:
-                result.counterexamples.append(with_saddle(failure))
+            if replayed.failed:
+                result.failures.append(
+                    Counterexample(
+                        replayed.trajectory.params,
+                        replayed.robustness,
+                        None,
+                        replayed.trajectory,
+                        None,
+                        index,
+                    )
+                )
         if not result.failures:
             return result
-        severe = min(result.failures, key=lambda c: min(c.robustness.values()))
-        result.most_severe = with_saddle(severe)
+        group_into_modes(result, spec.space, with_saddle)
+        self.known_modes = len(result.failure_modes)
         shrunk = next((r for r in failing if r.entry.get("kind") == "shrunk"), None)
         if shrunk is not None:
             index = self.replayed.index(shrunk) + 1
-            result.shrunk = with_saddle(next(c for c in result.failures if c.evaluation == index))
+            failure = next(c for c in result.failures if c.evaluation == index)
+            result.shrunk = with_saddle(failure)
+            represent_by(result, result.shrunk, failure.region)
         return result
 
     def failure_message(self, result: SpecResult) -> str:
@@ -285,7 +298,9 @@ class KnownCounterexamples:
             return f"{fault} ({where}); {counts}; no search was run"
         return (
             f"safety spec {result.spec!r} violated by a KNOWN counterexample from the store "
-            f"({self.shown_path}): {violated_predicates(result)}; {counts}; no search was run"
+            f"({self.shown_path}): {violated_predicates(result)}; {counts}, in "
+            f"{len(result.failure_modes)} known failure mode{'' if len(result.failure_modes) == 1 else 's'}; "
+            "no search was run, so no new mode was looked for"
         )
 
     def failure_notes(self, result: SpecResult, reproduce: str | None) -> list[str]:
@@ -455,37 +470,41 @@ class CounterexampleStore:
         spec: SafetySpec,
         policy_path: str | dict[str, Any] | None,
     ) -> None:
-        """Keep what this run found: the search's distinct and shrunk counterexamples not stored
-        yet are added (``known.added`` counts them). Writes nothing when nothing was added, so a
-        run that only replays stored counterexamples, failing or not, leaves the file byte for
-        byte unchanged (a CI job commits only new entries). A write error goes to
+        """Keep what this run's search found: one entry per failure mode (its representative),
+        plus the shrunk and the most severe counterexample (``kind`` ``mode``, ``shrunk``,
+        ``most_severe``); ``known.added`` counts the entries, ``known.new_modes`` the modes.
+
+        Writes nothing when nothing failed, when a stored counterexample failed the spec or
+        faulted (no search ran: nothing new was found) or when every entry is already stored: the
+        file changes only when something is added, so a run that only replays the store leaves it
+        byte for byte unchanged (a CI job commits only new entries). A write error goes to
         ``known.write_error`` and a :class:`StoreWarning`, not over the spec's own outcome.
         """
         if result.passed or known.findings:  # still-failing and faulting replays are stored already
             return
+        found = [c for c in [*result.counterexamples, result.shrunk, result.most_severe] if c is not None]
         now = datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
-        found = [(c, "distinct") for c in result.counterexamples]
-        if result.shrunk is not None:
-            found.append((result.shrunk, "shrunk"))
         policy = _policy_identity(policy_path)
-        new = [_entry(c, kind, result, spec, policy, now) for c, kind in found]
         try:
             with _locked(self.root):
                 entries = self.entries(spec.name)
-                by_key = {_key(e): e for e in entries}
-                changed = False
-                for entry in new:
-                    kept = by_key.get(_key(entry))
-                    if kept is None:
+                stored = {_key(e) for e in entries}
+                for c in found:
+                    kind = (
+                        "shrunk"
+                        if c is result.shrunk
+                        else "most_severe"
+                        if c is result.most_severe
+                        else "mode"
+                    )
+                    entry = _entry(c, kind, result, spec, policy, now)
+                    if _key(entry) not in stored:  # the most severe may be a mode's representative
                         entries.append(entry)
-                        by_key[_key(entry)] = entry
+                        stored.add(_key(entry))
                         known.added += 1
-                        changed = True
-                    elif entry["kind"] == "shrunk" and kept["kind"] != "shrunk":
-                        kept["kind"] = "shrunk"  # the shrunk point was also a distinct one: one entry
-                        changed = True
-                if not changed:
+                if not known.added:
                     return
+                known.new_modes = len(result.failure_modes)
                 document = {
                     "format": FORMAT,
                     "nodeid": self.nodeid,
