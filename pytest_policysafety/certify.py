@@ -159,7 +159,7 @@ def certify_search(
         scores = []
         xs = list(points)
         outcomes = run(xs)
-        for i, x in enumerate(xs, start=1):
+        for i in range(1, len(xs) + 1):
             try:
                 trajectory, robustness = next(outcomes)
             except EnvironmentFault as fault:
