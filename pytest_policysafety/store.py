@@ -299,8 +299,8 @@ class KnownCounterexamples:
         return (
             f"safety spec {result.spec!r} violated by a KNOWN counterexample from the store "
             f"({self.shown_path}): {violated_predicates(result)}; {counts}, in "
-            f"{len(result.failure_modes)} known failure mode{'' if len(result.failure_modes) == 1 else 's'}; "
-            "no search was run, so no new mode was looked for"
+            f"{len(result.failure_modes)} known failure mode{'' if len(result.failure_modes) == 1 else 's'} "
+            "(a search for new ones runs once they pass); no search was run"
         )
 
     def failure_notes(self, result: SpecResult, reproduce: str | None) -> list[str]:
