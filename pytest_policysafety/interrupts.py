@@ -26,6 +26,8 @@ from typing import Any
 
 import pytest
 
+from .files import write_atomic
+
 #: ``workerinput`` key of the spool directory.
 SPOOL_KEY = "policysafety_spool"
 
@@ -97,7 +99,7 @@ def register_worker(config: pytest.Config) -> None:
     """In an xdist worker: leave this process's pid in the spool, for SIGTERM forwarding."""
     spool = worker_spool(config)
     if spool is not None:
-        _write(spool / f"{os.getpid()}.pid", str(os.getpid()))
+        write_atomic(spool / f"{os.getpid()}.pid", str(os.getpid()))
 
 
 def spool_record(config: pytest.Config, record: dict[str, Any]) -> bool:
@@ -105,11 +107,5 @@ def spool_record(config: pytest.Config, record: dict[str, Any]) -> bool:
     spool = worker_spool(config)
     if spool is None:
         return False
-    _write(spool / f"{uuid.uuid4().hex}.json", json.dumps(record))
+    write_atomic(spool / f"{uuid.uuid4().hex}.json", json.dumps(record))
     return True
-
-
-def _write(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    tmp.replace(path)  # the controller never reads half a record

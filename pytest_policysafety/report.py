@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import json
-import os
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
+
+from .files import write_atomic
 
 
 def write_report(
@@ -35,14 +36,7 @@ def write_report(
     }
     if refinement is not None:
         report["refinement"] = refinement
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        tmp.write_text(json.dumps(report, indent=1) + "\n")
-        tmp.replace(path)
-    except BaseException:  # no stray temporary file, whatever stopped the write
-        tmp.unlink(missing_ok=True)
-        raise
+    write_atomic(path, json.dumps(report, indent=1) + "\n")
 
 
 def spec_figures(record: dict[str, Any]) -> dict[str, str | int | float | None]:

@@ -42,6 +42,7 @@ from typing import Any
 import pytest
 
 from .errors import EnvironmentFault, PolicyError, SpecError
+from .files import write_atomic
 from .modes import group_into_modes, represent_by
 from .policies import Policy
 from .result import Counterexample, Evaluation, SpecResult, format_params, violated_predicates
@@ -511,7 +512,7 @@ class CounterexampleStore:
                     "spec": spec.name,
                     "counterexamples": entries,
                 }
-                _write_atomic(self.path, dumps(document) + "\n")
+                write_atomic(self.path, dumps(document) + "\n")
         except OSError as exc:
             known.write_error = f"{self.shown_path}: {exc}"
             warnings.warn(
@@ -609,7 +610,7 @@ def _locked(root: Path) -> Iterator[None]:
     root.mkdir(parents=True, exist_ok=True)
     ignore = root / ".gitignore"
     if not ignore.exists():
-        _write_atomic(ignore, "".join(f"{pattern}\n" for pattern in _IGNORED))
+        write_atomic(ignore, "".join(f"{pattern}\n" for pattern in _IGNORED))
     with open(root / ".lock", "a") as handle:
         if fcntl is not None:
             fcntl.flock(handle.fileno(), fcntl.LOCK_EX)
@@ -618,21 +619,6 @@ def _locked(root: Path) -> Iterator[None]:
         finally:
             if fcntl is not None:
                 fcntl.flock(handle.fileno(), fcntl.LOCK_UN)
-
-
-def _write_atomic(path: Path, text: str) -> None:
-    """Replace ``path`` with ``text`` so that readers see the old file or the new, never a torn one."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, "w", encoding="utf-8") as handle:
-            handle.write(text)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
 
 
 def store_summary(section: Mapping[str, Any] | None) -> str:
