@@ -43,7 +43,7 @@ _EXPORTS = {
     "register_adapter": "adapters",
     "replay": "falsify",
     "rollouts_needed": "certify",
-    "safety_spec": "spec",
+    "safety_spec": "decorator",
     "save_normalization": "normalization",
     "SafetySpec": "spec",
     "SafetySpecFailure": "falsify",
@@ -147,7 +147,8 @@ if TYPE_CHECKING:
     from .normalization import save_normalization
     from .policies import load_policy
     from .result import Counterexample, Evaluation, SpecResult
-    from .spec import SafetySpec, safety_spec
+    from .decorator import safety_spec
+    from .spec import SafetySpec
     from .store import StoreWarning
     from .trajectory import Trajectory
     from .uncertainty import Distribution, UncertaintyModel, truncated_normal

@@ -41,17 +41,12 @@ import numpy as np
 
 from .policies import Policy
 from .result import Counterexample, SpecResult
-from .rollout import Simulator
 from .spec import SafetySpec
 from .trajectory import Trajectory
 
 PLOTS_HINT = "pip install 'pytest-policysafety[plots]'"
 #: A GIF keeps every k-th observation (and the last), k = ceil((T + 1) / MAX_GIF_FRAMES).
 MAX_GIF_FRAMES = 200
-#: Signals drawn below the robustness panel, at most.
-MAX_PLOTTED_SIGNALS = 6
-#: Disturbances drawn between the robustness panel and the signals, at most.
-MAX_PLOTTED_DISTURBANCES = 4
 _INDEX = "spec.json"
 
 
@@ -107,52 +102,9 @@ def clear_folder(folder: Path) -> None:
             sub.rmdir()
 
 
-def robustness_over_time(
-    spec: SafetySpec, trajectory: Trajectory, fixtures: Mapping[str, Any] | None = None
-) -> dict[str, np.ndarray]:
-    """predicate -> (T + 1,): entry ``t`` is the robustness of ``trajectory.prefix(t)``.
-
-    Entry ``T`` equals ``spec.robustness(trajectory)``; entries may be infinite (an empty window
-    of a temporal formula) and are NaN where the spec raises on that prefix (too short for it).
-    """
-    steps = len(trajectory)
-    names = list(spec.robustness(trajectory, fixtures))
-    series = {name: np.full(steps + 1, np.nan) for name in names}
-    for t in range(steps + 1):
-        try:
-            scores = spec.prefix_scores(trajectory.prefix(t), fixtures)
-        except Exception:  # as in saddle_step: a prefix the spec cannot score
-            continue
-        for name in names:
-            if name in scores:
-                series[name][t] = scores[name]
-    return series
-
-
 def robustness_column(predicate: str) -> str:
     """The CSV column of ``predicate``: ``robustness`` for a spec returning one float."""
     return "robustness" if predicate == "robustness" else f"robustness_{predicate}"
-
-
-def named_signals(trajectory: Trajectory) -> dict[str, np.ndarray]:
-    """name -> (T + 1,) for the adapter's named channels (observation components, derived
-    signals) and recorded extras; observation components without a name are left out."""
-    out: dict[str, np.ndarray] = {}
-    indices: set[int] = set()  # an observation component under two names is drawn once
-    for name, source in trajectory.channels.items():
-        if isinstance(source, int):
-            if source in indices:
-                continue
-            indices.add(source)
-        try:
-            values = np.asarray(trajectory.signal(name), dtype=float)
-        except Exception:  # a derived signal that does not apply to this episode
-            continue
-        if values.shape == (len(trajectory) + 1,):
-            out[name] = values
-    for name, values in trajectory.extras.items():
-        out.setdefault(name, np.asarray(values, dtype=float))
-    return out
 
 
 def _observation_columns(trajectory: Trajectory) -> list[tuple[str, np.ndarray]]:
@@ -176,7 +128,7 @@ def write_csv(path: Path, trajectory: Trajectory, series: Mapping[str, np.ndarra
     steps = len(trajectory)
     columns: list[tuple[str, np.ndarray]] = _observation_columns(trajectory)
     taken = {name for name, _ in columns}
-    derived = {k: v for k, v in named_signals(trajectory).items() if k not in taken}
+    derived = {k: v for k, v in trajectory.named_signals().items() if k not in taken}
     actions = np.asarray(trajectory.actions, dtype=float).reshape(steps, -1)
     pad = np.full((1, actions.shape[1]), np.nan)
     actions = np.concatenate([actions, pad])
@@ -263,7 +215,7 @@ def write_spec_artifacts(
         folder.mkdir(parents=True, exist_ok=True)
         shrunk_series: dict[str, np.ndarray] = {}
         for name, counterexample in _counterexamples(result):
-            series = robustness_over_time(spec, counterexample.trajectory, fixtures)
+            series = spec.robustness_over_time(counterexample.trajectory, fixtures)
             if name == "shrunk":
                 shrunk_series = series
                 stem = folder / name
@@ -374,12 +326,7 @@ def render_counterexample(
     os.environ.setdefault("SDL_VIDEODRIVER", "dummy")  # pygame without a display
     os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")  # its banner would land in the output
     trajectory = counterexample.trajectory
-    kwargs = dict(spec.env_kwargs)
-    if isinstance(spec.env, str):
-        kwargs["render_mode"] = "rgb_array"
-    simulator = Simulator(
-        spec.name, spec.env, spec.space, env_kwargs=kwargs, setup=spec.setup, horizon=spec.horizon
-    )
+    simulator = spec.simulator(render_mode="rgb_array")
     try:
         env = simulator.env
         if env.render_mode != "rgb_array":

@@ -60,9 +60,7 @@ class SearchInterrupted(KeyboardInterrupt):
 def job_for(spec: SafetySpec, policy: Policy, timeout: float | None = None) -> RolloutJob:
     """The picklable description of ``spec``'s rollouts of ``policy``, for any worker;
     ``timeout``: seconds one rollout may take."""
-    return RolloutJob(
-        spec.name, spec.env, spec.space, spec.env_kwargs, spec.setup, spec.horizon, policy, timeout
-    )
+    return RolloutJob(spec.settings, policy, timeout)
 
 
 def find_counterexamples(

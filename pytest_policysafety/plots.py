@@ -10,8 +10,12 @@ from typing import Any
 import numpy as np
 from matplotlib.figure import Figure  # no pyplot: the user's backend and figures stay untouched
 
-from .artifacts import MAX_PLOTTED_DISTURBANCES, MAX_PLOTTED_SIGNALS, named_signals
 from .result import Counterexample
+
+#: Signals drawn below the robustness panel, at most.
+MAX_PLOTTED_SIGNALS = 6
+#: Disturbances drawn between the robustness panel and the signals, at most.
+MAX_PLOTTED_DISTURBANCES = 4
 
 _VIOLATED = "#c62828"
 _DISTURBANCE = "#1565c0"
@@ -44,7 +48,7 @@ def _signals(counterexample: Counterexample, used: Mapping[str, np.ndarray]) -> 
     observation components only when neither names any. At most MAX_PLOTTED_SIGNALS."""
     steps = len(counterexample.trajectory) + 1
     signals = {k: v for k, v in used.items() if np.shape(v) == (steps,)}
-    for name, values in named_signals(counterexample.trajectory).items():
+    for name, values in counterexample.trajectory.named_signals().items():
         signals.setdefault(name, values)
     if not signals:
         observations = counterexample.trajectory.observations.reshape(steps, -1)

@@ -204,12 +204,12 @@ def safety_executor() -> Any:
 def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo) -> Any:
     report = yield
     if call.when == "call":
-        from .spec_test import PLOT_KEY, RESULT_KEY
+        from .spec_item import PLOT_KEY, RESULT_KEY
 
         result = item.stash.get(RESULT_KEY, None)
         if result is not None:
             from .result import spec_record
-            from .spec_test import ORIGIN_KEY
+            from .spec_item import ORIGIN_KEY
             from .store import STORE_KEY, store_summary
 
             store = item.stash.get(STORE_KEY, None)

@@ -14,8 +14,10 @@ from typing import Any
 
 import pytest
 
-#: spec.POLICY_FIXTURE, not imported from there: that would import gymnasium in every session.
+#: The pytest fixture the plugin provides with the loaded policy (``--policy``).
 POLICY_FIXTURE = "safety_policy"
+#: A ``concurrent.futures.Executor`` for rollouts, or None for ``--safety-workers`` processes.
+EXECUTOR_FIXTURE = "safety_executor"
 _PLUGIN = "pytest_policysafety.plugin"
 
 

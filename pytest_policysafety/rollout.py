@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
 from typing import Any
 
 import gymnasium as gym
@@ -37,6 +38,33 @@ def _stepper(env: gym.Env) -> Callable[[Any], tuple]:
             return env.step
         inner = inner.env
     return inner.step
+
+
+@dataclass(frozen=True)
+class EnvSettings:
+    """How one spec's environment is made: everything a :class:`Simulator` needs, in one place.
+
+    Picklable when ``env`` and ``setup`` are (a gymnasium id, module-level functions), so rollout
+    workers receive it; :meth:`simulator` is the one constructor of a spec's simulators (search,
+    workers, store replay, rendering).
+    """
+
+    spec_name: str
+    env: EnvSource
+    space: ParameterSpace
+    env_kwargs: Mapping[str, Any] = field(default_factory=dict)
+    setup: Setup | None = None
+    horizon: int | None = None
+
+    def simulator(self, render_mode: str | None = None) -> Simulator:
+        """A fresh :class:`Simulator`; ``render_mode`` is passed to ``gymnasium.make`` for an
+        environment id (an env callable renders as it makes the environment)."""
+        kwargs = dict(self.env_kwargs)
+        if render_mode is not None and isinstance(self.env, str):
+            kwargs["render_mode"] = render_mode
+        return Simulator(
+            self.spec_name, self.env, self.space, env_kwargs=kwargs, setup=self.setup, horizon=self.horizon
+        )
 
 
 class Simulator:

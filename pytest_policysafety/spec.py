@@ -1,17 +1,16 @@
-"""``@safety_spec``: a pytest test function that scores a trajectory.
+"""A safety specification as the engine sees it: environment, parameter box, search settings and
+the scoring function (``@safety_spec`` in :mod:`.decorator` makes one from a test function).
 
-The decorated function takes ``trajectory`` (and any pytest fixtures) and returns robustness:
-a float (one predicate, named ``"robustness"``), or a mapping name -> float with one entry per
+The scoring function takes ``trajectory`` (and any pytest fixtures) and returns robustness: a
+float (one predicate, named ``"robustness"``), or a mapping name -> float with one entry per
 predicate. Negative means violated.
 """
 
 from __future__ import annotations
 
-import functools
-import inspect
 import math
 import numbers
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from typing import Any
 
 import numpy as np
@@ -21,18 +20,12 @@ from .disturbances import check_signals
 from .disturbances import nominal as disturbance_nominal
 from .errors import SpecError
 from .logic import Formula, empty_window, explain, safety_property
-from .rollout import EnvSource, Setup, Simulator
+from .rollout import EnvSettings, EnvSource, Setup, Simulator
 from .space import ParameterSpace, Params
 from .trajectory import Trajectory, UnknownSignal
 from .uncertainty import UncertaintyModel
 
 Robustness = dict[str, float]
-
-#: The pytest fixture the plugin provides with the loaded policy (``--policy``).
-POLICY_FIXTURE = "safety_policy"
-#: A ``concurrent.futures.Executor`` for rollouts, or None for ``--safety-workers`` processes.
-EXECUTOR_FIXTURE = "safety_executor"
-
 
 class SafetySpec:
     """A safety specification: environment, parameter box, search settings and scoring function.
@@ -232,22 +225,48 @@ class SafetySpec:
         """The lowest of :meth:`prefix_scores`."""
         return min(self.prefix_scores(trajectory, fixtures).values())
 
+    def _prefixes(
+        self, trajectory: Trajectory, fixtures: Mapping[str, Any] | None
+    ) -> Iterator[tuple[int, Robustness | None]]:
+        """``(t, scores of trajectory.prefix(t))`` for t = 0 .. T, scores None where the spec
+        raises on that prefix (too short for it: a max of no actions). The one prefix loop of
+        :meth:`robustness_over_time` and :meth:`saddle_step`; the whole episode (t = T) must score."""
+        for t in range(len(trajectory) + 1):
+            try:
+                yield t, self.prefix_scores(trajectory.prefix(t), fixtures)
+            except Exception:
+                if t == len(trajectory):
+                    raise
+                yield t, None
+
+    def robustness_over_time(
+        self, trajectory: Trajectory, fixtures: Mapping[str, Any] | None = None
+    ) -> dict[str, np.ndarray]:
+        """predicate -> (T + 1,): entry ``t`` is the robustness of ``trajectory.prefix(t)``.
+
+        Entry ``T`` equals :meth:`robustness` of ``trajectory``; entries may be infinite (an empty
+        window of a temporal formula) and are NaN where the spec raises on that prefix. The
+        :meth:`saddle_step` is the first index at which some predicate is negative.
+        """
+        names = list(self.robustness(trajectory, fixtures))
+        series = {name: np.full(len(trajectory) + 1, np.nan) for name in names}
+        for t, scores in self._prefixes(trajectory, fixtures):
+            for name in names:
+                if scores is not None and name in scores:
+                    series[name][t] = scores[name]
+        return series
+
     def saddle_step(self, trajectory: Trajectory, fixtures: Mapping[str, Any] | None = None) -> int | None:
-        """The first step ``t`` at which the robustness of ``trajectory.prefix(t)`` is negative.
+        """The first step ``t`` at which the robustness of ``trajectory.prefix(t)`` is negative:
+        the first negative index of :meth:`robustness_over_time` (computed only up to it).
 
         ``observations[t]`` is then the first state at which the spec is violated and
         ``observations[:t]`` the states before it. None if no prefix is violated. Meaningful for
         safety properties (``always``, running maxima); a spec that needs the whole episode
         (``eventually``, a return threshold) may be negative on early prefixes.
         """
-        for t in range(len(trajectory) + 1):
-            try:
-                robustness = self.prefix_robustness(trajectory.prefix(t), fixtures)
-            except Exception:
-                if t == len(trajectory):
-                    raise
-                continue  # a spec may not handle short prefixes (max of no actions): not violated
-            if robustness < 0:
+        for t, scores in self._prefixes(trajectory, fixtures):
+            if scores is not None and min(scores.values()) < 0:
                 return t
         return None
 
@@ -299,124 +318,14 @@ class SafetySpec:
                     continue
         return out
 
-    def simulator(self) -> Simulator:
+    @property
+    def settings(self) -> EnvSettings:
+        """How this spec's environment is made (picklable when ``env`` and ``setup`` are)."""
+        return EnvSettings(self.name, self.env, self.space, self.env_kwargs, self.setup, self.horizon)
+
+    def simulator(self, render_mode: str | None = None) -> Simulator:
         """A fresh :class:`Simulator` for this spec's environment and parameters."""
-        return Simulator(
-            self.name,
-            self.env,
-            self.space,
-            env_kwargs=self.env_kwargs,
-            setup=self.setup,
-            horizon=self.horizon,
-        )
-
-
-def safety_spec(
-    env: EnvSource,
-    bounds: Mapping[str, Any],
-    *,
-    budget: int = 200,
-    nominal: Mapping[str, Any] | None = None,
-    setup: Setup | None = None,
-    horizon: int | None = None,
-    seed: int = 0,
-    env_kwargs: Mapping[str, Any] | None = None,
-    shrink_budget: int = 100,
-    distinct_radius: float = 0.1,
-    uncertainty: Mapping[str, Any] | None = None,
-    failure_map: tuple[str, str] | None = None,
-) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
-    """Turn a function ``f(trajectory, **fixtures) -> robustness`` into a pytest safety test.
-
-    Args:
-        env: a gymnasium id, or a zero-argument callable returning a ``gymnasium.Env``.
-        bounds: name -> ``(low, high)``, or a list of ``(low, high)`` for a vector parameter, or a
-            disturbance signal (:func:`piecewise_constant`, :func:`interpolated`; needs ``horizon``).
-        budget: rollouts the falsifier may spend (``--safety-budget`` overrides it).
-        nominal: values shrinking moves toward; default the environment's own values where the
-            adapter knows them, else the middle of the bounds.
-        setup: ``setup(env, params)`` applies parameters no adapter knows, after reset; returns
-            the initial observation or None to keep reset's.
-        horizon: step limit; default the environment's time limit. Required with signal bounds
-            (their time axis).
-        seed: seeds the search and every episode's ``reset`` (``--safety-seed`` overrides it).
-        env_kwargs: keyword arguments for ``gymnasium.make``.
-        shrink_budget: rollouts (0 or more) the shrinker may spend on the most severe failure.
-        distinct_radius: BO's region removal skips every point within this distance of a
-            failure in the unit cube, scaled by ``sqrt(dim)`` (a fraction of the cube's
-            diagonal), besides the found failure modes themselves (docs/falsification.md).
-        uncertainty: name -> distribution of that parameter for ``--safety-certify``: a
-            :func:`truncated_normal`, or a ``scipy.stats`` frozen continuous distribution, truncated
-            to the bounds (for a vector parameter one for every component, or a list of one per
-            component with None for uniform). Parameters not named are uniform over their bounds.
-        failure_map: the two parameters (``"name"`` or ``"name[i]"`` for a vector component) the
-            failure map plots; default the two the robustness is most sensitive to.
-
-    The returned test takes the original function's fixtures plus the plugin's policy fixture;
-    the :class:`SafetySpec` is available as its ``.safety_spec`` attribute. Malformed arguments
-    do not raise here: the returned test raises their :class:`SpecError` when it runs (kept as
-    ``.spec_error``), so one bad spec does not stop the other specs of its module.
-    """
-
-    def decorate(fn: Callable[..., Any]) -> Callable[..., Any]:
-        signature = inspect.signature(fn)
-        try:
-            if "trajectory" not in signature.parameters:
-                raise SpecError(fn.__name__, "the spec function must take a 'trajectory' argument")
-            spec = SafetySpec(
-                fn,
-                env,
-                bounds,
-                budget=budget,
-                nominal=nominal,
-                setup=setup,
-                horizon=horizon,
-                seed=seed,
-                env_kwargs=env_kwargs,
-                shrink_budget=shrink_budget,
-                distinct_radius=distinct_radius,
-                uncertainty=uncertainty,
-                failure_map=failure_map,
-            )
-        except SpecError as exc:  # raised when this test runs, so the module's other specs still run
-            return _malformed(fn, exc)
-        except Exception as exc:
-            error = SpecError(fn.__name__, f"bad @safety_spec arguments: {type(exc).__name__}: {exc}")
-            error.__cause__ = exc
-            return _malformed(fn, error)
-        fixture_names = [n for n in signature.parameters if n != "trajectory"]
-        wrapper_params = [signature.parameters[n] for n in fixture_names]
-        extra = [n for n in ("request", POLICY_FIXTURE, EXECUTOR_FIXTURE) if n not in fixture_names]
-        wrapper_params += [inspect.Parameter(n, inspect.Parameter.KEYWORD_ONLY) for n in extra]
-
-        @functools.wraps(fn)
-        def test(**kwargs: Any) -> None:
-            from .spec_test import run_spec_test
-
-            __tracebackhide__ = True
-            fixtures = {n: kwargs[n] for n in fixture_names}
-            run_spec_test(spec, kwargs[POLICY_FIXTURE], kwargs["request"], fixtures, kwargs[EXECUTOR_FIXTURE])
-
-        test.__signature__ = inspect.Signature(wrapper_params)  # type: ignore[attr-defined]
-        del test.__wrapped__  # pytest must see the wrapper's signature, not fn's
-        test.safety_spec = spec  # type: ignore[attr-defined]
-        return test
-
-    return decorate
-
-
-def _malformed(fn: Callable[..., Any], error: SpecError) -> Callable[..., Any]:
-    """A test without fixtures that raises ``error``; ``.spec_error`` is ``error``."""
-
-    @functools.wraps(fn)
-    def test() -> None:
-        __tracebackhide__ = True
-        raise error.with_traceback(None)
-
-    test.__signature__ = inspect.Signature([])  # type: ignore[attr-defined]
-    del test.__wrapped__
-    test.spec_error = error  # type: ignore[attr-defined]
-    return test
+        return self.settings.simulator(render_mode)
 
 
 def spec_of(test_or_spec: Any) -> SafetySpec:

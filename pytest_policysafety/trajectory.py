@@ -99,3 +99,23 @@ class Trajectory:
             channels=self.channels,
             disturbances={k: v[:steps] for k, v in self.disturbances.items()},
         )
+
+    def named_signals(self) -> dict[str, np.ndarray]:
+        """name -> (T + 1,) for the adapter's named channels (observation components, derived
+        signals) and recorded extras; observation components without a name are left out."""
+        out: dict[str, np.ndarray] = {}
+        indices: set[int] = set()  # an observation component under two names is drawn once
+        for name, source in self.channels.items():
+            if isinstance(source, int):
+                if source in indices:
+                    continue
+                indices.add(source)
+            try:
+                values = np.asarray(self.signal(name), dtype=float)
+            except Exception:  # a derived signal that does not apply to this episode
+                continue
+            if values.shape == (len(self) + 1,):
+                out[name] = values
+        for name, values in self.extras.items():
+            out.setdefault(name, np.asarray(values, dtype=float))
+        return out

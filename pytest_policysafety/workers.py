@@ -34,7 +34,7 @@ import time
 import traceback
 import uuid
 from collections import OrderedDict
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Iterator, Sequence
 from concurrent.futures import Executor, Future, ProcessPoolExecutor
 from concurrent.futures import TimeoutError as FutureTimeout
 from concurrent.futures.process import BrokenProcessPool
@@ -45,7 +45,7 @@ import numpy as np
 
 from .errors import EnvironmentFault, PolicyError, RolloutTimeout, SpecError
 from .policies import Policy
-from .rollout import Actor, EnvSource, Setup, Simulator
+from .rollout import Actor, EnvSettings, Simulator
 from .space import ParameterSpace
 from .trajectory import Trajectory
 
@@ -54,27 +54,23 @@ from .trajectory import Trajectory
 class RolloutJob:
     """What a worker needs to roll out one spec's policy; ``token`` names it in worker caches."""
 
-    spec_name: str
-    env: EnvSource
-    space: ParameterSpace
-    env_kwargs: Mapping[str, Any]
-    setup: Setup | None
-    horizon: int | None
+    settings: EnvSettings
     policy: Policy
     #: Seconds one rollout may take (None: no limit).
     timeout: float | None = None
     token: str = field(default_factory=lambda: uuid.uuid4().hex)
 
+    @property
+    def spec_name(self) -> str:
+        return self.settings.spec_name
+
+    @property
+    def space(self) -> ParameterSpace:
+        return self.settings.space
+
     def bound(self) -> tuple[Simulator, Actor]:
         """A fresh simulator and the policy bound to its spaces (:class:`SpecError` on a mismatch)."""
-        simulator = Simulator(
-            self.spec_name,
-            self.env,
-            self.space,
-            env_kwargs=self.env_kwargs,
-            setup=self.setup,
-            horizon=self.horizon,
-        )
+        simulator = self.settings.simulator()
         env = simulator.env
         try:
             actor = self.policy.bind(env.observation_space, env.action_space)
@@ -204,15 +200,15 @@ class Rollouts:
             self._local[0].close()
             self._local = None
 
-    def _submit(self, x: np.ndarray) -> tuple[Future, Any]:
+    def _submit(self, x: np.ndarray, seed: int) -> tuple[Future, Any]:
         """Submit one rollout; returns its future and the pool (or executor) that runs it."""
         if self.executor is not None:
-            return self.executor.submit(run_rollout, self.job, x, self.seed), self.executor
+            return self.executor.submit(run_rollout, self.job, x, seed), self.executor
         if self._pool is None:
             self._pool = ProcessPoolExecutor(
                 self.workers, mp_context=_context(), initializer=_install, initargs=(self.job, os.getpid())
             )
-        return self._pool.submit(_run_installed, self.job.token, x, self.seed), self._pool
+        return self._pool.submit(_run_installed, self.job.token, x, seed), self._pool
 
     def _discard(self, pool: Any) -> None:
         """Forget ``pool`` if it is ours and broken, so the next submit starts a fresh one."""
@@ -237,7 +233,7 @@ class Rollouts:
                 process.kill()
                 process.join(timeout=1.0)
 
-    def _result(self, future: Future, pool: Any, x: np.ndarray, since: float) -> Any:
+    def _result(self, future: Future, pool: Any, x: np.ndarray, seed: int, since: float) -> Any:
         """The outcome of ``future``: a trajectory, a :class:`_Raised`, or the exception of a
         worker that died. With a timeout, a rollout that has run ``timeout`` seconds plus a grace
         (for its own check between steps to report first) without coming back is stuck inside
@@ -262,7 +258,7 @@ class Rollouts:
                 RolloutTimeout(
                     self.job.spec_name,
                     params,
-                    self.seed,
+                    seed,
                     None,
                     f"the rollout ran longer than the rollout timeout of {timeout:g} s inside one "
                     f"call of the environment or policy; {stopped}",
@@ -271,7 +267,7 @@ class Rollouts:
         except Exception as exc:  # noqa: BLE001 - the worker died, not the rollout
             return exc
 
-    def _retry(self, x: np.ndarray, error: BaseException, pool: Any) -> Trajectory | _Raised:
+    def _retry(self, x: np.ndarray, seed: int, error: BaseException, pool: Any) -> Trajectory | _Raised:
         """Run ``x`` once more after its worker died; if it dies again, that is a finding about
         ``x`` (the environment crashes its process there): an :class:`EnvironmentFault`.
 
@@ -282,15 +278,15 @@ class Rollouts:
         if pool is self._pool and not isinstance(error, BrokenProcessPool):
             raise SpecError(
                 self.job.spec_name,
-                f"the rollout of params {params} (seed {self.seed}) could not come back from its "
+                f"the rollout of params {params} (seed {seed}) could not come back from its "
                 f"worker process: {type(error).__name__}: {error}",
             ) from error
-        fault = {"params": params, "seed": self.seed, "error": f"{type(error).__name__}: {error}"}
+        fault = {"params": params, "seed": seed, "error": f"{type(error).__name__}: {error}"}
         self.faults.append(fault)
         if isinstance(error, BrokenProcessPool):
             self._discard(pool)
-        future, pool = self._submit(x)
-        outcome = self._result(future, pool, x, time.monotonic())
+        future, pool = self._submit(x, seed)
+        outcome = self._result(future, pool, x, seed, time.monotonic())
         if isinstance(outcome, BaseException):  # the worker died again
             again = outcome
             fault["retried"] = "died again"
@@ -299,47 +295,52 @@ class Rollouts:
             raise EnvironmentFault(
                 self.job.spec_name,
                 params,
-                self.seed,
+                seed,
                 None,
                 f"its worker process died twice running it ({type(again).__name__}: {again})",
             ) from again
         fault["retried"] = "ok"
         return outcome
 
-    def _raise_here(self, x: np.ndarray, raised: _Raised) -> None:
+    def _raise_here(self, x: np.ndarray, seed: int, raised: _Raised) -> None:
         """Re-raise a worker's exception, from a rerun in this process when the rerun raises too
         (rollouts are deterministic), so its traceback points into the user's code."""
         if isinstance(raised.error, RolloutTimeout):  # a rerun here could hang this process
             raise raised.error
         simulator, actor = self.local()
         try:
-            simulator.rollout(actor, self.job.space.to_params(x), self.seed, self.job.timeout)
+            simulator.rollout(actor, self.job.space.to_params(x), seed, self.job.timeout)
         except type(raised.error) as here:
             raise here from here.__cause__
         raise raised.error
 
-    def map(self, points: Sequence[np.ndarray]) -> Iterator[Trajectory]:
-        """Trajectories of the parameter vectors ``points`` (each (dim,)), in order."""
+    def map(self, points: Sequence[np.ndarray], seeds: Sequence[int] | None = None) -> Iterator[Trajectory]:
+        """Trajectories of the parameter vectors ``points`` (each (dim,)), in order; each reset
+        with its entry of ``seeds`` (default: every one with the seed these rollouts were made
+        with), so stored counterexamples replay with their own episode seeds."""
+        seeds = [self.seed] * len(points) if seeds is None else [int(s) for s in seeds]
+        if len(seeds) != len(points):
+            raise ValueError(f"{len(points)} points but {len(seeds)} seeds")
         if not self.parallel:
             simulator, actor = self.local()
-            for x in points:
-                yield simulator.rollout(actor, self.job.space.to_params(x), self.seed, self.job.timeout)
+            for x, seed in zip(points, seeds, strict=True):
+                yield simulator.rollout(actor, self.job.space.to_params(x), seed, self.job.timeout)
             return
         xs = [np.asarray(x, dtype=float) for x in points]
-        submitted = [self._submit(x) for x in xs]
+        submitted = [self._submit(x, seed) for x, seed in zip(xs, seeds, strict=True)]
         try:
             outcomes: list[Trajectory | _Raised | BaseException] = []
             since = time.monotonic()
-            for x, (future, pool) in zip(xs, submitted, strict=True):
-                outcomes.append(self._result(future, pool, x, since))
+            for x, seed, (future, pool) in zip(xs, seeds, submitted, strict=True):
+                outcomes.append(self._result(future, pool, x, seed, since))
                 since = time.monotonic()
                 if isinstance(outcomes[-1], _Raised) and isinstance(outcomes[-1].error, RolloutTimeout):
                     break  # raised in its turn, so the points after it are never asked for
-            for x, (_, pool), outcome in zip(xs, submitted, outcomes, strict=False):
+            for x, seed, (_, pool), outcome in zip(xs, seeds, submitted, outcomes, strict=False):
                 if isinstance(outcome, BaseException):
-                    outcome = self._retry(x, outcome, pool)
+                    outcome = self._retry(x, seed, outcome, pool)
                 if isinstance(outcome, _Raised):
-                    self._raise_here(x, outcome)
+                    self._raise_here(x, seed, outcome)
                 yield dataclasses.replace(outcome, channels=self.local()[0].channels)
         finally:
             for future, _ in submitted:

@@ -607,7 +607,7 @@ def test_a_stored_entry_whose_replay_faults_is_a_finding_not_a_traceback(
         ]
     )
     out = result.stdout.str()
-    assert "store.py" not in out and "spec_test.py" not in out and "rollout.py" not in out
+    assert "store.py" not in out and "spec_item.py" not in out and "rollout.py" not in out
     (record,) = json.loads(report.read_text())["specs"]
     assert record["outcome"] == "failed" and record["environment_fault"]["phase"] == "store replay"
     assert record["store"]["faults"] == 1 and record["store"]["replayed"] == 1

@@ -287,7 +287,7 @@ def test_leaving_rollouts_on_an_exception_terminates_a_worker_stuck_in_a_rollout
     job = job_for(_slow_spec(0.0, hang=True), cartpole_policy)  # no timeout: it would never return
     with pytest.raises(RuntimeError, match="stop here"):
         with Rollouts(job, 0, workers=2) as rollouts:
-            rollouts._submit(np.array([0.45]))  # a rollout that never ends, running in a worker
+            rollouts._submit(np.array([0.45]), 0)  # a rollout that never ends, running in a worker
             time.sleep(0.5)
             assert _children() - before
             raise RuntimeError("stop here")  # as Ctrl-C would, this exits without waiting for it

@@ -19,7 +19,7 @@ import numpy as np
 
 from ..errors import SpecError
 from ..space import ParameterSpace, Params
-from . import EnvAdapter, ParameterInfo
+from .base import EnvAdapter, ParameterInfo
 
 # LunarLander lays its world out in viewport pixels: SCALE pixels per Box2D metre.
 LUNAR_SCALE = 30.0

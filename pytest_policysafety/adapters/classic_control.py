@@ -11,7 +11,7 @@ import numpy as np
 
 from ..space import Params
 from ..trajectory import Trajectory
-from . import EnvAdapter, ParameterInfo
+from .base import EnvAdapter, ParameterInfo
 
 POSITIVE = (0.0, math.inf)
 

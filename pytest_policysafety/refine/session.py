@@ -9,7 +9,7 @@ import pytest
 
 from ..options import Options
 from ..policies import TrustedSB3Policy, load_policy
-from ..spec_test import ORIGIN_KEY, RESULT_KEY, RUN_KEY
+from ..spec_item import ORIGIN_KEY, RESULT_KEY, RUN_KEY
 from .algorithm import RefineSettings, SpecRun, refine_until_safe
 from .network import save
 

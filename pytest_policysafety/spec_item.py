@@ -1,4 +1,5 @@
-"""Running a ``@safety_spec`` as a pytest test: the search, the result on the item, the failure."""
+"""Running a ``@safety_spec`` as a pytest test item: options, store or search, the result on the
+item, the failure a user reads. The pytest layer: the engine never imports this module."""
 
 from __future__ import annotations
 
@@ -15,10 +16,10 @@ from .errors import PolicyError, SpecError
 from .falsify import SafetySpecFailure, SearchInterrupted, find_counterexamples
 from .options import read_options
 from .policies import Policy, as_policy
-from .policy_fixture import policy_origin
+from .policy_fixture import POLICY_FIXTURE, policy_origin
 from .progress import live_progress
 from .result import SpecResult, failure_message, failure_notes, spec_record
-from .spec import POLICY_FIXTURE, SafetySpec
+from .spec import SafetySpec
 from .store import STORE_KEY, CounterexampleStore, ReplayInterrupted
 
 RESULT_KEY = pytest.StashKey[SpecResult]()
@@ -30,7 +31,7 @@ PLOT_KEY = pytest.StashKey[Path]()
 ORIGIN_KEY = pytest.StashKey[str | None]()
 
 
-def run_spec_test(
+def run_spec_item(
     spec: SafetySpec,
     policy: Policy,
     request: Any,
