@@ -127,6 +127,7 @@ def __dir__() -> list[str]:
 if TYPE_CHECKING:
     from .adapters import EnvAdapter, ParameterInfo, register_adapter
     from .certify import Certificate, certify, failure_rate_bound, rollouts_needed
+    from .decorator import safety_spec
     from .disturbances import SignalBounds, interpolated, piecewise_constant
     from .errors import EnvironmentFault, PolicyError, SpecError
     from .failure_map import write_failure_map
@@ -147,7 +148,6 @@ if TYPE_CHECKING:
     from .normalization import save_normalization
     from .policies import load_policy
     from .result import Counterexample, Evaluation, SpecResult
-    from .decorator import safety_spec
     from .spec import SafetySpec
     from .store import StoreWarning
     from .trajectory import Trajectory

@@ -28,7 +28,7 @@ import numpy as np
 from scipy.stats import beta
 
 from .errors import EnvironmentFault
-from .result import Counterexample, SpecResult
+from .failure_log import FailureLog
 from .spec import SafetySpec
 from .trajectory import Trajectory
 from .uncertainty import UncertaintyModel
@@ -140,20 +140,21 @@ def certify(
 def certify_search(
     spec: SafetySpec,
     run: Callable[[list[np.ndarray]], Iterator[tuple[Trajectory, dict[str, float]]]],
-    result: SpecResult,
+    log: FailureLog,
     rate: float,
     confidence: float,
 ) -> None:
-    """Certify after a clean search: ``result.certificate`` and ``timing["certify_s"]`` are set.
+    """Certify after a clean search: ``log.result.certificate`` and ``timing["certify_s"]`` are set.
 
     ``run(xs)`` rolls out the box points ``xs`` (each (dim,)) and yields (trajectory, robustness)
-    for each, in order (in parallel where the search's rollouts are).
-    Every failing certification rollout joins ``result.failures``, so the spec fails and the
-    failure is grouped into modes, shrunk and reported like one the search found. An
-    :class:`EnvironmentFault` propagates with its ``phase`` ("certification") and ``evaluation``
-    (the 1-based certification rollout) set.
+    for each, in order (in parallel where the search's rollouts are). Every failing
+    certification rollout is recorded through ``log`` (it joins ``result.failures``), so the
+    spec fails and the failure is grouped into modes, shrunk and reported like one the search
+    found. An :class:`EnvironmentFault` propagates with its ``phase`` ("certification") and
+    ``evaluation`` (the 1-based certification rollout) set.
     """
     started = time.perf_counter()
+    result = log.result
 
     def rollouts(points: np.ndarray) -> list[dict[str, float]]:
         scores = []
@@ -165,11 +166,7 @@ def certify_search(
             except EnvironmentFault as fault:
                 fault.phase, fault.evaluation = "certification", i
                 raise
-            if min(robustness.values()) < 0:
-                failure = Counterexample(
-                    trajectory.params, robustness, None, trajectory, None, None, certification=i
-                )
-                result.failures.append(failure)
+            log.certification(i, trajectory, robustness)
             scores.append(robustness)
         return scores
 

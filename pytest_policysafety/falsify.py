@@ -12,15 +12,18 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from .errors import EnvironmentFault, SpecError
+from .failure_log import FailureLog
+from .known import KnownCounterexamples, replay_stored, result_from_replays
 from .modes import group_into_modes, represent_by
 from .policies import Policy
-from .result import Counterexample, Evaluation, SpecResult
+from .result import Counterexample, SpecResult
 from .search import SEARCH_NAMES
 from .search.bo import BayesianSearch, RandomSearch
 from .search.hypothesis_search import HypothesisSearch
 from .search.regions import FailureRegions
 from .shrink import shrink
 from .spec import SafetySpec, spec_of
+from .store import CounterexampleStore
 from .trajectory import Trajectory
 from .workers import RolloutJob, Rollouts
 
@@ -79,6 +82,7 @@ def find_counterexamples(
     certify: float | None = None,
     confidence: float = 0.95,
     rollout_timeout: float | None = None,
+    store: CounterexampleStore | None = None,
 ) -> SpecResult:
     """Search ``spec``'s bounds for rollouts of ``policy`` that violate it.
 
@@ -96,6 +100,13 @@ def find_counterexamples(
     ``result.certificate`` holds the claim. ``rollout_timeout``: seconds one rollout may take; a
     slower one is stopped and is an :class:`EnvironmentFault` (a
     :class:`~pytest_policysafety.errors.RolloutTimeout`).
+
+    ``store``: a :class:`~.store.CounterexampleStore`; its entries are replayed first (phase
+    ``"store replay"``, :mod:`.known`), each with its own episode seed, on the same rollouts as
+    the search. When one still fails or faults, the result is the replays' (``result.stored``)
+    and no search runs; otherwise the search runs, and what it found is recorded in the store
+    (one entry per failure mode plus the shrunk and most severe, also after Ctrl-C).
+    ``result.known`` says what the replay gave.
 
     Faults, one rule for every phase: an :class:`EnvironmentFault` (the environment raised,
     returned NaN or inf, overran the timeout, or killed its worker twice) is a finding about its
@@ -132,15 +143,32 @@ def find_counterexamples(
             spec.distinct_radius,
             episode_seed=episode_seed,
         )
+        known = None
         try:
+            if store is not None:
+                known = KnownCounterexamples(store.path, store.shown_path)
+                result.known, result.phase = known, "store replay"
+                replay_stored(store, spec, rollouts, fixtures, known)
+                if known.findings:  # the spec fails on what is known: no search
+                    result_from_replays(known, spec, result, fixtures)
+                    result.phase = "done"
+                    result.worker_faults = rollouts.faults
+                    return result
+                result.phase = "search"
             _search(spec, rollouts, result, search, batch, fixtures, progress, certify, confidence)
         except KeyboardInterrupt as interrupt:  # leaving the block terminates the workers, without waiting
             result.interrupted = True
-            if result.failures and not result.failure_modes:  # what was found before it, grouped
+            if known is not None and result.phase == "store replay":
+                result_from_replays(known, spec, result, fixtures)  # the replays done before it
+            elif result.failures and not result.failure_modes:  # what was found before it, grouped
                 group_into_modes(result, spec.space, lambda c: c)
             result.worker_faults = rollouts.faults
+            if store is not None and known is not None:
+                store.record(known, result, spec)
             raise SearchInterrupted(result, str(interrupt)) from None
         result.worker_faults = rollouts.faults
+    if store is not None and known is not None:
+        store.record(known, result, spec)
     return result
 
 
@@ -159,6 +187,7 @@ def _search(
     and shrink the most severe failure; ``result.phase`` names the phase running."""
     space = spec.space
     regions = FailureRegions(space.dim, spec.distinct_radius)
+    log = FailureLog(result, space, regions)
     budget = result.budget
 
     def run(xs: list[np.ndarray]) -> Iterator[tuple[Trajectory, dict[str, float]]]:
@@ -175,7 +204,7 @@ def _search(
         xs = [space.from_unit(u) for u in us]
         outcomes = rollouts.map(xs)
         out = []
-        for x in xs:
+        for _ in xs:
             started = time.perf_counter()
             try:
                 trajectory = next(outcomes)
@@ -185,19 +214,7 @@ def _search(
             finally:
                 result.timing["rollout_s"] += time.perf_counter() - started
             robustness = spec.robustness(trajectory, fixtures)
-            evaluation = Evaluation(
-                len(result.evaluations) + 1,
-                trajectory.params,
-                robustness,
-                time.perf_counter() - search_started,
-            )
-            result.evaluations.append(evaluation)
-            if evaluation.failed:
-                regions.add(space.to_unit(x))
-                failure = Counterexample(
-                    trajectory.params, robustness, None, trajectory, None, evaluation.index
-                )
-                result.failures.append(failure)
+            evaluation = log.rollout(trajectory, robustness, time.perf_counter() - search_started)
             out.append(robustness)
             if progress is not None:
                 lowest = min(lowest, evaluation.lowest)
@@ -219,7 +236,7 @@ def _search(
 
         result.phase = "certification"
         try:
-            certify_search(spec, run, result, certify, confidence)
+            certify_search(spec, run, log, certify, confidence)
         except EnvironmentFault as fault:  # a finding, like one in the search
             result.record_fault(fault)
 

@@ -1,4 +1,6 @@
-"""The plugin's options, read from the command line or the ini file. Cheap to import."""
+"""The plugin's options: one table (flag, ini key, type, bounds, default, help) that declares them
+to pytest, parses and checks them, and writes their help. Read once per session into
+``config.stash`` (:func:`options_of`). Cheap to import."""
 
 from __future__ import annotations
 
@@ -14,6 +16,154 @@ from .search import SEARCH_NAMES
 
 
 @dataclass(frozen=True)
+class Option:
+    """One row of the options table.
+
+    ``field``: the :class:`Options` attribute it fills (``refine.<name>`` for
+    :class:`RefineOptions`); ``kind``: ``flag`` (on/off, ini type bool), ``int``, ``float``,
+    ``fraction`` (strictly between 0 and 1), ``path`` (relative to the invocation directory, or
+    to the ini file's for the ini key), ``text``, ``choice``, or one with its own rule
+    (``store``, ``report``, ``workers``, ``timeout``, ``activation``); ``minimum``: the least
+    value a number may take; ``shown_default``: how the help shows the default when ``default``
+    itself would not say it.
+    """
+
+    flag: str
+    ini: str
+    field: str
+    kind: str
+    help: str
+    default: Any = None
+    minimum: float | None = None
+    metavar: str | None = None
+    choices: tuple[str, ...] = ()
+    shown_default: str | None = None
+
+    @property
+    def dest(self) -> str:
+        """The argparse destination: the flag without dashes, with underscores."""
+        return self.flag.lstrip("-").replace("-", "_")
+
+    def help_text(self) -> str:
+        """The help pytest shows: what it does, its default, its ini key."""
+        shown = self.shown_default
+        if shown is None and self.default is not None and self.kind != "flag":
+            shown = f"{self.default:g}" if isinstance(self.default, float) else str(self.default)
+        default = f"; default {shown}" if shown else ""
+        return f"{self.help}{default} (ini: {self.ini})"
+
+
+_ACTIVATION_HELP = ", ".join(["tanh", "relu", "elu", "leaky_relu", "sigmoid", "identity"])
+
+#: Every option of the plugin, in the order ``pytest --help`` lists them.
+OPTIONS: tuple[Option, ...] = (
+    Option("--policy", "safety_policy", "policy", "path",
+           "policy file to test: Stable-Baselines3 .zip, torch.save state_dict, .safetensors, "
+           "or TorchScript .pt with --policy-trust", metavar="PATH"),
+    Option("--policy-trust", "policy_trust", "policy_trust", "flag",
+           "run code from policy files: TorchScript modules, SB3's own loader (which unpickles), "
+           "a pickled vecnormalize.pkl", default=False),
+    Option("--policy-prefix", "policy_prefix", "policy_prefix", "text",
+           "a state_dict or .safetensors policy's actor layers are the keys starting with PREFIX "
+           "(e.g. actor.)",
+           default="", metavar="PREFIX"),
+    Option("--policy-activation", "policy_activation", "policy_activation", "activation",
+           f"activation between a state_dict or .safetensors policy's layers: {_ACTIVATION_HELP}",
+           default="tanh", metavar="NAME"),
+    Option("--policy-normalization", "policy_normalization", "policy_normalization", "path",
+           "observation statistics (.npz or .json; SB3's vecnormalize.pkl with --policy-trust) applied "
+           "before the policy", metavar="PATH"),
+    Option("--policy-max-members", "policy_max_members", "policy_max_members", "int",
+           "refuse a policy zip with more members than N, checked before reading",
+           default=10_000, minimum=1, metavar="N"),
+    Option("--policy-max-member-mb", "policy_max_member_mb", "policy_max_member_mb", "float",
+           "refuse a policy zip with a member that inflates to more than MB MiB, checked before reading",
+           default=512.0, minimum=1e-6, metavar="MB"),
+    Option("--safety-budget", "safety_budget", "budget", "int",
+           "rollouts per spec, overriding every spec's budget", minimum=1, metavar="N"),
+    Option("--safety-seed", "safety_seed", "seed", "int",
+           "seed for every spec, overriding the specs' own", minimum=0, metavar="N"),
+    Option("--safety-search", "safety_search", "search", "choice",
+           f"falsifier: {', '.join(SEARCH_NAMES)}", default="bo", choices=SEARCH_NAMES),
+    Option("--safety-report", "safety_report", "report", "report",
+           "write a JSON report of every spec to this path", metavar="PATH"),
+    Option("--safety-store", "safety_store", "store", "store",
+           "counterexamples replayed before each search ('none': off)",
+           shown_default="<rootdir>/.policysafety", metavar="PATH"),
+    Option("--safety-artifacts", "safety_artifacts", "artifacts", "path",
+           "write each failing spec's trajectory, plots and failure map to this directory", metavar="DIR"),
+    Option("--safety-render", "safety_render", "render", "flag",
+           "with --safety-artifacts, also write a GIF of each counterexample", default=False),
+    Option("--safety-workers", "safety_workers", "workers", "workers",
+           "worker processes for rollouts (1: in-process)", minimum=1,
+           shown_default="the number of cores", metavar="N"),
+    Option("--safety-certify", "safety_certify", "certify", "fraction",
+           "after a clean search, certify the failure rate is below RATE with independent rollouts "
+           "drawn from the spec's uncertainty model (default uniform over the bounds)", metavar="RATE"),
+    Option("--safety-confidence", "safety_confidence", "confidence", "fraction",
+           "confidence of --safety-certify", default=0.95, metavar="C"),
+    Option("--safety-rollout-timeout", "safety_rollout_timeout", "rollout_timeout", "timeout",
+           "stop a rollout that runs longer and report it as an environment fault (0: no limit)",
+           default=600.0, minimum=0.0, metavar="SECONDS"),
+    Option("--refine", "refine", "refine", "flag",
+           "refine a failing policy on its counterexamples and re-check it", default=False),
+    Option("--refine-out", "refine_out", "refine.out", "path",
+           "where --refine writes the refined policy", shown_default="<name>.refined.<ext>", metavar="PATH"),
+    Option("--refine-iterations", "refine_iterations", "refine.iterations", "int",
+           "refine and re-check at most this many times", default=3, minimum=1, metavar="N"),
+    Option("--refine-steps", "refine_steps", "refine.steps", "int",
+           "PPO steps for the sub-policy pi_c per iteration", default=20_000, minimum=1, metavar="N"),
+    Option("--refine-beta", "refine_beta", "refine.beta", "float",
+           "weight of the spec penalty in pi_c's reward", default=10.0, minimum=0.0, metavar="X"),
+    Option("--refine-clip", "refine_clip", "refine.clip", "float",
+           "clip epsilon of the correction's PPO objective", default=0.2, minimum=1e-6, metavar="X"),
+    Option("--refine-lr", "refine_lr", "refine.lr", "float",
+           "learning rate of the correction", default=1e-3, minimum=1e-9, metavar="X"),
+    Option("--refine-epochs", "refine_epochs", "refine.epochs", "int",
+           "epochs of the correction", default=30, minimum=1, metavar="N"),
+)  # fmt: skip
+
+_BY_FIELD = {o.field: o for o in OPTIONS}
+
+
+def flag_of(field: str) -> str:
+    """The command-line flag of the option that fills ``field`` (``"seed"`` -> ``--safety-seed``)."""
+    return _BY_FIELD[field].flag
+
+
+def add_options(parser: pytest.Parser) -> None:
+    """Declare every option of :data:`OPTIONS` to pytest, with its ini key."""
+    group = parser.getgroup("policysafety", "safety specs for RL policies (pytest-policysafety)")
+    for option in OPTIONS:
+        if option.kind == "flag":
+            group.addoption(option.flag, action="store_true", default=False, help=option.help_text())
+            parser.addini(option.ini, help=option.help, type="bool", default=False)
+        else:
+            group.addoption(
+                option.flag,
+                dest=option.dest,
+                default=None,
+                choices=option.choices or None,
+                metavar=option.metavar,
+                help=option.help_text(),
+            )
+            parser.addini(option.ini, help=option.help, default="")
+
+
+@dataclass(frozen=True)
+class RefineOptions:
+    """The ``--refine-*`` settings of a session that refines (``Options.refine``)."""
+
+    out: str | None = None
+    iterations: int = 3
+    steps: int = 20_000
+    beta: float = 10.0
+    clip: float = 0.2
+    lr: float = 1e-3
+    epochs: int = 30
+
+
+@dataclass(frozen=True)
 class Options:
     """The plugin's settings for one session, from the command line or the ini file."""
 
@@ -22,7 +172,8 @@ class Options:
     seed: int | None
     search: str
     report: str | None
-    refine: bool = False
+    #: The refine settings when ``--refine`` is on, else None.
+    refine: RefineOptions | None = None
     #: Counterexample store directory; None when off (``--safety-store none``).
     store: str | None = None
     artifacts: str | None = None
@@ -34,13 +185,6 @@ class Options:
     confidence: float = 0.95
     #: Seconds one rollout may take before it is stopped as a fault; None: no limit.
     rollout_timeout: float | None = 600.0
-    refine_out: str | None = None
-    refine_iterations: int = 3
-    refine_steps: int = 20_000
-    refine_beta: float = 10.0
-    refine_clip: float = 0.2
-    refine_lr: float = 1e-3
-    refine_epochs: int = 30
     #: Key prefix of the actor's layers in a state_dict or .safetensors policy.
     policy_prefix: str = ""
     #: Activation (``policies.ACTIVATION_NAMES`` value) between a state_dict policy's layers.
@@ -98,10 +242,6 @@ def _path(config: pytest.Config, name: str, ini: str) -> str | None:
     return None
 
 
-def _flag(config: pytest.Config, name: str) -> bool:
-    return bool(config.getoption(name) or config.getini(name))
-
-
 def _store(config: pytest.Config) -> str | None:
     given = config.getoption("safety_store") or config.getini("safety_store") or ""
     if given.strip().lower() == "none":
@@ -135,26 +275,25 @@ def _file_on_the_way(directory: Path) -> Path | None:
     return None
 
 
-def _timeout(config: pytest.Config) -> float | None:
+def _timeout(config: pytest.Config, option: Option) -> float | None:
     """``--safety-rollout-timeout`` in seconds (default 600); 0 turns the limit off (None)."""
-    value = _number(config, "safety_rollout_timeout", "safety_rollout_timeout", 0.0, float)
+    value = _number(config, option.dest, option.ini, option.minimum, float)
     if value is None:
-        return Options.rollout_timeout
+        return option.default
     return None if value == 0 else float(value)
 
 
-def _fraction(config: pytest.Config, name: str, default: float | None) -> float | None:
-    value = _number(config, name, name, 0.0, float)
+def _fraction(config: pytest.Config, option: Option) -> float | None:
+    value = _number(config, option.dest, option.ini, 0.0, float)
     if value is None:
-        return default
+        return option.default
     if not 0.0 < value < 1.0:
-        option = "--" + name.replace("_", "-")
-        raise pytest.UsageError(f"{option} must lie strictly between 0 and 1, got {value}")
+        raise pytest.UsageError(f"{option.flag} must lie strictly between 0 and 1, got {value}")
     return value
 
 
-def _workers(config: pytest.Config) -> int:
-    given = _number(config, "safety_workers", "safety_workers", 1)
+def _workers(config: pytest.Config, option: Option) -> int:
+    given = _number(config, option.dest, option.ini, option.minimum)
     if given is not None:
         return int(given)
     if hasattr(config, "workerinput"):  # an xdist worker: xdist already spreads the specs over cores
@@ -173,48 +312,56 @@ ACTIVATIONS = {
 }
 
 
-def _activation(config: pytest.Config) -> str:
-    given = (config.getoption("policy_activation") or config.getini("policy_activation") or "tanh").strip()
+def _activation(config: pytest.Config, option: Option) -> str:
+    given = (config.getoption(option.dest) or config.getini(option.ini) or option.default).strip()
     if given.lower() not in ACTIVATIONS:
         raise pytest.UsageError(f"--policy-activation must be one of {list(ACTIVATIONS)}, got {given!r}")
     return ACTIVATIONS[given.lower()]
 
 
+def _value(config: pytest.Config, option: Option) -> Any:
+    """The checked value of one option, from the command line, else the ini file, else its default."""
+    kind = option.kind
+    if kind == "flag":
+        return bool(config.getoption(option.dest) or config.getini(option.ini))
+    if kind in ("int", "float"):
+        value = _number(config, option.dest, option.ini, option.minimum, int if kind == "int" else float)
+        return option.default if value is None else value
+    if kind == "path":
+        return _path(config, option.dest, option.ini)
+    if kind == "text":
+        return config.getoption(option.dest) or config.getini(option.ini) or option.default
+    if kind == "choice":
+        value = config.getoption(option.dest) or config.getini(option.ini) or option.default
+        if value not in option.choices:
+            raise pytest.UsageError(f"{option.flag} must be one of {list(option.choices)}, got {value!r}")
+        return value
+    rules = {
+        "fraction": _fraction,
+        "timeout": _timeout,
+        "workers": _workers,
+        "activation": _activation,
+        "store": lambda c, o: _store(c),
+        "report": lambda c, o: _report(c),
+    }
+    return rules[kind](config, option)
+
+
 def read_options(config: pytest.Config) -> Options:
-    """Validated options; raises ``pytest.UsageError`` on a bad value."""
-    search = config.getoption("safety_search") or config.getini("safety_search") or "bo"
-    if search not in SEARCH_NAMES:
-        raise pytest.UsageError(f"--safety-search must be one of {list(SEARCH_NAMES)}, got {search!r}")
+    """Every option of :data:`OPTIONS`, checked; raises ``pytest.UsageError`` naming the option
+    on a bad value (whether or not the option's feature is on)."""
+    values = {option.field: _value(config, option) for option in OPTIONS}
+    refine = {f.split(".", 1)[1]: v for f, v in values.items() if f.startswith("refine.")}
+    plain = {f: v for f, v in values.items() if not f.startswith("refine.")}
+    plain["refine"] = RefineOptions(**refine) if plain["refine"] else None
+    return Options(**plain)
 
-    def given(name: str, minimum: float, default: float, kind: type = int) -> float:
-        value = _number(config, name, name, minimum, kind)
-        return default if value is None else value
 
-    return Options(
-        policy=_path(config, "policy", "safety_policy"),
-        budget=_number(config, "safety_budget", "safety_budget", 1),
-        seed=_number(config, "safety_seed", "safety_seed", 0),
-        search=search,
-        report=_report(config),
-        refine=_flag(config, "refine"),
-        store=_store(config),
-        artifacts=_path(config, "safety_artifacts", "safety_artifacts"),
-        render=_flag(config, "safety_render"),
-        policy_trust=_flag(config, "policy_trust"),
-        workers=_workers(config),
-        certify=_fraction(config, "safety_certify", None),
-        confidence=_fraction(config, "safety_confidence", 0.95),
-        rollout_timeout=_timeout(config),
-        refine_out=_path(config, "refine_out", "refine_out"),
-        refine_iterations=given("refine_iterations", 1, 3),
-        refine_steps=given("refine_steps", 1, 20_000),
-        refine_beta=given("refine_beta", 0.0, 10.0, float),
-        refine_clip=given("refine_clip", 1e-6, 0.2, float),
-        refine_lr=given("refine_lr", 1e-9, 1e-3, float),
-        refine_epochs=given("refine_epochs", 1, 30),
-        policy_prefix=config.getoption("policy_prefix") or config.getini("policy_prefix") or "",
-        policy_activation=_activation(config),
-        policy_normalization=_path(config, "policy_normalization", "policy_normalization"),
-        policy_max_members=given("policy_max_members", 1, 10_000),
-        policy_max_member_mb=given("policy_max_member_mb", 1e-6, 512.0, float),
-    )
+OPTIONS_KEY = pytest.StashKey[Options]()
+
+
+def options_of(config: pytest.Config) -> Options:
+    """The session's options, read once (by ``pytest_configure``) and kept in ``config.stash``."""
+    if OPTIONS_KEY not in config.stash:
+        config.stash[OPTIONS_KEY] = read_options(config)
+    return config.stash[OPTIONS_KEY]

@@ -8,148 +8,17 @@ from typing import Any
 
 import pytest
 
-from .search import SEARCH_NAMES
-
-# (flag, ini key, metavar, help); each option's dest is its flag without dashes, with underscores.
-_OPTIONS = [
-    (
-        "--policy",
-        "safety_policy",
-        "PATH",
-        "policy file to test: Stable-Baselines3 .zip, torch.save state_dict, .safetensors, "
-        "or TorchScript .pt with --policy-trust",
-    ),
-    (
-        "--policy-prefix",
-        "policy_prefix",
-        "PREFIX",
-        "a state_dict or .safetensors policy's actor layers are the keys starting with PREFIX (e.g. actor.)",
-    ),
-    (
-        "--policy-activation",
-        "policy_activation",
-        "NAME",
-        "activation between a state_dict or .safetensors policy's layers: tanh (default), relu, elu, "
-        "leaky_relu, sigmoid, identity",
-    ),
-    (
-        "--policy-normalization",
-        "policy_normalization",
-        "PATH",
-        "observation statistics (.npz or .json; SB3's vecnormalize.pkl with --policy-trust) applied "
-        "before the policy",
-    ),
-    (
-        "--policy-max-members",
-        "policy_max_members",
-        "N",
-        "refuse a policy zip with more members than N (default 10000), checked before reading",
-    ),
-    (
-        "--policy-max-member-mb",
-        "policy_max_member_mb",
-        "MB",
-        "refuse a policy zip with a member that inflates to more than MB MiB (default 512), checked "
-        "before reading",
-    ),
-    ("--safety-budget", "safety_budget", "N", "rollouts per spec, overriding every spec's budget"),
-    ("--safety-seed", "safety_seed", "N", "seed for every spec, overriding the specs' own"),
-    ("--safety-search", "safety_search", None, f"falsifier: {', '.join(SEARCH_NAMES)} (default bo)"),
-    ("--safety-report", "safety_report", "PATH", "write a JSON report of every spec to this path"),
-    (
-        "--safety-store",
-        "safety_store",
-        "PATH",
-        "counterexamples replayed before each search (default <rootdir>/.policysafety; 'none': off)",
-    ),
-    (
-        "--safety-artifacts",
-        "safety_artifacts",
-        "DIR",
-        "write each failing spec's trajectory, plots and failure map to this directory",
-    ),
-    (
-        "--safety-workers",
-        "safety_workers",
-        "N",
-        "worker processes for rollouts (default: the number of cores; 1: in-process)",
-    ),
-    (
-        "--safety-certify",
-        "safety_certify",
-        "RATE",
-        "after a clean search, certify the failure rate is below RATE with independent rollouts "
-        "drawn from the spec's uncertainty model (default uniform over the bounds)",
-    ),
-    ("--safety-confidence", "safety_confidence", "C", "confidence of --safety-certify (default 0.95)"),
-    (
-        "--safety-rollout-timeout",
-        "safety_rollout_timeout",
-        "SECONDS",
-        "stop a rollout that runs longer and report it as an environment fault (default 600; 0: no limit)",
-    ),
-    (
-        "--refine-out",
-        "refine_out",
-        "PATH",
-        "where --refine writes the refined policy (default <name>.refined.<ext>)",
-    ),
-    (
-        "--refine-iterations",
-        "refine_iterations",
-        "N",
-        "refine and re-check at most this many times (default 3)",
-    ),
-    (
-        "--refine-steps",
-        "refine_steps",
-        "N",
-        "PPO steps for the sub-policy pi_c per iteration (default 20000)",
-    ),
-    ("--refine-beta", "refine_beta", "X", "weight of the spec penalty in pi_c's reward (default 10)"),
-    ("--refine-clip", "refine_clip", "X", "clip epsilon of the correction's PPO objective (default 0.2)"),
-    ("--refine-lr", "refine_lr", "X", "learning rate of the correction (default 0.001)"),
-    ("--refine-epochs", "refine_epochs", "N", "epochs of the correction (default 30)"),
-]
-
-
-# (flag, ini key, help) of the on/off options.
-_FLAGS = [
-    (
-        "--policy-trust",
-        "policy_trust",
-        "run code from policy files: TorchScript modules, SB3's own loader (which unpickles), "
-        "a pickled vecnormalize.pkl",
-    ),
-    ("--safety-render", "safety_render", "with --safety-artifacts, also write a GIF of each counterexample"),
-]
-
 
 def pytest_addoption(parser: pytest.Parser) -> None:
-    group = parser.getgroup("policysafety", "safety specs for RL policies (pytest-policysafety)")
-    group.addoption(
-        "--refine",
-        action="store_true",
-        default=False,
-        help="refine a failing policy on its counterexamples and re-check it (ini: refine)",
-    )
-    parser.addini("refine", help="refine a failing policy (see --refine)", type="bool", default=False)
-    for flag, ini, help_text in _FLAGS:
-        group.addoption(flag, action="store_true", default=False, help=f"{help_text} (ini: {ini})")
-        parser.addini(ini, help=help_text, type="bool", default=False)
-    for flag, ini, metavar, help_text in _OPTIONS:
-        choices = SEARCH_NAMES if flag == "--safety-search" else None
-        dest = flag.lstrip("-").replace("-", "_")
-        group.addoption(
-            flag, dest=dest, default=None, choices=choices, metavar=metavar, help=f"{help_text} (ini: {ini})"
-        )
-        parser.addini(ini, help=help_text, default="")
+    from .options import add_options
+
+    add_options(parser)
 
 
 def pytest_configure(config: pytest.Config) -> None:
-    from .options import read_options
+    from .options import options_of
 
-    options = read_options(config)  # a bad option stops the session before collection
+    options = options_of(config)  # read once, here: a bad option stops the session before collection
     if options.refine and importlib.util.find_spec("stable_baselines3") is None:
         raise pytest.UsageError(
             "--refine trains the sub-policy with Stable-Baselines3: pip install 'pytest-policysafety[refine]'"
@@ -170,11 +39,11 @@ def safety_policy(pytestconfig: pytest.Config) -> Any:
     conftest.py to return a policy made in code: any ``observation -> action`` callable, an
     object with ``predict(observation)`` (an SB3 model), or a ``load_policy`` result."""
     from .errors import PolicyError
-    from .options import read_options
+    from .options import options_of
     from .policies import load_policy
 
     __tracebackhide__ = True
-    options = read_options(pytestconfig)
+    options = options_of(pytestconfig)
     try:
         if options.policy is None:  # collection stops a session of specs without one; a direct request
             raise PolicyError(
@@ -208,9 +77,9 @@ def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo) -> Any:
 
         result = item.stash.get(RESULT_KEY, None)
         if result is not None:
-            from .result import spec_record
-            from .spec_item import ORIGIN_KEY
-            from .store import STORE_KEY, store_summary
+            from .notes import store_summary
+            from .report import spec_record
+            from .spec_item import ORIGIN_KEY, STORE_KEY
 
             store = item.stash.get(STORE_KEY, None)
             record = spec_record(item.nodeid, result)

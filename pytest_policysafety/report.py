@@ -8,6 +8,8 @@ from pathlib import Path
 from typing import Any
 
 from .files import write_atomic
+from .notes import passed_summary
+from .result import SpecResult
 
 
 def write_report(
@@ -39,14 +41,16 @@ def write_report(
     write_atomic(path, json.dumps(report, indent=1) + "\n")
 
 
+def spec_record(nodeid: str, result: SpecResult) -> dict[str, Any]:
+    """The JSON record of one spec's test, as the report and the terminal summary use it."""
+    return {"nodeid": nodeid, **result.to_json(), "summary": passed_summary(result)}
+
+
 def spec_figures(record: dict[str, Any]) -> dict[str, str | int | float | None]:
     """One spec's figures, as the summary table and the JUnit XML properties show them:
     outcome, rollouts and failing (each counting the search's and certification's), distinct and
     modes (both the number of failure modes), lowest_robustness (of the search and of every
     failure; None without rollouts), time_s."""
-    rows = [e["robustness"] for e in record["history"]]
-    rows += [record["most_severe"]["robustness"]] if record.get("most_severe") else []
-    lows = [v for r in rows for v in r.values()]
     certificate = record.get("certificate") or {}
     return {
         "outcome": "interrupted" if record.get("interrupted") else record["outcome"],
@@ -54,7 +58,7 @@ def spec_figures(record: dict[str, Any]) -> dict[str, str | int | float | None]:
         "failing": record["failing_evaluations"] + certificate.get("failures", 0),
         "distinct": record["distinct_counterexamples"],
         "modes": len(record.get("failure_modes", [])),
-        "lowest_robustness": min(lows) if lows else None,
+        "lowest_robustness": record["lowest_robustness"],
         "time_s": round(sum(record["timing"].values()), 3),
     }
 

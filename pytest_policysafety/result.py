@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
@@ -12,6 +11,7 @@ from .trajectory import Trajectory
 
 if TYPE_CHECKING:
     from .certify import Certificate
+    from .known import KnownCounterexamples
 
 
 @dataclass(frozen=True)
@@ -140,9 +140,18 @@ class SpecResult:
     faults: list[EnvironmentFault] = field(default_factory=list)
     phase: str = "search"
     certificate: Certificate | None = None
+    #: What replaying the spec's stored counterexamples gave (None: no store); with findings
+    #: (``stored``) the result is the replays', and no search ran.
+    known: KnownCounterexamples | None = None
     timing: dict[str, float] = field(
         default_factory=lambda: {"rollout_s": 0.0, "search_s": 0.0, "shrink_s": 0.0}
     )
+
+    @property
+    def stored(self) -> bool:
+        """True when stored counterexamples failed the spec (one still fails or faults): the
+        evaluations are the replays, and no search ran."""
+        return self.known is not None and self.known.findings
 
     @property
     def passed(self) -> bool:
@@ -194,6 +203,7 @@ class SpecResult:
             "evaluations": len(self.evaluations),
             "first_failure_at": self.first_failure_at,
             "failing_evaluations": self.failing_evaluations,
+            "lowest_robustness": self.lowest[1] if self.lowest else None,
             "distinct_counterexamples": len(self.failure_modes),
             "distinct_radius": self.distinct_radius,
             "failure_modes": [m.to_json() for m in self.failure_modes],
@@ -211,174 +221,6 @@ class SpecResult:
         }
 
 
-def spec_record(nodeid: str, result: SpecResult) -> dict[str, Any]:
-    """The JSON record of one spec's test, as the report and the terminal summary use it."""
-    return {"nodeid": nodeid, **result.to_json(), "summary": passed_summary(result)}
-
-
 def format_params(params: Params) -> str:
     """A Python dict literal of ``params`` that can be pasted back into code."""
     return "{" + ", ".join(f"{k!r}: {v!r}" for k, v in params.items()) + "}"
-
-
-def _format_robustness(robustness: dict[str, float]) -> str:
-    return ", ".join(f"{k}={v:.6g}" + (" (violated)" if v < 0 else "") for k, v in robustness.items())
-
-
-#: Lines explaining a counterexample's violation, and whether to keep its saddle step line.
-Explain = Callable[[Counterexample], tuple[list[str], bool]]
-
-
-def _describe(c: Counterexample, explain: Explain | None = None) -> list[str]:
-    lines, keep_saddle = explain(c) if explain is not None else ([], True)
-    saddle = (
-        f"saddle step: {c.saddle_step} of {len(c.trajectory)} steps "
-        "(first step at which the spec is violated)"
-        if c.saddle_step is not None
-        else f"saddle step: none (only the whole episode of {len(c.trajectory)} steps violates it)"
-    )
-    return [
-        f"    params = {format_params(c.params)}",
-        f"    robustness: {_format_robustness(c.robustness)}",
-        *(f"    {line}" for line in lines),
-        *([f"    {saddle}"] if keep_saddle else []),
-    ]
-
-
-def violated_predicates(result: SpecResult) -> str:
-    """The violated predicates of the shrunk (else the most severe) failure, with their values."""
-    worst = result.shrunk or result.most_severe
-    assert worst is not None
-    return ", ".join(f"{k!r} ({worst.robustness[k]:.6g})" for k in worst.violated)
-
-
-def fault_where(fault: EnvironmentFault) -> str:
-    """Which rollout met ``fault``: "rollout 25 of the search", "certification rollout 3", ..."""
-    n = fault.evaluation
-    return {
-        "search": f"rollout {n} of the search",
-        "certification": f"certification rollout {n}",
-        "shrinking": f"shrinking rollout {n}",
-        "store replay": f"stored counterexample {n}",
-    }.get(fault.phase, fault.phase)
-
-
-def failure_message(result: SpecResult) -> str:
-    """The one-line assertion message of a failed spec."""
-    if result.fault is not None:
-        return (
-            f"{result.fault} ({fault_where(result.fault)}); "
-            f"{len(result.failures)} failing rollouts of {len(result.evaluations)} before it"
-        )
-    return (
-        f"safety spec {result.spec!r} violated: {violated_predicates(result)}; "
-        f"{_failing(result)}{_in_modes(result)}"
-    )
-
-
-def _in_modes(result: SpecResult) -> str:
-    """`` in 3 failure modes``: how many modes the failing rollouts fall into."""
-    n = len(result.failure_modes)
-    return f" in {n} failure mode{'' if n == 1 else 's'}"
-
-
-def _failing(result: SpecResult) -> str:
-    """How many rollouts failed, of the search's and of certification's."""
-    text = f"{result.failing_evaluations} failing rollouts of {len(result.evaluations)}"
-    if result.certificate is not None:
-        text += f" and {result.certificate.failures} of {result.certificate.rollouts} certification rollouts"
-    return text
-
-
-def failure_notes(result: SpecResult, reproduce: str | None, explain: Explain | None = None) -> list[str]:
-    """Exception notes for a failed spec: shrunk and most severe counterexamples, counts, seed.
-    ``explain`` adds lines on how each counterexample fails (:meth:`SafetySpec.explain`)."""
-    notes: list[str] = []
-    if result.fault is not None:
-        cause = result.fault.__cause__
-        phase = "The search" if result.fault.phase == "search" else result.fault.phase.capitalize()
-        notes.append(
-            f"{phase} stopped at this environment fault: a finding about these parameters, "
-            f"kept with the {len(result.evaluations)} rollouts before it"
-            + (f" (traceback of the {type(cause).__name__} above)" if cause is not None else "")
-            + f":\n    params = {format_params(result.fault.params)}\n    seed = {result.fault.seed}"
-        )
-    if result.shrunk is not None:
-        notes.append(
-            f"Shrunk counterexample ({result.shrink_tries} shrinking rollouts):\n"
-            + "\n".join(_describe(result.shrunk, explain))
-        )
-    shrinking = [f for f in result.faults if f.phase == "shrinking"]
-    if shrinking:
-        notes.append(
-            f"{len(shrinking)} shrinking rollout(s) met an environment fault, a finding too; each "
-            "counted as not failing, so the shrunk counterexample is the best failing point seen:\n"
-            + "\n".join(
-                f"    params = {format_params(f.params)}, seed {f.seed}: {f.problem}" for f in shrinking
-            )
-        )
-    severe = result.most_severe
-    if severe is not None:
-        where = (
-            f"certification rollout {severe.certification} of {result.certificate.rollouts}"
-            if severe.certification is not None and result.certificate is not None
-            else f"rollout {severe.evaluation} of {len(result.evaluations)}"
-        )
-        notes.append(f"Most severe counterexample ({where}):\n" + "\n".join(_describe(severe, explain)))
-    first = result.first_failure_at
-    notes.append(
-        f"{_failing(result)} ({result.search} search, seed {result.seed}){_in_modes(result)}"
-        + (f"; first failure at rollout {first}" if first is not None else "")
-    )
-    notes.extend(_mode_note(result, i) for i in range(len(result.failure_modes)))
-    if result.certificate is not None:
-        notes.append(f"Certification: {result.certificate.claim()}")
-    notes.extend(fault_notes(result))
-    if reproduce:
-        notes.append(f"Reproduce: {reproduce}")
-    return notes
-
-
-def _mode_note(result: SpecResult, i: int) -> str:
-    """Failure mode ``i``: its size, predicates, representative (ready to paste) and box."""
-    mode = result.failure_modes[i]
-    c = mode.representative
-    which = "the shrunk counterexample" if c is result.shrunk else "its most severe failure"
-    return (
-        f"Failure mode {i + 1} of {len(result.failure_modes)}: {mode.count} failing rollout"
-        f"{'' if mode.count == 1 else 's'}, violating {', '.join(map(repr, mode.predicates))}; "
-        f"representative ({which}):\n"
-        f"    params = {format_params(c.params)}\n"
-        f"    robustness: {_format_robustness(c.robustness)}\n"
-        f"    its failures span lower = {format_params(mode.lower)}\n"
-        f"                      upper = {format_params(mode.upper)}"
-    )
-
-
-def fault_notes(result: SpecResult) -> list[str]:
-    """One line per rollout whose worker process died; empty when none did."""
-    return [
-        f"A worker process died during the rollout of params {format_params(f['params'])} "
-        f"(seed {f['seed']}: {f['error']}); retried once: {f.get('retried', 'no')}"
-        for f in result.worker_faults
-    ]
-
-
-def passed_summary(result: SpecResult) -> str:
-    """What a passing spec tried, and with ``--safety-certify`` what it certifies, for ``-v`` output."""
-    lowest = result.lowest
-    low = f", lowest robustness {lowest[1]:.4g} ({lowest[0]})" if lowest else ""
-    if result.certificate is not None:
-        kind = _SEARCH_WORDS.get(result.search, result.search)
-        return (
-            f"no counterexample in {len(result.evaluations)} {kind} rollouts; "
-            f"{result.certificate.claim()}; seed {result.seed}{low}"
-        )
-    kind = _SEARCH_NAMES.get(result.search, result.search)
-    return f"no violation in {len(result.evaluations)} {kind} rollouts, seed {result.seed}{low}"
-
-
-#: How the claim of a certified pass names the search's rollouts.
-_SEARCH_WORDS = {"bo": "guided", "random": "random", "hypothesis": "Hypothesis"}
-#: How a pass names the search's rollouts.
-_SEARCH_NAMES = {"bo": "BO", "random": "random", "hypothesis": "Hypothesis"}

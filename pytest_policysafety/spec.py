@@ -27,6 +27,7 @@ from .uncertainty import UncertaintyModel
 
 Robustness = dict[str, float]
 
+
 class SafetySpec:
     """A safety specification: environment, parameter box, search settings and scoring function.
 

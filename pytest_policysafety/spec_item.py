@@ -6,6 +6,7 @@ from __future__ import annotations
 import warnings
 from collections.abc import Mapping
 from concurrent.futures import Executor
+from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
 from typing import Any
@@ -14,17 +15,33 @@ import pytest
 
 from .errors import PolicyError, SpecError
 from .falsify import SafetySpecFailure, SearchInterrupted, find_counterexamples
-from .options import read_options
+from .notes import failure_message, failure_notes
+from .options import Options, flag_of, options_of
 from .policies import Policy, as_policy
 from .policy_fixture import POLICY_FIXTURE, policy_origin
 from .progress import live_progress
-from .result import SpecResult, failure_message, failure_notes, spec_record
+from .report import spec_record
+from .result import SpecResult
 from .spec import SafetySpec
-from .store import STORE_KEY, CounterexampleStore, ReplayInterrupted
+from .store import CounterexampleStore
 
 RESULT_KEY = pytest.StashKey[SpecResult]()
+
+
+@dataclass(frozen=True)
+class ItemRun:
+    """How a spec item ran, for ``--refine``: the spec, its fixture values, budget and seed."""
+
+    spec: SafetySpec
+    fixtures: dict[str, Any]
+    budget: int
+    seed: int
+
+
 #: The spec and the fixture values it ran with, for ``--refine``.
-RUN_KEY = pytest.StashKey[tuple]()
+RUN_KEY = pytest.StashKey[ItemRun]()
+#: The report's ``store`` section of a spec, or None when the store is off.
+STORE_KEY = pytest.StashKey[dict | None]()
 #: The PNG plot of a failing spec under ``--safety-artifacts``, for pytest-html.
 PLOT_KEY = pytest.StashKey[Path]()
 #: ``<file>::safety_policy`` when the spec's policy came from a fixture override, else None.
@@ -38,62 +55,54 @@ def run_spec_item(
     fixtures: Mapping[str, Any],
     executor: Executor | None = None,
 ) -> None:
-    """The body of a ``@safety_spec`` test: replay the stored counterexamples, else search; keep
-    the result on the item, fail with notes.
+    """The body of a ``@safety_spec`` test: falsify the spec (the store's entries replayed first),
+    keep the result on the item, fail with notes.
 
     Ctrl-C (or SIGTERM, which the plugin turns into it) at any phase keeps what was found: the
     store gets the counterexamples, the report the record (``interrupted``), then the interrupt
     goes on to stop the session.
     """
     __tracebackhide__ = True
-    options = read_options(request.config)
+    options = options_of(request.config)
     origin = policy_origin(request.node)
     request.node.stash[ORIGIN_KEY] = origin
     try:
         policy = as_policy(policy, origin or POLICY_FIXTURE)
     except PolicyError as exc:
         raise exc.with_traceback(None) from None
-    # the store's provenance: the --policy file, or the fixture (the file never ran)
-    policy_id = options.policy if origin is None else {"fixture": origin}
     budget = options.budget if options.budget is not None else spec.budget
     seed = options.seed if options.seed is not None else spec.seed
-    store = known = None
+    store = None
     if options.store is not None:
-        store = CounterexampleStore(options.store, request.node.nodeid, request.config.invocation_params.dir)
+        store = CounterexampleStore(
+            options.store,
+            request.node.nodeid,
+            request.config.invocation_params.dir,
+            # the store's provenance: the --policy file, or the fixture (the file never ran)
+            policy=options.policy if origin is None else {"fixture": origin},
+        )
     try:
-        try:
-            if store is not None:
-                known = store.replay(spec, policy, fixtures, timeout=options.rollout_timeout)
-            if known is not None and known.findings:
-                result = known.as_result(
-                    spec, search=options.search, seed=seed, budget=budget, fixtures=fixtures
-                )
-            else:
-                with live_progress(request.config, request.node.nodeid) as progress:
-                    result = find_counterexamples(
-                        spec,
-                        policy,
-                        budget=budget,
-                        seed=seed,
-                        search=options.search,
-                        fixtures=fixtures,
-                        workers=options.workers,
-                        executor=executor,
-                        progress=progress,
-                        certify=options.certify,
-                        confidence=options.confidence,
-                        rollout_timeout=options.rollout_timeout,
-                    )
-        except ReplayInterrupted as interrupt:
-            known = interrupt.known
-            partial = known.as_result(spec, search=options.search, seed=seed, budget=budget, fixtures=None)
-            raise SearchInterrupted(partial, interrupt.reason) from None
-    except SearchInterrupted as interrupt:  # keep what was found, then let pytest stop
-        if store is not None and known is not None:
-            store.record(known, interrupt.result, spec, policy_id)
+        with live_progress(request.config, request.node.nodeid) as progress:
+            result = find_counterexamples(
+                spec,
+                policy,
+                budget=budget,
+                seed=seed,
+                search=options.search,
+                fixtures=fixtures,
+                workers=options.workers,
+                executor=executor,
+                progress=progress,
+                certify=options.certify,
+                confidence=options.confidence,
+                rollout_timeout=options.rollout_timeout,
+                store=store,
+            )
+    except SearchInterrupted as interrupt:  # keep what was found (the store has it), then let pytest stop
         reporter = request.config.pluginmanager.getplugin("policysafety-reporter")
         if reporter is not None:
             record = spec_record(request.node.nodeid, interrupt.result)
+            known = interrupt.result.known
             record["store"] = known.summary() if known is not None else None
             reporter.add(record)
         raise
@@ -102,11 +111,9 @@ def run_spec_item(
     except Exception as exc:  # an error of the spec: its traceback from the user's code on
         raise exc.with_traceback(_from_user_code(exc.__traceback__, spec)) from exc.__cause__
     result.spec = request.node.name  # messages name the test with its parametrize id: test_x[150]
-    if store is not None:
-        store.record(known, result, spec, policy_id)
-    request.node.stash[STORE_KEY] = known.summary() if known is not None else None
+    request.node.stash[STORE_KEY] = result.known.summary() if result.known is not None else None
     request.node.stash[RESULT_KEY] = result
-    request.node.stash[RUN_KEY] = (spec, dict(fixtures), budget, seed)
+    request.node.stash[RUN_KEY] = ItemRun(spec, dict(fixtures), budget, seed)
     artifacts = None
     if options.artifacts is not None:
         from .artifacts import ArtifactWarning, write_spec_artifacts
@@ -119,35 +126,38 @@ def run_spec_item(
         if artifacts.plot is not None:
             request.node.stash[PLOT_KEY] = artifacts.plot
     if result.passed:
-        if known is not None:
-            known.warn()
+        if result.known is not None:
+            result.known.warn()
         return
-    invocation_dir = request.config.invocation_params.dir
-    policy_arg = options.policy
-    if policy_arg and Path(policy_arg).is_relative_to(invocation_dir):
-        policy_arg = str(Path(policy_arg).relative_to(invocation_dir))
-    parts = ["pytest", *([f"--policy={policy_arg}"] if origin is None else []), f"--safety-seed={seed}"]
-    if options.search != "bo":
-        parts.append(f"--safety-search={options.search}")
-    if options.budget is not None:
-        parts.append(f"--safety-budget={options.budget}")
-    if result.certificate is not None:
-        parts.append(f"--safety-certify={options.certify:g}")
-        if options.confidence != 0.95:
-            parts.append(f"--safety-confidence={options.confidence:g}")
-    parts.append(f"'{request.node.nodeid}'")
-    if known is not None and known.findings:
-        error = SafetySpecFailure(known.failure_message(result), result)
-        notes = known.failure_notes(result, " ".join(parts))
-    else:
-        error = SafetySpecFailure(failure_message(result), result)
-        explain = lambda c: spec.explain(c.trajectory, c.robustness, fixtures)  # noqa: E731
-        notes = failure_notes(result, " ".join(parts), explain) + (known.notes() if known is not None else [])
-    for note in notes:
+    error = SafetySpecFailure(failure_message(result), result)
+    explain = lambda c: spec.explain(c.trajectory, c.robustness, fixtures)  # noqa: E731
+    for note in failure_notes(result, reproduce_command(request, options, seed, result, origin), explain):
         error.add_note(note)
     if artifacts is not None and artifacts.files:
         error.add_note(artifacts.note())
     raise error from _environment_cause(result)
+
+
+def reproduce_command(
+    request: Any, options: Options, seed: int, result: SpecResult, origin: str | None
+) -> str:
+    """The command that re-runs this spec item as it ran: the options that changed its search
+    (named by the options table), the seed, the node id."""
+    invocation_dir = request.config.invocation_params.dir
+    policy_arg = options.policy
+    if policy_arg and Path(policy_arg).is_relative_to(invocation_dir):
+        policy_arg = str(Path(policy_arg).relative_to(invocation_dir))
+    given = {"policy": policy_arg if origin is None else None, "seed": seed}
+    if options.search != "bo":
+        given["search"] = options.search
+    if options.budget is not None:
+        given["budget"] = options.budget
+    if result.certificate is not None:
+        given["certify"] = f"{options.certify:g}"
+        if options.confidence != 0.95:
+            given["confidence"] = f"{options.confidence:g}"
+    parts = ["pytest", *(f"{flag_of(name)}={value}" for name, value in given.items() if value is not None)]
+    return " ".join([*parts, f"'{request.node.nodeid}'"])
 
 
 def _environment_cause(result: SpecResult) -> BaseException | None:

@@ -26,8 +26,8 @@ from pytest_policysafety import (
     safety_spec,
     truncated_normal,
 )
-from pytest_policysafety.report import spec_figures
-from pytest_policysafety.result import failure_message, failure_notes, passed_summary, spec_record
+from pytest_policysafety.notes import failure_message, failure_notes, passed_summary
+from pytest_policysafety.report import spec_figures, spec_record
 from pytest_policysafety.space import ParameterSpace
 
 LOW, HIGH = 0.05, 0.15

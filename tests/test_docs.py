@@ -5,15 +5,11 @@ from pathlib import Path
 
 import pytest
 
-from pytest_policysafety.plugin import _FLAGS, _OPTIONS
+from pytest_policysafety.options import OPTIONS as TABLE
 
 ROOT = Path(__file__).resolve().parent.parent
 DOCS = sorted((ROOT / "docs").glob("*.md")) + [ROOT / "README.md"]
-OPTIONS = (
-    {flag: ini for flag, ini, *_ in _OPTIONS}
-    | {flag: ini for flag, ini, _ in _FLAGS}
-    | {"--refine": "refine"}
-)
+OPTIONS = {option.flag: option.ini for option in TABLE}
 MENTION = re.compile(r"(?<![\w-])--(?:policy|safety|refine)[\w-]*")
 
 

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from pytest_policysafety import find_counterexamples, safety_spec
-from pytest_policysafety.store import CounterexampleStore, KnownCounterexamples, dumps, spec_file
+from pytest_policysafety.known import KnownCounterexamples
+from pytest_policysafety.store import CounterexampleStore, dumps, spec_file
 
 HEAVY = {
     "masspole": (0.05, 0.25),
@@ -239,10 +240,10 @@ def _record_many(store, nodeid, policy_path, first_seed, runs):
     from pytest_policysafety import load_policy
 
     spec, policy = never_safe.safety_spec, load_policy(policy_path)
-    target = CounterexampleStore(store, nodeid)
+    target = CounterexampleStore(store, nodeid, policy=str(policy_path))
     for episode_seed in range(first_seed, first_seed + runs):
         result = find_counterexamples(spec, policy, search="random", seed=0, episode_seed=episode_seed)
-        target.record(KnownCounterexamples(target.path, str(target.path)), result, spec, str(policy_path))
+        target.record(KnownCounterexamples(target.path, str(target.path)), result, spec)
 
 
 def test_concurrent_writers_lose_no_entry(tmp_path, cartpole_policy_path):
@@ -267,7 +268,7 @@ def test_an_interrupted_write_leaves_the_previous_file_whole(
     tmp_path, cartpole_policy, cartpole_policy_path, monkeypatch
 ):
     spec = never_safe.safety_spec
-    target = CounterexampleStore(tmp_path, "t.py::never_safe")
+    target = CounterexampleStore(tmp_path, "t.py::never_safe", policy=str(cartpole_policy_path))
     for episode_seed, interrupt in ((1, False), (2, True)):
         result = find_counterexamples(
             spec, cartpole_policy, search="random", seed=0, episode_seed=episode_seed
@@ -280,9 +281,9 @@ def test_an_interrupted_write_leaves_the_previous_file_whole(
 
             monkeypatch.setattr(os, "fsync", interrupted)
             with pytest.raises(KeyboardInterrupt):
-                target.record(KnownCounterexamples(target.path, ""), result, spec, str(cartpole_policy_path))
+                target.record(KnownCounterexamples(target.path, ""), result, spec)
         else:
-            target.record(KnownCounterexamples(target.path, ""), result, spec, str(cartpole_policy_path))
+            target.record(KnownCounterexamples(target.path, ""), result, spec)
     assert target.path.read_bytes() == before
     assert {e["episode_seed"] for e in stored(target.path)} == {1}
     assert [p.name for p in Path(target.path.parent).iterdir()] == [target.path.name]

@@ -29,16 +29,20 @@ def refine_session(session: pytest.Session, options: Options) -> dict[str, Any] 
     runs = []
     for item in session.items:
         if RESULT_KEY in item.stash:
-            spec, fixtures, budget, seed = item.stash[RUN_KEY]
-            runs.append(SpecRun(item.nodeid, spec, item.stash[RESULT_KEY], fixtures, budget, seed))
+            run = item.stash[RUN_KEY]
+            runs.append(
+                SpecRun(item.nodeid, run.spec, item.stash[RESULT_KEY], run.fixtures, run.budget, run.seed)
+            )
     if not runs or options.policy is None:
         return None
+    asked = options.refine
+    assert asked is not None  # refine_session runs under --refine
     settings = RefineSettings(
-        subpolicy_steps=options.refine_steps,
-        beta=options.refine_beta,
-        clip=options.refine_clip,
-        learning_rate=options.refine_lr,
-        epochs=options.refine_epochs,
+        subpolicy_steps=asked.steps,
+        beta=asked.beta,
+        clip=asked.clip,
+        learning_rate=asked.lr,
+        epochs=asked.epochs,
         workers=options.workers,
         rollout_timeout=options.rollout_timeout,
     )
@@ -73,8 +77,8 @@ def refine_session(session: pytest.Session, options: Options) -> dict[str, Any] 
             f"{options.policy} is read as {policy.format}"
         )
         return section
-    outcome = refine_until_safe(policy, runs, settings, options.refine_iterations)
-    out = Path(options.refine_out) if options.refine_out else default_output(options.policy)
+    outcome = refine_until_safe(policy, runs, settings, asked.iterations)
+    out = Path(asked.out) if asked.out else default_output(options.policy)
     save(outcome.policy, options.policy, out)
     failing = outcome.failing
     section.update(
