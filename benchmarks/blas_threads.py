@@ -8,7 +8,7 @@ autogroup), as another job or another agent on the machine would be.
 
     python benchmarks/blas_threads.py cartpole --repeats 1
 
-Writes ``benchmarks/results/blas_threads.json`` and prints a Markdown table: the median wall time
+Writes ``benchmarks/results/blas_threads/summary.json`` and prints a Markdown table: the median wall time
 of each condition and whether the robustness values of every rollout equal the single-threaded
 run's.
 """
@@ -24,7 +24,7 @@ import statistics
 import time
 from datetime import date
 
-from examples import ROOT, example_policy_path, example_specs
+from examples import example_policy_path, example_specs, result_path
 from threadpoolctl import threadpool_info
 
 import pytest_policysafety.falsify as falsify
@@ -105,7 +105,7 @@ def main() -> None:
                 "default_blas_threads": threads,
                 "results": rows,
             }
-            path = ROOT / "benchmarks" / "results" / "blas_threads.json"
+            path = result_path(__file__, "summary.json")
             path.write_text(json.dumps(out, indent=1) + "\n")
     print("| spec | other process | one BLAS thread s | default BLAS threads s | ratio | same results |")
     print("|---|---|---|---|---|---|")

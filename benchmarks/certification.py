@@ -22,7 +22,7 @@ seconds. For a spec the search fails, the bound that 299 uniform rollouts reach 
 
     python benchmarks/certification.py maps docs/images
 
-Writes ``benchmarks/results/certification_{coverage,examples}.json`` and prints Markdown tables.
+Writes ``benchmarks/results/certification/{coverage,examples}.json`` and prints Markdown tables.
 """
 
 from __future__ import annotations
@@ -36,7 +36,7 @@ from datetime import date
 from pathlib import Path
 
 import scipy.stats
-from examples import example_policy_path, example_specs
+from examples import example_policy_path, example_specs, result_path
 
 from pytest_policysafety import (
     UncertaintyModel,
@@ -150,7 +150,7 @@ def coverage(args: argparse.Namespace) -> None:
         "confidence": CONFIDENCE,
         "certification_rollouts": n,
     }
-    (RESULTS / "certification_coverage.json").write_text(with_rows(out, [compact(row) for row in rows]))
+    result_path(__file__, "coverage.json").write_text(with_rows(out, [compact(row) for row in rows]))
     print(
         "| planted rate p | model | certified | refused by the search | refused by certification "
         "| wrong certificates | bound covers p | P(certify) if the search is clean |"
@@ -237,10 +237,8 @@ def examples(args: argparse.Namespace) -> None:
         "confidence": CONFIDENCE,
         "specs": records,
     }
-    name = (
-        "certification_examples.json" if len(args.envs) > 1 else f"certification_examples_{args.envs[0]}.json"
-    )
-    (RESULTS / name).write_text(json.dumps(out, indent=1) + "\n")
+    name = "examples.json" if len(args.envs) > 1 else f"examples_{args.envs[0]}.json"
+    result_path(__file__, name).write_text(json.dumps(out, indent=1) + "\n")
     print(
         "| spec | search | outcome | certificate (1% at 95%) | certification rollouts "
         "| certification s | search s |"

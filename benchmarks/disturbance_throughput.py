@@ -15,7 +15,7 @@ wall time.
 
     python benchmarks/disturbance_throughput.py --steps 20000 --repeats 7 --baseline /tmp/base
 
-Writes ``benchmarks/results/disturbance_throughput.json`` and prints a Markdown table.
+Writes ``benchmarks/results/disturbance_throughput/summary.json`` and prints a Markdown table.
 """
 
 from __future__ import annotations
@@ -29,6 +29,8 @@ import sys
 import time
 from datetime import date
 from pathlib import Path
+
+from examples import result_path
 
 ROOT = Path(__file__).resolve().parent.parent
 POLICY = ROOT / "example_project" / "policies" / "cartpole.zip"
@@ -105,7 +107,7 @@ def main() -> None:
         "median_steps_per_cpu_s": medians,
         "all_steps_per_cpu_s": rates,
     }
-    path = ROOT / "benchmarks" / "results" / "disturbance_throughput.json"
+    path = result_path(__file__, "summary.json")
     path.write_text(json.dumps(out, indent=1) + "\n")
     print("| configuration | steps per CPU s (median) | vs plain |")
     print("|---|---|---|")

@@ -1,12 +1,45 @@
-"""The example project's specs and policies, for the benchmarks."""
+"""What the benchmarks share: the example project's specs and policies, and where results go.
+
+Results: ``benchmarks/results/<script>/<run>.json``, one committed summary per run; raw rows
+(per point, per failure) as ``.json.gz`` beside it (:func:`save_json` compresses by suffix).
+"""
 
 from __future__ import annotations
 
+import gzip
 import importlib.util
+import json
 from pathlib import Path
 from types import ModuleType
+from typing import Any
 
 ROOT = Path(__file__).resolve().parent.parent
+RESULTS = ROOT / "benchmarks" / "results"
+
+
+def result_path(script: str, name: str) -> Path:
+    """``benchmarks/results/<script>/<name>`` (the folder made if missing); ``script``: the
+    benchmark's file stem, or its ``__file__``."""
+    folder = RESULTS / Path(script).stem
+    folder.mkdir(parents=True, exist_ok=True)
+    return folder / name
+
+
+def save_json(path: Path, data: Any) -> Path:
+    """Write ``data`` as indented JSON; gzip-compressed (reproducibly: no timestamp) when
+    ``path`` ends in ``.gz``."""
+    text = json.dumps(data, indent=1) + "\n"
+    if path.suffix == ".gz":
+        path.write_bytes(gzip.compress(text.encode(), mtime=0))
+    else:
+        path.write_text(text)
+    return path
+
+
+def load_json(path: Path) -> Any:
+    """Read what :func:`save_json` wrote."""
+    raw = path.read_bytes()
+    return json.loads(gzip.decompress(raw) if path.suffix == ".gz" else raw)
 
 
 def example_module(env: str) -> ModuleType:

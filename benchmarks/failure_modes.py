@@ -15,12 +15,12 @@ at least one failure), and the failure modes the library reports (``pytest_polic
 ``null`` for code without it).
 
     python benchmarks/failure_modes.py --problems three-balls-6d --seeds 0 1 2 3 4 \
-        --out failure_modes_three_balls.json
+        --out three_balls.json
     python benchmarks/failure_modes.py --problems one-ball-4d --seeds 0 1 2 3 4 5 6 7 8 9 \
-        --out failure_modes_one_ball.json
+        --out one_ball.json
 
 BO (batches of 4) and random search (one point at a time), interleaved per seed. Writes
-``benchmarks/results/failure_modes.json`` (``--out``) and prints a Markdown table.
+``benchmarks/results/failure_modes/<--out>`` (default ``summary.json``) and prints a Markdown table.
 """
 
 from __future__ import annotations
@@ -36,6 +36,7 @@ from datetime import date
 from pathlib import Path
 
 import numpy as np
+from examples import result_path
 from threadpoolctl import threadpool_limits
 
 from pytest_policysafety.falsify import SEARCHES
@@ -139,7 +140,9 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, nargs="+", default=list(range(10)))
     parser.add_argument("--problems", nargs="+", default=["one-ball-4d", "three-balls-6d"])
     parser.add_argument("--searches", nargs="+", default=["bo", "random"])
-    parser.add_argument("--out", default="failure_modes.json", help="file name in benchmarks/results")
+    parser.add_argument(
+        "--out", default="summary.json", help="file name in benchmarks/results/failure_modes/"
+    )
     args = parser.parse_args()
     threadpool_limits(limits=1, user_api="blas")  # as find_counterexamples runs the search
     results = {}
@@ -183,7 +186,7 @@ def main() -> None:
         + f" --out {args.out}",
         "problems": results,
     }
-    (ROOT / "benchmarks" / "results" / args.out).write_text(json.dumps(out, indent=1) + "\n")
+    result_path(__file__, args.out).write_text(json.dumps(out, indent=1) + "\n")
 
 
 if __name__ == "__main__":

@@ -10,7 +10,7 @@ own, to compare with the time of one step.
 
     python benchmarks/fault_checks.py --rollouts 200 --repeats 7
 
-Writes ``benchmarks/results/fault_checks.json`` and prints the medians.
+Writes ``benchmarks/results/fault_checks/summary.json`` and prints the medians.
 """
 
 from __future__ import annotations
@@ -24,6 +24,7 @@ from datetime import date
 from pathlib import Path
 
 import numpy as np
+from examples import result_path
 
 from pytest_policysafety import load_policy
 from pytest_policysafety.rollout import Simulator
@@ -83,8 +84,7 @@ def main() -> None:
         "deadline_check_us": round(deadline_check_us, 3),
         "deadline_check_share_of_a_step": round(deadline_check_us / step_us, 5),
     }
-    out = ROOT / "benchmarks" / "results" / "fault_checks.json"
-    out.parent.mkdir(parents=True, exist_ok=True)
+    out = result_path(__file__, "summary.json")
     out.write_text(json.dumps(result, indent=1) + "\n")
     for key, value in result.items():
         print(f"{key}: {value}")

@@ -14,19 +14,18 @@ exact dynamics (torch) and re-run in the real environment; the better of the two
 
 Reported: over a grid of starts in the spec's box (theta, theta_dot, max_speed), the best return
 found and where it stays at or below -300; for every failing parameter point that
-``benchmarks/table2.py`` recorded (``table2_failures.json``), the best return found from it; and
+``benchmarks/table2.py`` recorded (``table2/summary_failures.json.gz``), the best return found from it; and
 for each failure of the shipped policy, the last step of its trajectory from which the optimal
 controller could still meet the spec, against its saddle step (where refinement's pi_c starts).
 
     python benchmarks/pendulum_bound.py
 
-Writes ``benchmarks/results/pendulum_bound.json``.
+Writes ``benchmarks/results/pendulum_bound/summary.json.gz`` (its rows are per start point).
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 import time
@@ -34,14 +33,13 @@ from datetime import date
 
 import numpy as np
 import torch
-from examples import ROOT, example_policy_path
+from examples import example_policy_path, load_json, result_path, save_json
 from refinement import load_spec
 
 from pytest_policysafety import find_counterexamples, load_policy
 from pytest_policysafety.refine.algorithm import RefineSettings
 
 DT, G, L, M, MAX_TORQUE, STEPS = 0.05, 10.0, 1.0, 1.0, 2.0, 200
-RESULTS = ROOT / "benchmarks" / "results"
 
 
 def wrap(theta: np.ndarray) -> np.ndarray:
@@ -253,8 +251,8 @@ def main() -> None:
                 f"rollouts {time.perf_counter() - started:.0f} s",
                 flush=True,
             )
-    path = RESULTS / "table2_failures.json"
-    recorded = json.loads(path.read_text()).get("pendulum", []) if path.exists() else []
+    path = result_path("table2", "summary_failures.json.gz")
+    recorded = load_json(path).get("pendulum", []) if path.exists() else []
     points = list(
         {
             (p["theta"], p["theta_dot"], p["max_speed"]): p for r in recorded for p in r["failing_params"]
@@ -286,7 +284,7 @@ def main() -> None:
         f"recoverable inside the {window}-step pre-saddle window: {len(in_window)}",
         flush=True,
     )
-    (RESULTS / "pendulum_bound.json").write_text(json.dumps(out, indent=1) + "\n")
+    save_json(result_path(__file__, "summary.json.gz"), out)
 
 
 if __name__ == "__main__":

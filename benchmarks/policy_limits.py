@@ -7,7 +7,7 @@ compare a branch with the checks against one without them).
 
     python benchmarks/policy_limits.py --mib 1536 --python .venv/bin/python /work/main/.venv/bin/python
 
-Writes ``benchmarks/results/policy_limits.json`` and prints one line per interpreter.
+Writes ``benchmarks/results/policy_limits/summary.json`` and prints one line per interpreter.
 """
 
 from __future__ import annotations
@@ -21,6 +21,8 @@ import tempfile
 import zipfile
 from datetime import date
 from pathlib import Path
+
+from examples import result_path
 
 ROOT = Path(__file__).resolve().parent.parent
 CHILD = """
@@ -86,7 +88,7 @@ def main() -> None:
             rows.append(row)
             print(f"{package}: {float(seconds):.2f} s, peak RSS {float(rss):.0f} MiB: {outcome[:120]}")
     result = {"date": str(date.today()), "member_mib": args.mib, "file_bytes": size, "rows": rows}
-    out = ROOT / "benchmarks" / "results" / "policy_limits.json"
+    out = result_path(__file__, "summary.json")
     out.write_text(json.dumps(result, indent=1) + "\n")
 
 

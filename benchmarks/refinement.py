@@ -8,7 +8,7 @@ draws terrain or wind the comparison is like for like.
 
     python benchmarks/refinement.py cartpole pendulum --init old fresh --steps 20000 --iterations 3
 
-Writes ``benchmarks/results/refinement.json`` and prints a Markdown table.
+Writes ``benchmarks/results/refinement/<--out>`` (default ``summary.json``) and prints a Markdown table.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ import argparse
 import json
 from datetime import date
 
-from examples import ROOT, example_module, example_policy_path
+from examples import example_module, example_policy_path, result_path
 
 from pytest_policysafety import find_counterexamples, load_policy
 from pytest_policysafety.refine.algorithm import (
@@ -81,7 +81,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=20_000)
     parser.add_argument("--beta", type=float, default=10.0)
     parser.add_argument("--iterations", type=int, default=3)
-    parser.add_argument("--out", default="refinement.json")
+    parser.add_argument("--out", default="summary.json", help="file name in benchmarks/results/refinement/")
     args = parser.parse_args()
     rows = []
     for env in args.envs:
@@ -95,7 +95,7 @@ def main() -> None:
         "recheck_seeds": RECHECK_SEEDS,
         "results": rows,
     }
-    (ROOT / "benchmarks" / "results" / args.out).write_text(json.dumps(out, indent=1) + "\n")
+    result_path(__file__, args.out).write_text(json.dumps(out, indent=1) + "\n")
     print(
         "| spec | pi_c init | failing before (distinct) | re-check failing per iteration "
         "| best policy failing, 2 more fresh seeds | reward before -> after | D_v | pi_c steps per iteration "

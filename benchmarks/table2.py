@@ -23,10 +23,10 @@ against it (how many still fail), and its mean return over 20 nominal episodes.
 
     python benchmarks/table2.py cartpole --train-seeds 0 1 2 --epochs 10 3
     python benchmarks/table2.py pendulum --train-seeds 0 1 2
-    python benchmarks/table2.py cartpole --rows plain --train-seeds 0 1 2 --out table2_plain.json
+    python benchmarks/table2.py cartpole --rows plain --train-seeds 0 1 2 --out plain.json
 
-Writes (merges per environment into) ``benchmarks/results/<--out>`` (default ``table2.json``),
-the failing parameters of every check search into ``<stem>_failures.json``, and prints a
+Writes (merges per environment into) ``benchmarks/results/table2/<--out>`` (default ``summary.json``),
+the failing parameters of every check search into ``<stem>_failures.json.gz``, and prints a
 Markdown table.
 """
 
@@ -48,7 +48,7 @@ from typing import Any
 
 import numpy as np
 import torch
-from examples import ROOT, example_policy_path
+from examples import ROOT, example_policy_path, load_json, result_path, save_json
 from refinement import load_spec
 from stable_baselines3 import PPO
 from stable_baselines3.common.env_util import make_vec_env
@@ -65,7 +65,6 @@ from pytest_policysafety.refine.algorithm import (
 )
 from pytest_policysafety.refine.subpolicy import Start, StartsBeforeSaddle, train_subpolicy
 
-RESULTS = ROOT / "benchmarks" / "results"
 NOMINAL_SEED = 100_000  # reset seeds of the nominal starts: NOMINAL_SEED + i
 NOMINAL_STARTS = 10_000
 
@@ -371,8 +370,8 @@ def save(files: tuple, env: str, command: str, started: float, entry: dict, comp
         "wall_s": time.perf_counter() - started,
         "complete": complete,
     }
-    results.write_text(json.dumps(out, indent=1) + "\n")
-    failures_path.write_text(json.dumps(failures) + "\n")
+    save_json(results, out)
+    save_json(failures_path, failures)
 
 
 def main() -> None:
@@ -388,7 +387,7 @@ def main() -> None:
     parser.add_argument("--beta", type=float, default=RefineSettings.beta)
     parser.add_argument("--iterations", type=int, default=3)
     parser.add_argument("--epochs", type=int, nargs="*", default=[], help="extra D rows with these epochs")
-    parser.add_argument("--out", default="table2.json", help="results file in benchmarks/results/")
+    parser.add_argument("--out", default="summary.json", help="results file in benchmarks/results/table2/")
     args = parser.parse_args()
     command = "python benchmarks/table2.py " + " ".join(
         [
@@ -404,10 +403,10 @@ def main() -> None:
             f"--out {args.out}",
         ]
     )
-    results = RESULTS / args.out
-    failures_path = results.with_name(results.stem + "_failures.json")  # failing parameters per search
-    out = json.loads(results.read_text()) if results.exists() else {}
-    failures = json.loads(failures_path.read_text()) if failures_path.exists() else {}
+    results = result_path(__file__, args.out)
+    failures_path = results.with_name(results.stem + "_failures.json.gz")  # failing parameters per search
+    out = load_json(results) if results.exists() else {}
+    failures = load_json(failures_path) if failures_path.exists() else {}
     for env in args.envs:
         started = time.perf_counter()
         files = (results, failures_path, out, failures)

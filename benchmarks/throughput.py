@@ -6,7 +6,7 @@ same loop the falsifier runs (parameters applied on reset, trajectory recorded).
 
     python benchmarks/throughput.py --steps 20000
 
-Writes ``benchmarks/results/throughput.json`` and prints a Markdown table. Each figure is the
+Writes ``benchmarks/results/throughput/summary.json`` and prints a Markdown table. Each figure is the
 median of ``--repeats`` runs, raw and ours interleaved.
 """
 
@@ -21,6 +21,7 @@ from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
+from examples import result_path
 
 from pytest_policysafety import load_policy
 from pytest_policysafety.adapters import adapter_for
@@ -85,7 +86,7 @@ def main() -> None:
         "command": f"python benchmarks/throughput.py --steps {args.steps}",
         "results": rows,
     }
-    (ROOT / "benchmarks" / "results" / "throughput.json").write_text(json.dumps(out, indent=1) + "\n")
+    result_path(__file__, "summary.json").write_text(json.dumps(out, indent=1) + "\n")
     print("| environment | raw steps/s (random actions) | rollout steps/s (policy) | ratio |")
     print("|---|---|---|---|")
     for r in rows.values():

@@ -6,7 +6,7 @@ over one worker, and a check that every worker count found the same counterexamp
 
     python benchmarks/workers.py cartpole lunarlander bipedalwalker --workers 1 2 --repeats 3
 
-Writes ``benchmarks/results/workers.json`` and prints a Markdown table.
+Writes ``benchmarks/results/workers/summary.json`` and prints a Markdown table.
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ import statistics
 import time
 from datetime import date
 
-from examples import ROOT, example_policy_path, example_specs
+from examples import example_policy_path, example_specs, result_path
 
 from pytest_policysafety import find_counterexamples, load_policy
 
@@ -63,7 +63,7 @@ def main() -> None:
             "speedup": {str(w): base / statistics.median(times[w]) for w in args.workers},
         }
         print(env, rows[env]["median_s"], rows[env]["speedup"], "same" if same else "DIFFERENT", flush=True)
-    out = ROOT / "benchmarks" / "results" / "workers.json"
+    out = result_path(__file__, "summary.json")
     payload = {
         "date": date.today().isoformat(),
         "command": "python benchmarks/workers.py " + " ".join(args.envs),
