@@ -16,8 +16,8 @@ from __future__ import annotations
 import importlib
 from typing import TYPE_CHECKING, Any
 
-# Imported on first use, so that loading the pytest plugin does not import gymnasium,
-# scikit-learn or torch in sessions that run no safety spec.
+# Imported on first use, so that loading the pytest plugin does not import gymnasium, SciPy or
+# torch in sessions that run no safety spec.
 _EXPORTS = {
     "always": "logic",
     "and_": "logic",

@@ -33,8 +33,8 @@ from .spec import SafetySpec
 from .trajectory import Trajectory
 from .uncertainty import UncertaintyModel
 
-#: Rollouts: points (n, dim) of the box -> one robustness mapping per point, in order.
-Rollouts = Callable[[np.ndarray], Sequence[Mapping[str, float]]]
+#: Scores rollouts: points (n, dim) of the box -> one robustness mapping per point, in order.
+ScoreRollouts = Callable[[np.ndarray], Sequence[Mapping[str, float]]]
 
 
 def failure_rate_bound(failures: int, rollouts: int, confidence: float) -> float:
@@ -118,7 +118,7 @@ class Certificate:
 
 
 def certify(
-    rollouts: Rollouts, model: UncertaintyModel, rate: float, confidence: float, seed: int
+    rollouts: ScoreRollouts, model: UncertaintyModel, rate: float, confidence: float, seed: int
 ) -> Certificate:
     """Certify that the failure rate under ``model`` is below ``rate`` at ``confidence``.
 

@@ -78,6 +78,7 @@ def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo) -> Any:
         result = item.stash.get(RESULT_KEY, None)
         if result is not None:
             from .notes import store_summary
+            from .policy_fixture import provenance
             from .report import spec_record
             from .spec_item import ORIGIN_KEY, STORE_KEY
 
@@ -85,8 +86,7 @@ def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo) -> Any:
             record = spec_record(item.nodeid, result)
             record["summary"] += store_summary(store)
             record["store"] = store
-            origin = item.stash.get(ORIGIN_KEY, None)
-            record["policy"] = {"fixture": origin} if origin is not None else None  # None: --policy
+            record["policy"] = provenance(item.stash.get(ORIGIN_KEY, None))  # None: --policy
             report.policysafety = record  # travels to the xdist controller with the report
         plot = item.stash.get(PLOT_KEY, None)
         if plot is not None and item.config.getoption("htmlpath", None):  # pytest-html writes a report

@@ -92,3 +92,9 @@ def check_policy_given(config: pytest.Config, items: Sequence[pytest.Item]) -> N
         f"{what}: {specs} ({needing[0]}{more}); pass --policy=PATH, set safety_policy in the ini "
         "file, or override the safety_policy fixture"
     )
+
+
+def provenance(origin: str | None) -> dict[str, str] | None:
+    """How the store and the JSON report name a spec's policy: ``{"fixture": origin}`` for a
+    fixture override (``origin``: ``<file>::safety_policy``), None for the ``--policy`` file."""
+    return {"fixture": origin} if origin is not None else None

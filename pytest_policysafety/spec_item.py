@@ -18,7 +18,7 @@ from .falsify import SafetySpecFailure, SearchInterrupted, find_counterexamples
 from .notes import failure_message, failure_notes
 from .options import Options, flag_of, options_of
 from .policies import Policy, as_policy
-from .policy_fixture import POLICY_FIXTURE, policy_origin
+from .policy_fixture import POLICY_FIXTURE, policy_origin, provenance
 from .progress import live_progress
 from .report import spec_record
 from .result import SpecResult
@@ -79,7 +79,7 @@ def run_spec_item(
             request.node.nodeid,
             request.config.invocation_params.dir,
             # the store's provenance: the --policy file, or the fixture (the file never ran)
-            policy=options.policy if origin is None else {"fixture": origin},
+            policy=provenance(origin) or options.policy,
         )
     try:
         with live_progress(request.config, request.node.nodeid) as progress:

@@ -134,7 +134,7 @@ def test_every_distinct_counterexample_is_written_and_a_passing_spec_gets_only_i
 def test_the_plot_is_a_png_and_the_gif_has_a_frame_per_kept_step(session):
     from PIL import Image
 
-    from pytest_policysafety.artifacts import gif_steps
+    from pytest_policysafety.gif import gif_steps
 
     root, _, report = session
     folder = root / "artifacts" / HEAVY_FOLDER
@@ -153,7 +153,7 @@ def test_the_plot_is_a_png_and_the_gif_has_a_frame_per_kept_step(session):
 
 
 def test_gif_frames_subsample_long_episodes_and_keep_the_last_step():
-    from pytest_policysafety.artifacts import MAX_GIF_FRAMES, gif_steps
+    from pytest_policysafety.gif import MAX_GIF_FRAMES, gif_steps
 
     assert gif_steps(60) == list(range(61))
     for steps in (MAX_GIF_FRAMES, 499, 500, 1600):

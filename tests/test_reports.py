@@ -98,7 +98,7 @@ def test_predicates_of_different_scales_get_panels_of_their_own():
 def test_the_gif_status_bar_wraps_to_the_frame_width_and_shows_every_predicate():
     from PIL import ImageFont
 
-    from pytest_policysafety.artifacts import caption_lines
+    from pytest_policysafety.gif import caption_lines
 
     font = ImageFont.load_default(size=15)
     series = {name: np.array([0.5, -0.25]) for name in ("upright", "on_track", "momentum", "return", "speed")}
