@@ -99,7 +99,8 @@ OPTIONS: tuple[Option, ...] = (
            shown_default="the number of cores", metavar="N"),
     Option("--safety-certify", "safety_certify", "certify", "fraction",
            "after a clean search, certify the failure rate is below RATE with independent rollouts "
-           "drawn from the spec's uncertainty model (default uniform over the bounds)", metavar="RATE"),
+           "drawn from the spec's uncertainty model (uniform over the bounds unless the spec gives one)",
+           metavar="RATE"),
     Option("--safety-confidence", "safety_confidence", "confidence", "fraction",
            "confidence of --safety-certify", default=0.95, metavar="C"),
     Option("--safety-rollout-timeout", "safety_rollout_timeout", "rollout_timeout", "timeout",
