@@ -1,12 +1,13 @@
 """Which example specs the shipped policies fail, and how often: ``docs/environments.md``.
 
 For every ``@safety_spec`` in ``example_project/test_<env>.py``: BO and random search at the
-spec's budget over ``--seeds`` seeds; median failing rollouts and failure modes, and the
-shrunk counterexample of seed 0.
+spec's budget over ``--seeds`` seeds; failing rollouts and failure modes per seed, the
+modes found within the first 25, 50, 100 and 200 rollouts (a mode is found at the 1-based
+index of its first failing search rollout), and the shrunk counterexample of seed 0.
 
     python benchmarks/environments.py cartpole pendulum lunarlander bipedalwalker --seeds 3
 
-Writes ``benchmarks/results/environments.json`` and prints Markdown.
+Writes ``benchmarks/results/environments/table1.json`` and prints Markdown.
 """
 
 from __future__ import annotations
@@ -14,22 +15,63 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
+import subprocess
 import time
 from datetime import date
 
 from examples import ROOT, example_policy_path, example_specs
 
 from pytest_policysafety import find_counterexamples, load_policy
-from pytest_policysafety.result import format_params
+from pytest_policysafety.result import SpecResult, format_params
+
+#: Rollout counts at which "modes found so far" is reported (those within the spec's budget).
+CHECKPOINTS = (25, 50, 100, 200)
+
+
+def modes_found_at(result: SpecResult) -> list[int]:
+    """Per failure mode (in ``result.failure_modes`` order), the 1-based index of the search
+    rollout of its first failure; modes seen only in certification are left out."""
+    first: dict[int, int] = {}
+    for c in result.failures:
+        if c.region is not None and c.evaluation is not None:
+            first[c.region] = min(first.get(c.region, c.evaluation), c.evaluation)
+    return [first[i] for i in sorted(first)]
+
+
+def modes_within(found_at: list[int], budget: int) -> dict[str, int]:
+    return {str(n): sum(i <= n for i in found_at) for n in CHECKPOINTS if n <= budget}
+
+
+def _commit() -> str:
+    """The measured tree's commit, with ``+dirty`` when it has uncommitted changes."""
+    head = subprocess.run(
+        ["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True, check=True
+    ).stdout.strip()
+    dirty = subprocess.run(
+        ["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT, capture_output=True, text=True
+    ).stdout.strip()
+    return head + ("+dirty" if dirty else "")
 
 
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("envs", nargs="+")
     parser.add_argument("--seeds", type=int, default=3)
-    parser.add_argument("--out", default="environments.json")
+    parser.add_argument("--out", default="environments/table1.json")
     args = parser.parse_args()
-    rows = []
+    path = ROOT / "benchmarks" / "results" / args.out
+    header = {
+        "date": date.today().isoformat(),
+        "commit": _commit(),
+        "command": f"python benchmarks/environments.py {' '.join(args.envs)} --seeds {args.seeds}",
+    }
+
+    def write(rows: list[dict]) -> None:
+        """Rewritten after every spec, so a stopped run keeps what it measured."""
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps({**header, "results": rows}, indent=1) + "\n")
+
+    rows: list[dict] = []
     for env in args.envs:
         policy = load_policy(example_policy_path(env))
         for spec in example_specs(env):
@@ -41,9 +83,12 @@ def main() -> None:
                     result = find_counterexamples(spec, policy, search=search, seed=seed)
                     runs.append((result, time.perf_counter() - started))
                 row[search] = {
-                    "failing": [len(r.failures) for r, _ in runs],
+                    "failing": [r.failing_evaluations for r, _ in runs],
                     "modes": [len(r.failure_modes) for r, _ in runs],
+                    "mode_counts": [[m.count for m in r.failure_modes] for r, _ in runs],
                     "first_failure_at": [r.first_failure_at for r, _ in runs],
+                    "mode_found_at": [modes_found_at(r) for r, _ in runs],
+                    "modes_within": [modes_within(modes_found_at(r), spec.budget) for r, _ in runs],
                     "wall_s": [s for _, s in runs],
                     "rollout_s": [r.timing["rollout_s"] for r, _ in runs],
                     "search_overhead_s": [r.timing["search_s"] for r, _ in runs],
@@ -58,29 +103,39 @@ def main() -> None:
                             "robustness": first.shrunk.robustness,
                             "saddle_step": first.shrunk.saddle_step,
                             "steps": len(first.shrunk.trajectory),
+                            "shrinking_rollouts": first.shrink_tries,
                         }
                     )
             rows.append(row)
             print(json.dumps(row), flush=True)
-    out = {
-        "date": date.today().isoformat(),
-        "command": f"python benchmarks/environments.py {' '.join(args.envs)} --seeds {args.seeds}",
-        "results": rows,
-    }
-    (ROOT / "benchmarks" / "results" / args.out).write_text(json.dumps(out, indent=1) + "\n")
+            write(rows)
+    print_table(rows)
+
+
+def _cell(values: list) -> str:
+    """Median, then each seed's value in brackets when they differ."""
+    med = f"{statistics.median(values):g}"
+    return med if len(set(values)) == 1 else f"{med} ({', '.join(f'{v:g}' for v in values)})"
+
+
+def print_table(rows: list[dict]) -> None:
+    """Table 1 of docs/environments.md, as Markdown."""
     print(
-        "| spec | budget | BO failing (median) | BO modes (median) | random failing | random modes "
-        "| BO wall s (median) | BO overhead / rollout time (median) |"
+        "| spec | budget | failing BO | failing random | modes BO | modes random "
+        "| modes BO within 25/50/100/200 | modes random within 25/50/100/200 | wall s BO | wall s random |"
     )
-    print("|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         bo, rnd = r["bo"], r["random"]
-        overhead = [o / t for o, t in zip(bo["search_overhead_s"], bo["rollout_s"], strict=True)]
+
+        def within(runs: dict) -> str:
+            keys = list(runs["modes_within"][0])
+            return " / ".join(_cell([w[k] for w in runs["modes_within"]]) for k in keys)
+
         print(
-            f"| {r['env']}: {r['spec']} | {r['budget']} | {statistics.median(bo['failing']):g} | "
-            f"{statistics.median(bo['modes']):g} | {statistics.median(rnd['failing']):g} | "
-            f"{statistics.median(rnd['modes']):g} | {statistics.median(bo['wall_s']):.1f} | "
-            f"{statistics.median(overhead):.0%} |"
+            f"| {r['env']}: `{r['spec']}` | {r['budget']} | {_cell(bo['failing'])} | {_cell(rnd['failing'])} "
+            f"| {_cell(bo['modes'])} | {_cell(rnd['modes'])} | {within(bo)} | {within(rnd)} "
+            f"| {statistics.median(bo['wall_s']):.1f} | {statistics.median(rnd['wall_s']):.1f} |"
         )
 
 
