@@ -36,6 +36,7 @@ class Options:
     rollout_timeout: float | None = 600.0
     refine_out: str | None = None
     refine_iterations: int = 3
+    refine_checks: int = 2
     refine_steps: int = 20_000
     refine_beta: float = 10.0
     refine_clip: float = 0.2
@@ -207,6 +208,7 @@ def read_options(config: pytest.Config) -> Options:
         rollout_timeout=_timeout(config),
         refine_out=_path(config, "refine_out", "refine_out"),
         refine_iterations=given("refine_iterations", 1, 3),
+        refine_checks=given("refine_checks", 1, 2),
         refine_steps=given("refine_steps", 1, 20_000),
         refine_beta=given("refine_beta", 0.0, 10.0, float),
         refine_clip=given("refine_clip", 1e-6, 0.2, float),

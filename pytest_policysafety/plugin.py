@@ -101,6 +101,12 @@ _OPTIONS = [
         "refine and re-check at most this many times (default 3)",
     ),
     (
+        "--refine-checks",
+        "refine_checks",
+        "N",
+        "fresh searches, each with its own seed, that the refined policy must pass per spec (default 2)",
+    ),
+    (
         "--refine-steps",
         "refine_steps",
         "N",

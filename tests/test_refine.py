@@ -2,6 +2,7 @@
 
 import hashlib
 import json
+import stat
 
 import gymnasium as gym
 import numpy as np
@@ -9,6 +10,7 @@ import pytest
 import torch
 
 from pytest_policysafety import find_counterexamples, load_policy, safety_spec
+from pytest_policysafety.refine.algorithm import replay_known
 from pytest_policysafety.refine.correction import clipped_objective
 from pytest_policysafety.refine.distance import trajectory_distance, variation_distance
 from pytest_policysafety.refine.network import export, save, to_network
@@ -62,6 +64,15 @@ def test_replay_of_a_tampered_record_is_refused(failures):
         replay_to(simulator(), replace(trajectory, observations=tampered), 5)
 
 
+def test_replaying_known_failures_fails_each_on_the_policy_that_failed_it_and_not_a_passing_point(
+    failures, cartpole_policy
+):
+    spec = upright.safety_spec
+    known = [(c.params, int(c.trajectory.seed)) for c in failures]
+    nominal = spec.space.to_params(spec.nominal)  # the default pole and push: the policy keeps it up
+    assert replay_known(spec, cartpole_policy, [*known, (nominal, 0)]) == [True] * len(known) + [False]
+
+
 def test_clipped_objective_pulls_towards_the_reference_action_and_stops_at_the_clip():
     logits = torch.zeros(1, 2, requires_grad=True)  # pi_theta(a=1 | s) = 0.5
     reference = torch.log(torch.tensor([0.4]))  # pi_c(a=1 | s) = 0.4: r = 1.25 > 1 + 0.2
@@ -105,6 +116,18 @@ def test_network_roundtrip_keeps_actions_and_saving_never_touches_the_input(
         save(export(network, cartpole_policy), cartpole_policy_path, cartpole_policy_path)
 
 
+@pytest.mark.parametrize("mode", [0o644, 0o640])
+def test_the_saved_policy_keeps_the_input_s_permission_bits(
+    cartpole_policy, cartpole_policy_path, tmp_path, mode
+):
+    policy = tmp_path / "in.zip"
+    policy.write_bytes(cartpole_policy_path.read_bytes())
+    policy.chmod(mode)
+    network = to_network(cartpole_policy, gym.make("CartPole-v1").action_space)
+    out = save(export(network, cartpole_policy), policy, tmp_path / "in.refined.zip")
+    assert stat.S_IMODE(out.stat().st_mode) == mode
+
+
 @pytest.mark.filterwarnings("ignore:`torch.jit:DeprecationWarning")
 def test_torchscript_policy_is_saved_back_as_torchscript(cartpole_policy, tmp_path):
     env = gym.make("CartPole-v1")
@@ -144,8 +167,10 @@ def test_refine_removes_a_real_failure_and_the_refined_policy_fails_less_on_its_
     result.stdout.fnmatch_lines(
         [
             "*policysafety refinement*",
-            "*the refined policy passes every spec*",
-            "*test_heavy_pole*-> 0*",
+            "*the refined policy passes every spec: each of its * known failures replayed, and 2 fresh "
+            "searches per spec*",
+            "*spec*known failures*fresh searches*modes*reward*D_v*",
+            "*test_heavy_pole* -> 0 of *  0, 0  * -> 0, 0 *",
             # how many iterations it takes depends on how hard the re-check's BO search looks
             "*refined policy (iteration * of *) written to*cartpole.refined.zip",
         ]
@@ -154,9 +179,17 @@ def test_refine_removes_a_real_failure_and_the_refined_policy_fails_less_on_its_
     assert hashlib.sha256(policy.read_bytes()).hexdigest() == digest
     section = json.loads((pytester.path / "r.json").read_text())["refinement"]
     spec = section["specs"][0]
-    assert spec["before"]["failing_evaluations"] > 0 and spec["after"]["failing_evaluations"] == 0
-    assert spec["after"]["seed"] != spec["before"]["seed"]  # re-checked with a fresh falsifier seed
-    assert spec["after"]["nominal_reward"] >= 0.95 * spec["before"]["nominal_reward"]
+    before, after = spec["before"], spec["after"]
+    assert before["known_failures"] > 0 and after["known_failures"] == 0
+    # every failure of pi_old, and of the earlier rounds' searches, was replayed on pi_new
+    assert after["known_replayed"] >= before["known_failures"]
+    searches = after["fresh_searches"]
+    assert [f["failing_evaluations"] for f in searches] == [0, 0]
+    seeds = [f["seed"] for f in searches]  # fresh falsifier seeds, distinct, none the first run's
+    assert len(set(seeds)) == 2 and before["seed"] not in seeds
+    assert after["nominal_reward"] >= 0.95 * before["nominal_reward"]
+    best = section["iterations"][section["best_iteration"] - 1]
+    assert best["passed"] and all(not r["passed"] for r in section["iterations"][:-1])
 
     # The refined policy loads back with --policy, and a fresh search of it with yet another seed
     # finds fewer failing rollouts than the same search of the original policy. Not none: one
@@ -171,25 +204,64 @@ def test_refine_removes_a_real_failure_and_the_refined_policy_fails_less_on_its_
     assert failing(section["output"], "again.json") < failing(policy, "old.json")
 
 
-def test_a_refinement_that_cannot_remove_the_failures_says_so_keeps_its_best_and_exits_1(
+def test_a_refinement_that_changes_nothing_writes_nothing_says_why_and_exits_1(
     pytester, cartpole_policy_path
 ):
     policy = pytester.path / "cartpole.zip"
     policy.write_bytes(cartpole_policy_path.read_bytes())
     pytester.makepyfile(test_lander=REFINE_SPEC)
-    # one PPO update of the sub-policy cannot learn to avoid the failures
+    # one PPO update of the sub-policy finds no safe continuation: no corrected trajectory
     result = pytester.runpytest(
         f"--policy={policy}",
         "--refine",
         "--refine-steps=1",
         "--refine-iterations=1",
-        "--refine-out=out/best.zip",
+        "--safety-report=r.json",
     )
     result.stdout.fnmatch_lines(
         [
-            "*refinement could not remove every failure: the best policy (iteration 1)*",
+            "*refinement changed nothing in 1 round, so no policy was written: no corrected trajectory: "
+            "pi_c found no safe continuation from the 25 states before the saddle step of any of the * failures*",
+        ]
+    )
+    result.stdout.no_fnmatch_line("*written to*")
+    result.stdout.no_fnmatch_line("*known failures*->*")  # no before -> after of an unchanged policy
+    assert result.ret == pytest.ExitCode.TESTS_FAILED
+    assert sorted(p.name for p in pytester.path.glob("*.zip")) == ["cartpole.zip"]
+    section = json.loads((pytester.path / "r.json").read_text())["refinement"]
+    assert section["output"] is None and not section["passed"]
+    assert section["iterations"][0]["corrected_trajectories"] == 0
+
+
+def test_a_refinement_that_cannot_remove_the_failures_says_so_keeps_its_best_and_exits_1(
+    pytester, cartpole_policy_path
+):
+    policy = pytester.path / "cartpole.zip"
+    policy.write_bytes(cartpole_policy_path.read_bytes())
+    policy.chmod(0o644)
+    pytester.makepyfile(test_lander=REFINE_SPEC)
+    # pi_c finds corrected trajectories, but a correction with this learning rate barely moves pi_old
+    result = pytester.runpytest(
+        f"--policy={policy}",
+        "--refine",
+        "--refine-steps=8000",
+        "--refine-lr=1e-9",
+        "--refine-iterations=1",
+        "--refine-out=out/best.zip",
+        "--safety-report=r.json",
+    )
+    result.stdout.fnmatch_lines(
+        [
+            "*refinement could not remove every failure: the best policy (iteration 1) still fails * of * "
+            "known failures and * rollouts of its fresh searches*",
             "*written to*out/best.zip",
         ]
     )
     assert result.ret == pytest.ExitCode.TESTS_FAILED
-    assert load_policy(pytester.path / "out" / "best.zip").format == "sb3"
+    out = pytester.path / "out" / "best.zip"
+    assert load_policy(out).format == "sb3"
+    assert stat.S_IMODE(out.stat().st_mode) == 0o644  # the input's, not mkstemp's 0600
+    section = json.loads((pytester.path / "r.json").read_text())["refinement"]
+    after = section["specs"][0]["after"]
+    assert section["iterations"][0]["corrected_trajectories"] > 0
+    assert after["known_failures"] > 0 and not after["passed"] and not section["passed"]

@@ -13,10 +13,12 @@ from typing import Any
 import numpy as np
 import torch
 
+from ..errors import EnvironmentFault
 from ..falsify import find_counterexamples
 from ..policies import MlpPolicy, Policy
 from ..result import Counterexample, SpecResult
 from ..rollout import Simulator
+from ..space import Params
 from ..spec import SafetySpec
 from .correction import CorrectionData, correct
 from .distance import variation_distance
@@ -36,6 +38,7 @@ class RefineSettings:
     samples: actions drawn from pi_c per corrected state.
     starts_per_failure: corrected rollouts per failure, from evenly spaced pre-saddle states.
     paired_rollouts, nominal_rollouts: rollouts for the variation distance and the reward.
+    checks: fresh BO searches per spec that a round's pi_new must pass, each with its own seed.
     workers: processes for the re-checks' rollouts (results do not depend on it).
     rollout_timeout: seconds one re-check rollout may take (None: no limit); a slower one is a
         fault of that re-check, as in any search.
@@ -54,6 +57,7 @@ class RefineSettings:
     paired_rollouts: int = 20
     nominal_rollouts: int = 10
     seed: int = 0
+    checks: int = 2
     workers: int = 1
     rollout_timeout: float | None = None
 
@@ -243,13 +247,63 @@ def paired_distance(
     return variation_distance(pairs)
 
 
-#: Each re-check uses a fresh falsifier seed: the run's seed plus this times the iteration.
+#: Known failures: the params and episode seed of a rollout to replay on every pi_new.
+Known = tuple[Params, int]
+
+
+def replay_known(
+    spec: SafetySpec,
+    policy: Policy,
+    known: Sequence[Known],
+    fixtures: Mapping[str, Any] | None = None,
+    timeout: float | None = None,
+) -> list[bool]:
+    """Whether ``policy`` fails each of ``known``, replayed once with its params and episode seed.
+
+    A replay that is an :class:`EnvironmentFault` counts as failing (a fault is a finding). With
+    the policy that failed them, every known failure fails again: rollouts are deterministic.
+    """
+    simulator = spec.simulator()
+    try:
+        actor = policy.bind(simulator.env.observation_space, simulator.env.action_space)
+        failed = []
+        for params, seed in known:
+            try:
+                trajectory = simulator.rollout(actor, params, seed, timeout)
+            except EnvironmentFault:
+                failed.append(True)
+                continue
+            failed.append(min(spec.robustness(trajectory, fixtures).values()) < 0)
+        return failed
+    finally:
+        simulator.close()
+
+
+def _known_of(failures: Sequence[Counterexample]) -> list[Known]:
+    return [(c.params, int(c.trajectory.seed)) for c in failures]
+
+
+def _merge_known(known: list[Known], more: Sequence[Known]) -> None:
+    """Append the entries of ``more`` that ``known`` does not hold yet (same params and seed)."""
+
+    def key(k: Known) -> str:  # lists and arrays of the same values are the same params
+        return repr(({name: np.asarray(v).tolist() for name, v in k[0].items()}, k[1]))
+
+    seen = {key(k) for k in known}
+    for k in more:
+        if key(k) not in seen:
+            known.append(k)
+            seen.add(key(k))
+
+
+#: A round's fresh searches use seeds run seed + this x iteration + 0, 1, ..., checks - 1.
 RECHECK_SEED_STRIDE = 1000
 
 
 @dataclass(frozen=True)
 class SpecRun:
-    """A spec's first run against pi_old: its result, fixtures, budget and seed."""
+    """A spec's first run against pi_old: its result, fixtures, budget and seed; ``stored``:
+    the counterexample store's entries for it (params, episode seed) that fit its bounds."""
 
     nodeid: str
     spec: SafetySpec
@@ -257,44 +311,80 @@ class SpecRun:
     fixtures: Mapping[str, Any] | None
     budget: int
     seed: int
+    stored: Sequence[Known] = ()
 
 
 @dataclass
 class Outcome:
-    """The best policy of :func:`refine_until_safe` and every iteration's figures."""
+    """The best policy of :func:`refine_until_safe` and every iteration's figures.
 
-    policy: Policy
-    best_iteration: int
+    ``policy`` is None when no round changed the policy (no corrected trajectory in any round):
+    there is nothing to write, and ``message`` says why. ``passed``: the best round's pi_new
+    passed every known failure and every fresh search of every spec. ``failing``: its failing
+    known failures plus its failing fresh-search rollouts.
+    """
+
+    policy: Policy | None
+    best_iteration: int | None
+    passed: bool
     failing: int
     before: dict[str, dict[str, Any]]
     after: dict[str, dict[str, Any]]
     iterations: list[dict[str, Any]]
     wall_s: float
+    message: str = ""
 
 
-def _figures(result: SpecResult, reward: float) -> dict[str, Any]:
+def _search_figures(result: SpecResult) -> dict[str, Any]:
     return {
-        "failing_evaluations": len(result.failures),
-        "distinct_counterexamples": len(result.counterexamples),
-        "evaluations": len(result.evaluations),
         "seed": result.seed,
-        "nominal_reward": reward,
+        "evaluations": len(result.evaluations),
+        "failing_evaluations": len(result.failures),
+        "failure_modes": len(result.failure_modes),
     }
+
+
+def _unchanged_reason(refined: Refinement, settings: RefineSettings) -> str:
+    if not refined.starts:
+        return "no failure has a state before its saddle step to correct from (each fails at reset)"
+    return (
+        f"no corrected trajectory: pi_c found no safe continuation from the {settings.window} "
+        f"states before the saddle step of any of the {refined.starts} failures"
+    )
 
 
 def refine_until_safe(
     original: Policy, runs: Sequence[SpecRun], settings: RefineSettings, iterations: int
 ) -> Outcome:
-    """Refine, re-check every spec with a fresh falsifier seed, and repeat from the refined policy
-    on every failure found so far, until nothing fails or ``iterations`` are spent.
+    """Refine, then accept pi_new only on evidence; repeat from pi_new on every failure found so far
+    until a round passes or ``iterations`` are spent.
 
-    The best policy has the fewest failing re-check rollouts, then the highest nominal reward.
+    A round passes when, for every spec, pi_new (a) passes every known failure, replayed: every
+    failing rollout of pi_old, the store's entries and every failure the earlier rounds' searches
+    found, and (b) passes ``settings.checks`` fresh searches in the same world (reset seed) with
+    distinct seeds. A round that corrected nothing (pi_new is its pi_old) is not re-checked and is
+    no candidate. The best candidate passed, else has the fewest failing known failures and
+    fresh-search rollouts, then the highest nominal reward.
     """
     started = time.perf_counter()
     reward = lambda spec, policy: nominal_states_and_reward(spec, policy, settings.nominal_rollouts, 0)[1]  # noqa: E731
-    before = {run.nodeid: _figures(run.result, reward(run.spec, original)) for run in runs}
     failures = {run.nodeid: list(run.result.failures) for run in runs}
-    current, records, best = original, [], None
+    known: dict[str, list[Known]] = {}
+    for run in runs:
+        known[run.nodeid] = _known_of(run.result.failures)
+        _merge_known(known[run.nodeid], run.stored)
+    before = {
+        run.nodeid: {
+            "known_failures": len(run.result.failures),
+            "failing_evaluations": len(run.result.failures),
+            "failure_modes": len(run.result.failure_modes),
+            "evaluations": len(run.result.evaluations),
+            "seed": run.result.seed,
+            "nominal_reward": reward(run.spec, original),
+        }
+        for run in runs
+    }
+    current, records, best, reasons = original, [], None, []
     for iteration in range(1, iterations + 1):
         groups = [
             SpecFailures(run.spec, failures[run.nodeid], run.fixtures) for run in runs if failures[run.nodeid]
@@ -302,46 +392,71 @@ def refine_until_safe(
         refined = refine_policy(
             current, groups, dataclasses.replace(settings, seed=settings.seed + iteration)
         )
+        record: dict[str, Any] = {
+            "iteration": iteration,
+            "subpolicy_steps": refined.subpolicy_steps,
+            "corrected_trajectories": refined.corrected_trajectories,
+            "corrected_states": refined.corrected_states,
+            "wall_s": refined.wall_s,
+        }
+        records.append(record)
+        if not refined.corrected_trajectories:  # pi_new is pi_old: nothing to re-check
+            reasons.append(_unchanged_reason(refined, settings))
+            record.update(passed=False, unchanged=reasons[-1])
+            continue
         after = {}
         for run in runs:
-            # a fresh search seed, in the same world (reset seed) the failures were found in
-            recheck = find_counterexamples(
-                run.spec,
-                refined.policy,
-                budget=run.budget,
-                search=run.result.search,
-                seed=run.seed + RECHECK_SEED_STRIDE * iteration,
-                fixtures=run.fixtures,
-                episode_seed=run.seed,
-                workers=settings.workers,
-                rollout_timeout=settings.rollout_timeout,
-            )
+            replayed = known[run.nodeid]
+            failed = replay_known(run.spec, refined.policy, replayed, run.fixtures, settings.rollout_timeout)
+            searches = []
+            for check in range(settings.checks):
+                # a fresh search seed, in the same world (reset seed) the failures were found in
+                search = find_counterexamples(
+                    run.spec,
+                    refined.policy,
+                    budget=run.budget,
+                    search=run.result.search,
+                    seed=run.seed + RECHECK_SEED_STRIDE * iteration + check,
+                    fixtures=run.fixtures,
+                    episode_seed=run.seed,
+                    workers=settings.workers,
+                    rollout_timeout=settings.rollout_timeout,
+                )
+                searches.append(_search_figures(search))
+                failures[run.nodeid].extend(search.failures)  # nothing found is lost
             distance = paired_distance(
                 run.spec, original, refined.policy, run.result.failures, settings.paired_rollouts, 0
             )
             after[run.nodeid] = {
-                **_figures(recheck, reward(run.spec, refined.policy)),
+                "known_replayed": len(replayed),
+                "known_failures": sum(failed),
+                "fresh_searches": searches,
+                "failing_evaluations": sum(f["failing_evaluations"] for f in searches),
+                "passed": not any(failed) and not any(f["failing_evaluations"] for f in searches),
+                "nominal_reward": reward(run.spec, refined.policy),
                 "variation_distance": distance,
             }
-            failures[run.nodeid].extend(recheck.failures)  # nothing found is lost
-        failing = sum(f["failing_evaluations"] for f in after.values())
+        for run in runs:  # the next round's pi_new must also pass what this round's searches found
+            _merge_known(known[run.nodeid], _known_of(failures[run.nodeid]))
+        passed = all(f["passed"] for f in after.values())
+        failing = sum(f["known_failures"] + f["failing_evaluations"] for f in after.values())
         mean_reward = float(np.mean([f["nominal_reward"] for f in after.values()]))
-        records.append(
-            {
-                "iteration": iteration,
-                "failing_evaluations": failing,
-                "subpolicy_steps": refined.subpolicy_steps,
-                "corrected_trajectories": refined.corrected_trajectories,
-                "corrected_states": refined.corrected_states,
-                "wall_s": refined.wall_s,
-                "specs": after,
-            }
+        record.update(
+            passed=passed,
+            known_failures=sum(f["known_failures"] for f in after.values()),
+            failing_evaluations=sum(f["failing_evaluations"] for f in after.values()),
+            specs=after,
         )
-        if best is None or (failing, -mean_reward) < (best[0], -best[1]):
-            best = (failing, mean_reward, iteration, refined.policy, after)
-        if failing == 0:
+        if best is None or (not passed, failing, -mean_reward) < (not best[0], best[1], -best[2]):
+            best = (passed, failing, mean_reward, iteration, refined.policy, after)
+        if passed:
             break
         current = refined.policy
-    assert best is not None
-    failing, _, iteration, policy, after = best
-    return Outcome(policy, iteration, failing, before, after, records, time.perf_counter() - started)
+    wall_s = time.perf_counter() - started
+    if best is None:
+        rounds = f"{len(reasons)} round{'' if len(reasons) == 1 else 's'}"
+        why = reasons[0] if len(set(reasons)) == 1 else "; ".join(dict.fromkeys(reasons))
+        message = f"refinement changed nothing in {rounds}, so no policy was written: {why}"
+        return Outcome(None, None, False, 0, before, {}, records, wall_s, message)
+    passed, failing, _, iteration, policy, after = best
+    return Outcome(policy, iteration, passed, failing, before, after, records, wall_s)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import os
+import stat
 import tempfile
 import zipfile
 from pathlib import Path
@@ -101,12 +102,14 @@ def _torchscript_bytes(policy: TorchScriptPolicy) -> bytes:
     return buffer.getvalue()
 
 
-def _write_atomically(path: Path, data: bytes) -> None:
+def _write_atomically(path: Path, data: bytes, mode: int) -> None:
+    """Replace ``path`` with ``data``, with permission bits ``mode`` (mkstemp's own are 0600)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     handle, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         with os.fdopen(handle, "wb") as f:
             f.write(data)
+        os.chmod(tmp, mode)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -132,13 +135,15 @@ def save(policy: Policy, original_path: str | Path, out: str | Path) -> Path:
     """Write ``policy`` to ``out`` atomically, in the format of the file it was loaded from.
 
     SB3 archives keep every member of the original except the policy weights, so SB3's own
-    ``PPO.load`` and ``load_policy`` both read the result. ``out`` must differ from the input.
+    ``PPO.load`` and ``load_policy`` both read the result. ``out`` must differ from the input, and
+    gets the input's permission bits.
     """
     original_path, out = Path(original_path), Path(out)
     if out.resolve() == original_path.resolve():
         raise ValueError(f"refusing to overwrite the input policy {original_path}")
+    mode = stat.S_IMODE(original_path.stat().st_mode)
     if isinstance(policy, TorchScriptPolicy):
-        _write_atomically(out, _torchscript_bytes(policy))
+        _write_atomically(out, _torchscript_bytes(policy), mode)
         return out
     with zipfile.ZipFile(original_path) as archive:
         members = {info: archive.read(info.filename) for info in archive.infolist()}
@@ -153,5 +158,5 @@ def save(policy: Policy, original_path: str | Path, out: str | Path) -> Path:
     with zipfile.ZipFile(buffer, "w", compression=zipfile.ZIP_DEFLATED) as archive:
         for info, data in members.items():
             archive.writestr(info, weights.getvalue() if info.filename == "policy.pth" else data)
-    _write_atomically(out, buffer.getvalue())
+    _write_atomically(out, buffer.getvalue(), mode)
     return out

@@ -7,10 +7,13 @@ from typing import Any
 
 import pytest
 
+from ..errors import SpecError
 from ..options import Options
 from ..policies import TrustedSB3Policy, load_policy
+from ..spec import SafetySpec
 from ..spec_test import ORIGIN_KEY, RESULT_KEY, RUN_KEY
-from .algorithm import RefineSettings, SpecRun, refine_until_safe
+from ..store import CounterexampleStore
+from .algorithm import Known, RefineSettings, SpecRun, refine_until_safe
 from .network import save
 
 
@@ -20,17 +23,39 @@ def default_output(path: str | Path) -> Path:
     return path.with_name(f"{path.stem}.refined{path.suffix}")
 
 
+def stored_known(store: str | None, nodeid: str, spec: SafetySpec) -> list[Known]:
+    """The store's entries for ``nodeid`` that fit ``spec``'s bounds, as (params, episode seed);
+    [] without a store (an unreadable store file already failed its spec)."""
+    if store is None:
+        return []
+    try:
+        entries = CounterexampleStore(store, nodeid).entries(spec.name)
+    except SpecError:
+        return []
+    known = []
+    for entry in entries:
+        try:
+            x = spec.space.to_vector(entry["params"])
+        except (KeyError, TypeError, ValueError):  # other parameters: the store keeps it, we skip it
+            continue
+        if spec.space.contains(x):
+            known.append((spec.space.to_params(x), int(entry["episode_seed"])))
+    return known
+
+
 def refine_session(session: pytest.Session, options: Options) -> dict[str, Any] | None:
-    """Refine ``--policy`` on every spec's failures, re-check with fresh seeds, save the best.
+    """Refine ``--policy`` on every spec's failures, accept pi_new only on evidence, save the best.
 
     Returns the report's ``refinement`` section, or None when no spec ran. The input file is never
-    written to; the output is written atomically.
+    written to; the output is written atomically, with the input's permission bits, and only when
+    a round changed the policy.
     """
     runs = []
     for item in session.items:
         if RESULT_KEY in item.stash:
             spec, fixtures, budget, seed = item.stash[RUN_KEY]
-            runs.append(SpecRun(item.nodeid, spec, item.stash[RESULT_KEY], fixtures, budget, seed))
+            stored = stored_known(options.store, item.nodeid, spec)
+            runs.append(SpecRun(item.nodeid, spec, item.stash[RESULT_KEY], fixtures, budget, seed, stored))
     if not runs or options.policy is None:
         return None
     settings = RefineSettings(
@@ -39,6 +64,7 @@ def refine_session(session: pytest.Session, options: Options) -> dict[str, Any] 
         clip=options.refine_clip,
         learning_rate=options.refine_lr,
         epochs=options.refine_epochs,
+        checks=options.refine_checks,
         workers=options.workers,
         rollout_timeout=options.rollout_timeout,
     )
@@ -74,29 +100,36 @@ def refine_session(session: pytest.Session, options: Options) -> dict[str, Any] 
         )
         return section
     outcome = refine_until_safe(policy, runs, settings, options.refine_iterations)
+    section.update(iterations=outcome.iterations, wall_s=outcome.wall_s)
+    if outcome.policy is None:
+        section.update(message=outcome.message)
+        return section
     out = Path(options.refine_out) if options.refine_out else default_output(options.policy)
     save(outcome.policy, options.policy, out)
-    failing = outcome.failing
+    after = outcome.after
+    known = sum(a["known_failures"] for a in after.values())
+    replayed = sum(a["known_replayed"] for a in after.values())
+    fresh = sum(a["failing_evaluations"] for a in after.values())
     section.update(
         output=str(out),
-        iterations=outcome.iterations,
         best_iteration=outcome.best_iteration,
-        passed=failing == 0,
-        wall_s=outcome.wall_s,
+        passed=outcome.passed,
         specs=[
             {
                 "nodeid": run.nodeid,
                 "before": outcome.before[run.nodeid],
-                "after": outcome.after[run.nodeid],
-                "variation_distance": outcome.after[run.nodeid]["variation_distance"],
+                "after": after[run.nodeid],
+                "variation_distance": after[run.nodeid]["variation_distance"],
             }
             for run in runs
         ],
         message=(
-            "the refined policy passes every spec"
-            if failing == 0
+            f"the refined policy passes every spec: each of its {replayed} known failures replayed, "
+            f"and {settings.checks} fresh search{'' if settings.checks == 1 else 'es'} per spec"
+            if outcome.passed
             else f"refinement could not remove every failure: the best policy (iteration "
-            f"{outcome.best_iteration}) still fails {failing} re-check rollouts "
+            f"{outcome.best_iteration}) still fails {known} of {replayed} known failures and "
+            f"{fresh} rollouts of its fresh searches "
             f"(the input failed {sum(len(run.result.failures) for run in runs)})"
         ),
     )
@@ -115,17 +148,20 @@ def exit_status(section: dict[str, Any], status: int, failed: list[str]) -> int:
 
 
 def summary_lines(section: dict[str, Any]) -> list[str]:
-    """The before/after table per spec, and where pi_new went."""
+    """The before/after table per spec (known failures replayed, fresh searches, failure modes,
+    nominal reward, D_v), and where pi_new went."""
     lines = [section.get("message", "")]
     if section.get("specs"):
-        rows = [("spec", "failing", "distinct", "reward", "D_v")]
+        rows = [("spec", "known failures", "fresh searches", "modes", "reward", "D_v")]
         for s in section["specs"]:
             b, a = s["before"], s["after"]
+            searches = a["fresh_searches"]
             rows.append(
                 (
                     s["nodeid"],
-                    f"{b['failing_evaluations']} -> {a['failing_evaluations']}",
-                    f"{b['distinct_counterexamples']} -> {a['distinct_counterexamples']}",
+                    f"{b['known_failures']} -> {a['known_failures']} of {a['known_replayed']}",
+                    ", ".join(str(f["failing_evaluations"]) for f in searches),
+                    f"{b['failure_modes']} -> " + ", ".join(str(f["failure_modes"]) for f in searches),
                     f"{b['nominal_reward']:.1f} -> {a['nominal_reward']:.1f}",
                     f"{s['variation_distance']:.3g}",
                 )
