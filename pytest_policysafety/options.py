@@ -12,7 +12,11 @@ from typing import Any
 
 import pytest
 
+from .refine.settings import RefineSettings
 from .search import SEARCH_NAMES
+
+#: The refinement's defaults, which the ``--refine-*`` options take.
+_REFINE = RefineSettings()
 
 
 @dataclass(frozen=True)
@@ -112,16 +116,20 @@ OPTIONS: tuple[Option, ...] = (
            "where --refine writes the refined policy", shown_default="<name>.refined.<ext>", metavar="PATH"),
     Option("--refine-iterations", "refine_iterations", "refine.iterations", "int",
            "refine and re-check at most this many times", default=3, minimum=1, metavar="N"),
+    Option("--refine-checks", "refine_checks", "refine.checks", "int",
+           "fresh searches, each with its own seed, that the refined policy must pass per spec",
+           default=_REFINE.checks, minimum=1, metavar="N"),
     Option("--refine-steps", "refine_steps", "refine.steps", "int",
-           "PPO steps for the sub-policy pi_c per iteration", default=20_000, minimum=1, metavar="N"),
+           "PPO steps for the sub-policy pi_c per iteration", default=_REFINE.subpolicy_steps, minimum=1,
+           metavar="N"),
     Option("--refine-beta", "refine_beta", "refine.beta", "float",
-           "weight of the spec penalty in pi_c's reward", default=10.0, minimum=0.0, metavar="X"),
+           "weight of the spec penalty in pi_c's reward", default=_REFINE.beta, minimum=0.0, metavar="X"),
     Option("--refine-clip", "refine_clip", "refine.clip", "float",
-           "clip epsilon of the correction's PPO objective", default=0.2, minimum=1e-6, metavar="X"),
+           "clip epsilon of the correction's PPO objective", default=_REFINE.clip, minimum=1e-6, metavar="X"),
     Option("--refine-lr", "refine_lr", "refine.lr", "float",
-           "learning rate of the correction", default=1e-3, minimum=1e-9, metavar="X"),
+           "learning rate of the correction", default=_REFINE.learning_rate, minimum=1e-9, metavar="X"),
     Option("--refine-epochs", "refine_epochs", "refine.epochs", "int",
-           "epochs of the correction", default=30, minimum=1, metavar="N"),
+           "epochs of the correction", default=_REFINE.epochs, minimum=1, metavar="N"),
 )  # fmt: skip
 
 _BY_FIELD = {o.field: o for o in OPTIONS}
@@ -155,13 +163,14 @@ def add_options(parser: pytest.Parser) -> None:
 class RefineOptions:
     """The ``--refine-*`` settings of a session that refines (``Options.refine``)."""
 
-    out: str | None = None
-    iterations: int = 3
-    steps: int = 20_000
-    beta: float = 10.0
-    clip: float = 0.2
-    lr: float = 1e-3
-    epochs: int = 30
+    out: str | None
+    iterations: int
+    checks: int
+    steps: int
+    beta: float
+    clip: float
+    lr: float
+    epochs: int
 
 
 @dataclass(frozen=True)

@@ -3,8 +3,7 @@
 from __future__ import annotations
 
 import io
-import os
-import tempfile
+import stat
 import zipfile
 from pathlib import Path
 
@@ -13,6 +12,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from ..files import write_atomic
 from ..policies import MlpPolicy, Policy, TorchScriptPolicy, jit_load, sb3_actor_layers
 
 _TORCH_ACTIVATIONS = {
@@ -101,18 +101,6 @@ def _torchscript_bytes(policy: TorchScriptPolicy) -> bytes:
     return buffer.getvalue()
 
 
-def _write_atomically(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(handle, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def export(network: PolicyNetwork, original: Policy) -> Policy:
     """The refined policy as the same kind of object as ``original`` (not yet saved)."""
     if isinstance(original, MlpPolicy):
@@ -132,13 +120,15 @@ def save(policy: Policy, original_path: str | Path, out: str | Path) -> Path:
     """Write ``policy`` to ``out`` atomically, in the format of the file it was loaded from.
 
     SB3 archives keep every member of the original except the policy weights, so SB3's own
-    ``PPO.load`` and ``load_policy`` both read the result. ``out`` must differ from the input.
+    ``PPO.load`` and ``load_policy`` both read the result. ``out`` must differ from the input, and
+    gets the input's permission bits.
     """
     original_path, out = Path(original_path), Path(out)
     if out.resolve() == original_path.resolve():
         raise ValueError(f"refusing to overwrite the input policy {original_path}")
+    mode = stat.S_IMODE(original_path.stat().st_mode)
     if isinstance(policy, TorchScriptPolicy):
-        _write_atomically(out, _torchscript_bytes(policy))
+        write_atomic(out, _torchscript_bytes(policy), mode)
         return out
     with zipfile.ZipFile(original_path) as archive:
         members = {info: archive.read(info.filename) for info in archive.infolist()}
@@ -153,5 +143,5 @@ def save(policy: Policy, original_path: str | Path, out: str | Path) -> Path:
     with zipfile.ZipFile(buffer, "w", compression=zipfile.ZIP_DEFLATED) as archive:
         for info, data in members.items():
             archive.writestr(info, weights.getvalue() if info.filename == "policy.pth" else data)
-    _write_atomically(out, buffer.getvalue())
+    write_atomic(out, buffer.getvalue(), mode)
     return out

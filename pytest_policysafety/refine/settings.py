@@ -1,0 +1,41 @@
+"""The refinement's knobs and their defaults: cheap to import (the options table reads them)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class RefineSettings:
+    """Knobs of the refinement, with the defaults used in ``docs/refinement.md``.
+
+    beta: weight of the spec penalty in pi_c's reward, per typical violation.
+    window: states before each saddle point that pi_c may start from.
+    subpolicy_steps: PPO environment steps for pi_c.
+    init: "old" starts pi_c from pi_old's actor weights (SB3 policies), "fresh" from scratch.
+    clip, learning_rate, epochs, retention: the correction (see ``correction``).
+    samples: actions drawn from pi_c per corrected state.
+    starts_per_failure: corrected rollouts per failure, from evenly spaced pre-saddle states.
+    paired_rollouts, nominal_rollouts: rollouts for the variation distance and the reward.
+    checks: fresh BO searches per spec that a round's pi_new must pass, each with its own seed.
+    workers: processes for the re-checks' rollouts (results do not depend on it).
+    rollout_timeout: seconds one re-check rollout may take (None: no limit); a slower one is a
+        fault of that re-check, as in any search.
+    """
+
+    beta: float = 10.0
+    window: int = 25
+    subpolicy_steps: int = 20_000
+    init: str = "old"
+    clip: float = 0.2
+    learning_rate: float = 1e-3
+    epochs: int = 30
+    retention: float = 1.0
+    samples: int = 4
+    starts_per_failure: int = 3
+    paired_rollouts: int = 20
+    nominal_rollouts: int = 10
+    seed: int = 0
+    checks: int = 2
+    workers: int = 1
+    rollout_timeout: float | None = None
