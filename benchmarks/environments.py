@@ -55,10 +55,14 @@ def _commit() -> str:
 
 def main() -> None:
     parser = argparse.ArgumentParser()
-    parser.add_argument("envs", nargs="+")
+    parser.add_argument("envs", nargs="*")
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--out", default="environments/table1.json")
+    parser.add_argument("--print-only", action="store_true", help="print the tables of --out, run nothing")
     args = parser.parse_args()
+    if args.print_only:
+        print_table(json.loads((ROOT / "benchmarks" / "results" / args.out).read_text())["results"])
+        return
     path = ROOT / "benchmarks" / "results" / args.out
     header = {
         "date": date.today().isoformat(),
@@ -113,30 +117,40 @@ def main() -> None:
 
 
 def _cell(values: list) -> str:
-    """Median, then each seed's value in brackets when they differ."""
+    """Median, then each seed's value in brackets when they differ; "-" for a seed without one."""
+    if any(v is None for v in values):
+        return ", ".join("-" if v is None else f"{v:g}" for v in values)
     med = f"{statistics.median(values):g}"
     return med if len(set(values)) == 1 else f"{med} ({', '.join(f'{v:g}' for v in values)})"
 
 
 def print_table(rows: list[dict]) -> None:
-    """Table 1 of docs/environments.md, as Markdown."""
+    """Table 1 of docs/environments.md and its modes found per budget, as Markdown."""
     print(
-        "| spec | budget | failing BO | failing random | modes BO | modes random "
-        "| modes BO within 25/50/100/200 | modes random within 25/50/100/200 | wall s BO | wall s random |"
+        "| spec | budget | failing BO | failing random | modes BO | modes random | first failure BO "
+        "| first failure random | wall s BO | wall s random | BO overhead / rollout time |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         bo, rnd = r["bo"], r["random"]
-
-        def within(runs: dict) -> str:
-            keys = list(runs["modes_within"][0])
-            return " / ".join(_cell([w[k] for w in runs["modes_within"]]) for k in keys)
-
+        overhead = [o / t for o, t in zip(bo["search_overhead_s"], bo["rollout_s"], strict=True)]
         print(
             f"| {r['env']}: `{r['spec']}` | {r['budget']} | {_cell(bo['failing'])} | {_cell(rnd['failing'])} "
-            f"| {_cell(bo['modes'])} | {_cell(rnd['modes'])} | {within(bo)} | {within(rnd)} "
-            f"| {statistics.median(bo['wall_s']):.1f} | {statistics.median(rnd['wall_s']):.1f} |"
+            f"| {_cell(bo['modes'])} | {_cell(rnd['modes'])} | {_cell(bo['first_failure_at'])} "
+            f"| {_cell(rnd['first_failure_at'])} | {statistics.median(bo['wall_s']):.1f} "
+            f"| {statistics.median(rnd['wall_s']):.1f} | {statistics.median(overhead):.0%} |"
         )
+    print()
+    print("| spec | search | " + " | ".join(f"within {n}" for n in CHECKPOINTS) + " |")
+    print("|---|---|" + "---|" * len(CHECKPOINTS))
+    for r in rows:
+        if not any(r["bo"]["modes"]) and not any(r["random"]["modes"]):
+            continue
+        for search in ("bo", "random"):
+            within = r[search]["modes_within"]
+            cells = [_cell([w[str(n)] for w in within]) if n <= r["budget"] else "-" for n in CHECKPOINTS]
+            name = "BO" if search == "bo" else "random"
+            print(f"| {r['env']}: `{r['spec']}` | {name} | " + " | ".join(cells) + " |")
 
 
 if __name__ == "__main__":
