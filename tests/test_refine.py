@@ -15,7 +15,9 @@ from pytest_policysafety.refine.correction import clipped_objective
 from pytest_policysafety.refine.distance import trajectory_distance, variation_distance
 from pytest_policysafety.refine.network import export, save, to_network
 from pytest_policysafety.refine.replay import ReplayMismatch, replay_to
+from pytest_policysafety.refine.session import stored_known
 from pytest_policysafety.rollout import Simulator
+from pytest_policysafety.store import spec_file
 
 HEAVY = {
     "masspole": (0.05, 0.25),
@@ -71,6 +73,21 @@ def test_replaying_known_failures_fails_each_on_the_policy_that_failed_it_and_no
     known = [(c.params, int(c.trajectory.seed)) for c in failures]
     nominal = spec.space.to_params(spec.nominal)  # the default pole and push: the policy keeps it up
     assert replay_known(spec, cartpole_policy, [*known, (nominal, 0)]) == [True] * len(known) + [False]
+
+
+def test_the_store_s_entries_that_fit_the_bounds_join_the_known_failures(failures, tmp_path):
+    spec = upright.safety_spec
+    inside = {**failures[0].params, "state": list(failures[0].params["state"])}
+    outside = {**inside, "length": 2.0}  # beyond the spec's bounds: the store keeps it, refinement skips it
+    other = {"wind_power": 3.0}  # another spec's parameters
+    path = spec_file(tmp_path, "t.py::upright")
+    path.parent.mkdir(parents=True)
+    entries = [{"params": p, "episode_seed": 7} for p in (inside, outside, other)]
+    path.write_text(json.dumps({"counterexamples": entries}))
+    known = stored_known(str(tmp_path), "t.py::upright", spec)
+    assert [seed for _, seed in known] == [7] and known[0][0]["length"] == inside["length"]
+    assert stored_known(None, "t.py::upright", spec) == []
+    assert stored_known(str(tmp_path), "t.py::other", spec) == []  # no file
 
 
 def test_clipped_objective_pulls_towards_the_reference_action_and_stops_at_the_clip():
