@@ -246,7 +246,7 @@ def _search(
         if result.fault is None:  # after a fault, shrinking would run the faulty simulator again
             result.phase = "shrinking"
             _shrink(spec, result, lambda x: next(run([x])), fixtures)
-            represent_by(result, result.shrunk, result.most_severe.region)
+            represent_by(result, result.shrunk, result.most_severe.region, spec.space)
     result.phase = "done"
 
 

@@ -165,7 +165,8 @@ def result_from_replays(
     faults, or the replay was interrupted.
 
     ``evaluations`` are the replays (one per replayed entry), ``failures`` the still-failing
-    ones, grouped into ``failure_modes`` (``counterexamples``: their representatives), ``shrunk``
+    ones, grouped into ``failure_modes`` by the mode each was stored with (:func:`stored_modes`;
+    ``counterexamples``: their representatives), ``shrunk``
     the first still-failing entry stored as shrunk (or None), ``most_severe`` the lowest; saddle
     steps recomputed. ``faults`` (and ``fault``, the first) are the replays' faults.
     """
@@ -191,7 +192,7 @@ def result_from_replays(
             )
         return saddled[c.evaluation]
 
-    group_into_modes(result, spec.space, with_saddle)
+    group_into_modes(result, spec.space, with_saddle, stored_modes(known, result.failures))
     known.known_modes = len(result.failure_modes)
     shrunk = next(
         (i for i, r in enumerate(known.replayed) if r.failed and r.entry.get("kind") == "shrunk"), None
@@ -199,7 +200,23 @@ def result_from_replays(
     if shrunk is not None:
         failure = next(c for c in result.failures if c.evaluation == shrunk + 1)
         result.shrunk = with_saddle(failure)
-        represent_by(result, result.shrunk, failure.region)
+        represent_by(result, result.shrunk, failure.region, spec.space)
+
+
+def stored_modes(known: KnownCounterexamples, failures: list[Counterexample]) -> list[list[int]] | None:
+    """Indices into ``failures`` (still-failing replays) grouped by the failure mode each entry
+    was stored with (the run that found it: ``first_seen`` and ``found_by``, and its ``mode``),
+    largest first, ties in file order; None when an entry has no ``mode`` (files written before
+    entries kept it), and the GP groups the replays instead."""
+    groups: dict[tuple, list[int]] = {}
+    for i, c in enumerate(failures):
+        entry = known.replayed[c.evaluation - 1].entry
+        if not isinstance(entry.get("mode"), int) or isinstance(entry.get("mode"), bool):
+            return None
+        found = entry.get("found_by") or {}
+        key = (entry.get("first_seen"), found.get("search"), found.get("seed"), entry["mode"])
+        groups.setdefault(key, []).append(i)
+    return sorted(groups.values(), key=len, reverse=True)
 
 
 def misfit(spec: SafetySpec, params: Mapping[str, Any]) -> str | None:

@@ -63,16 +63,22 @@ def failure_modes(
 
 
 def group_into_modes(
-    result: SpecResult, space: ParameterSpace, with_saddle: Callable[[Counterexample], Counterexample]
+    result: SpecResult,
+    space: ParameterSpace,
+    with_saddle: Callable[[Counterexample], Counterexample],
+    groups: list[list[int]] | None = None,
 ) -> None:
     """Group ``result.failures`` into ``result.failure_modes``, largest first.
 
     Each failure's ``region`` becomes its mode's index; ``counterexamples`` are the modes' most
     severe failures (``with_saddle`` applied: it adds the saddle step), which are also the modes'
     representatives until a shrunk counterexample replaces one; ``most_severe`` the lowest.
+    ``groups``: indices into ``result.failures`` per mode, largest first, when the modes are
+    known already (stored counterexamples carry theirs); default :func:`mode_groups`.
     """
     started = time.perf_counter()
-    groups = mode_groups(result, space)
+    if groups is None:
+        groups = mode_groups(result, space)
     result.timing["modes_s"] = result.timing.get("modes_s", 0.0) + time.perf_counter() - started
     for mode, group in enumerate(groups):
         for i in group:
@@ -82,7 +88,13 @@ def group_into_modes(
     result.failure_modes = failure_modes(result, space, groups, result.counterexamples)
 
 
-def represent_by(result: SpecResult, shrunk: Counterexample, mode: int) -> None:
-    """Make ``shrunk`` the representative of failure mode ``mode`` (and its counterexample)."""
-    result.failure_modes[mode] = dataclasses.replace(result.failure_modes[mode], representative=shrunk)
+def represent_by(result: SpecResult, shrunk: Counterexample, mode: int, space: ParameterSpace) -> None:
+    """Make ``shrunk`` the representative of failure mode ``mode`` (and its counterexample); the
+    mode's box grows to hold it (shrinking moves toward the nominal point, often out of the box
+    the search's failures span)."""
+    old = result.failure_modes[mode]
+    point = space.to_vector(shrunk.params)
+    lower = space.to_params(np.minimum(space.to_vector(old.lower), point))
+    upper = space.to_params(np.maximum(space.to_vector(old.upper), point))
+    result.failure_modes[mode] = dataclasses.replace(old, representative=shrunk, lower=lower, upper=upper)
     result.counterexamples[mode] = shrunk

@@ -258,9 +258,13 @@ def _mode_note(result: SpecResult, i: int) -> str:
         f"{'' if mode.count == 1 else 's'}, violating {', '.join(map(repr, mode.predicates))}; "
         f"representative ({which}):\n"
         f"    params = {format_params(c.params)}\n"
-        f"    robustness: {_format_robustness(c.robustness)}\n"
-        f"    its failures span lower = {format_params(mode.lower)}\n"
-        f"                      upper = {format_params(mode.upper)}"
+        f"    robustness: {_format_robustness(c.robustness)}"
+        + (
+            f"\n    its failures span lower = {format_params(mode.lower)}\n"
+            f"                      upper = {format_params(mode.upper)}"
+            if mode.count > 1  # one failure spans only its own point
+            else ""
+        )
     )
 
 

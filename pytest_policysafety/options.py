@@ -12,7 +12,7 @@ from typing import Any
 
 import pytest
 
-from .refine.settings import RefineSettings
+from .refine.settings import RECHECK_SEED_STRIDE, RefineSettings
 from .search import SEARCH_NAMES
 
 #: The refinement's defaults, which the ``--refine-*`` options take.
@@ -27,9 +27,9 @@ class Option:
     :class:`RefineOptions`); ``kind``: ``flag`` (on/off, ini type bool), ``int``, ``float``,
     ``fraction`` (strictly between 0 and 1), ``path`` (relative to the invocation directory, or
     to the ini file's for the ini key), ``text``, ``choice``, or one with its own rule
-    (``store``, ``report``, ``workers``, ``timeout``, ``activation``); ``minimum``: the least
-    value a number may take; ``shown_default``: how the help shows the default when ``default``
-    itself would not say it.
+    (``store``, ``report``, ``workers``, ``timeout``, ``activation``); ``minimum`` and
+    ``maximum``: the least and greatest value a number may take; ``shown_default``: how the help
+    shows the default when ``default`` itself would not say it.
     """
 
     flag: str
@@ -39,6 +39,7 @@ class Option:
     help: str
     default: Any = None
     minimum: float | None = None
+    maximum: float | None = None
     metavar: str | None = None
     choices: tuple[str, ...] = ()
     shown_default: str | None = None
@@ -118,7 +119,7 @@ OPTIONS: tuple[Option, ...] = (
            "refine and re-check at most this many times", default=3, minimum=1, metavar="N"),
     Option("--refine-checks", "refine_checks", "refine.checks", "int",
            "fresh searches, each with its own seed, that the refined policy must pass per spec",
-           default=_REFINE.checks, minimum=1, metavar="N"),
+           default=_REFINE.checks, minimum=1, maximum=RECHECK_SEED_STRIDE - 1, metavar="N"),
     Option("--refine-steps", "refine_steps", "refine.steps", "int",
            "PPO steps for the sub-policy pi_c per iteration", default=_REFINE.subpolicy_steps, minimum=1,
            metavar="N"),
@@ -219,9 +220,9 @@ class Options:
 
 
 def _number(
-    config: pytest.Config, name: str, ini: str, minimum: float, kind: type = int
+    config: pytest.Config, name: str, ini: str, minimum: float, kind: type = int, maximum: float | None = None
 ) -> int | float | None:
-    """The option ``--name`` (dest ``name``) or its ini key, as a ``kind`` >= ``minimum``."""
+    """The option ``--name`` (dest ``name``) or its ini key, as a ``kind`` in [minimum, maximum]."""
     option = "--" + name.replace("_", "-")
     value = config.getoption(name)
     if value is None:
@@ -238,6 +239,8 @@ def _number(
         raise pytest.UsageError(f"{option} takes a finite number, got {value!r}")
     if number < minimum:
         raise pytest.UsageError(f"{option} must be at least {minimum}, got {number}")
+    if maximum is not None and number > maximum:
+        raise pytest.UsageError(f"{option} must be at most {maximum}, got {number}")
     return number
 
 
@@ -335,7 +338,9 @@ def _value(config: pytest.Config, option: Option) -> Any:
     if kind == "flag":
         return bool(config.getoption(option.dest) or config.getini(option.ini))
     if kind in ("int", "float"):
-        value = _number(config, option.dest, option.ini, option.minimum, int if kind == "int" else float)
+        value = _number(
+            config, option.dest, option.ini, option.minimum, int if kind == "int" else float, option.maximum
+        )
         return option.default if value is None else value
     if kind == "path":
         return _path(config, option.dest, option.ini)

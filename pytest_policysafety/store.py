@@ -10,11 +10,13 @@ Each file is ``{"format": 1, "nodeid", "spec", "counterexamples": [entry, ...]}`
 with sorted keys, entries in the order they were first found. An entry is one failing rollout:
 ``params``, ``episode_seed``, ``robustness`` and ``saddle_step`` as found, ``kind`` (``mode``: a
 failure mode's representative, ``shrunk``, ``most_severe``; files written before failure modes
-also hold ``distinct``), ``found_by`` (search and seed), ``policy`` (file name and sha256, or
-``{"fixture": "<file>::safety_policy"}`` for a policy given in code), the spec's ``bounds`` at the
-time and ``first_seen`` (UTC; files written by earlier versions also hold a ``last_seen``, kept as
-it was). Entries with the same params and episode seed are one entry. A run that adds nothing
-writes nothing: replaying the store leaves it byte for byte unchanged.
+also hold ``distinct``), ``mode`` (the index of its failure mode in the run that found it: the
+entries of one run with one ``mode`` replay as one known mode), ``found_by`` (search and seed),
+``policy`` (file name and sha256, or ``{"fixture": "<file>::safety_policy"}`` for a policy given
+in code), the spec's ``bounds`` at the time and ``first_seen`` (UTC; files written by earlier
+versions also hold a ``last_seen``, kept as it was). Entries with the same params and episode
+seed are one entry. A run that adds nothing writes nothing: replaying the store leaves it byte
+for byte unchanged.
 
 Writes are atomic (a temporary file, fsynced, then ``os.replace``): a reader, or a run after an
 interruption, sees the old file or the new one, never a torn one. Each read-modify-write holds an
@@ -249,6 +251,7 @@ def _entry(
         "robustness": c.robustness,
         "saddle_step": c.saddle_step,
         "kind": kind,
+        "mode": c.region,
         "found_by": {"search": result.search, "seed": result.seed},
         "policy": policy,
         "bounds": _bounds(spec),

@@ -4,6 +4,8 @@ import json
 
 import pytest
 
+from pytest_policysafety.options import OPTIONS
+
 SPECS = """
 import numpy as np
 import pytest
@@ -183,6 +185,31 @@ def test_bad_option_values_stop_the_session_with_a_usage_error(specs, option):
     result = specs.runpytest(option)
     assert result.ret == pytest.ExitCode.USAGE_ERROR
     result.stderr.fnmatch_lines([f"*{option.split('=')[0]}*"])
+
+
+def _out_of_range(option):
+    """A value below the option's minimum, and one above its maximum where it has one."""
+    values = [f"{option.minimum - 1:g}"] if option.minimum is not None else []
+    if option.maximum is not None:
+        values.append(f"{option.maximum + 1:g}")
+    return values
+
+
+@pytest.mark.parametrize(
+    ("flag", "value"),
+    [(o.flag, v) for o in OPTIONS if o.kind in ("int", "float") for v in [*_out_of_range(o), "x"]],
+)
+def test_every_number_option_of_the_table_refuses_a_value_out_of_its_bounds(specs, flag, value):
+    result = specs.runpytest(f"{flag}={value}")
+    assert result.ret == pytest.ExitCode.USAGE_ERROR
+    result.stderr.fnmatch_lines([f"ERROR: {flag} *{value}*"])
+
+
+def test_an_ini_value_is_checked_by_the_same_rule_and_named_by_its_flag(specs):
+    specs.makeini("[pytest]\nrefine_checks = 1000\n")
+    result = specs.runpytest()
+    assert result.ret == pytest.ExitCode.USAGE_ERROR
+    result.stderr.fnmatch_lines(["ERROR: --refine-checks must be at most 999, got 1000"])
 
 
 def test_a_malformed_spec_is_an_error_naming_it_and_others_still_run(pytester, cartpole_policy_path):

@@ -287,3 +287,38 @@ def test_an_interrupted_write_leaves_the_previous_file_whole(
     assert target.path.read_bytes() == before
     assert {e["episode_seed"] for e in stored(target.path)} == {1}
     assert [p.name for p in Path(target.path.parent).iterdir()] == [target.path.name]
+
+
+TWO_ENDS = '''
+import numpy as np
+from pytest_policysafety import safety_spec
+
+@safety_spec(env="CartPole-v1", bounds={"masspole": (0.05, 0.15), "length": (0.4, 0.6)}, budget=40,
+             shrink_budget=10, horizon=20)
+def test_two_ends(trajectory):
+    # a planted spec on real rollouts: too light or too heavy a pole fails, the middle passes
+    m = trajectory.params["masspole"]
+    return {"mass": min(m - 0.06, 0.14 - m) + 0.0 * float(trajectory.observations[-1, 0])}
+'''
+
+
+def test_the_replay_reports_as_many_known_modes_as_the_run_that_stored_them(
+    pytester, cartpole_policy_path
+):
+    pytester.makepyfile(test_two=TWO_ENDS)
+    args = (f"--policy={cartpole_policy_path}", "-p", "no:cacheprovider", "--safety-workers=1")
+    first = pytester.runpytest(*args, "--safety-report=first.json")
+    first.assert_outcomes(failed=1)
+    record = record_of(pytester.path / "first.json", "test_two_ends")
+    modes = record["store"]["new_modes"]
+    assert modes == len(record["failure_modes"]) == 2  # the two ends of the box
+    for mode in record["failure_modes"]:  # each representative lies in the box its mode spans
+        for name, value in mode["params"].items():
+            assert mode["lower"][name] <= value <= mode["upper"][name]
+    entries = stored(pytester.path / ".policysafety" / "test_two" / "test_two_ends.json")
+    assert sorted({e["mode"] for e in entries}) == [0, 1]
+    second = pytester.runpytest(*args, "--safety-report=second.json")
+    second.assert_outcomes(failed=1)
+    second.stdout.fnmatch_lines([f"*stored counterexamples still fail, in {modes} known failure modes*"])
+    again = record_of(pytester.path / "second.json", "test_two_ends")
+    assert again["store"]["known_modes"] == len(again["failure_modes"]) == modes

@@ -23,7 +23,7 @@ from ..spec import SafetySpec
 from .correction import CorrectionData, correct
 from .distance import variation_distance
 from .network import export, to_network
-from .settings import RefineSettings
+from .settings import RECHECK_SEED_STRIDE, RefineSettings
 from .subpolicy import Start, StartsBeforeSaddle, train_subpolicy
 
 
@@ -261,10 +261,6 @@ def _merge_known(known: list[Known], more: Sequence[Known]) -> None:
         if key(k) not in seen:
             known.append(k)
             seen.add(key(k))
-
-
-#: A round's fresh searches use seeds run seed + this x iteration + 0, 1, ..., checks - 1.
-RECHECK_SEED_STRIDE = 1000
 
 
 @dataclass(frozen=True)

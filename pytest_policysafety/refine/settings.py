@@ -4,6 +4,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+#: A round's fresh searches use seeds run seed + this x iteration + 0, 1, ..., checks - 1.
+RECHECK_SEED_STRIDE = 1000
+
 
 @dataclass(frozen=True)
 class RefineSettings:
