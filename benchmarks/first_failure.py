@@ -13,7 +13,7 @@ failure (BO proposes ``--batch`` points at a time; all of a batch is paid for).
 
     python benchmarks/first_failure.py --seeds 10 --budget 400
 
-Writes ``benchmarks/results/first_failure.json`` and prints a Markdown table per problem.
+Writes ``benchmarks/results/first_failure/<--out>.json`` and prints a Markdown table per problem.
 """
 
 from __future__ import annotations
@@ -113,11 +113,19 @@ def first_failure(search: str, seed: int, budget: int, batch: int, robustness, d
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--seeds", type=int, default=10)
+    parser.add_argument(
+        "--first-seed", type=int, default=0, help="seeds first-seed .. first-seed + seeds - 1"
+    )
     parser.add_argument("--budget", type=int, default=400)
     parser.add_argument("--batch", type=int, default=4, help="BO's batch size (the random search uses 1)")
     parser.add_argument("--volume-samples", type=int, default=5000)
+    parser.add_argument(
+        "--searches", nargs="+", default=["bo", "random"], help="random search is unchanged by BO's settings"
+    )
     parser.add_argument("--problems", nargs="+", default=["cartpole", "styblinski-1%", "styblinski-0.1%"])
-    parser.add_argument("--out", default="first_failure.json", help="file name in benchmarks/results")
+    parser.add_argument(
+        "--out", default="batches-of-4", help="run name: benchmarks/results/first_failure/<out>.json"
+    )
     args = parser.parse_args()
     threadpool_limits(limits=1, user_api="blas")  # as find_counterexamples runs the search
     problems = {}
@@ -127,8 +135,10 @@ def main() -> None:
         else:
             robustness, volume, _ = analytic_problem(float(name.split("-")[1].rstrip("%")) / 100)
             dim = 4
-        runs: dict[str, list[dict]] = {"bo": [], "random": []}
-        for seed in range(args.seeds):  # interleaved, so both searches see the same machine load
+        runs: dict[str, list[dict]] = {s: [] for s in args.searches}
+        for seed in range(
+            args.first_seed, args.first_seed + args.seeds
+        ):  # interleaved, so both searches see the same machine load
             for search in runs:
                 batch = args.batch if search == "bo" else 1
                 runs[search].append(first_failure(search, seed, args.budget, batch, robustness, dim))
@@ -152,14 +162,16 @@ def main() -> None:
     out = {
         "date": date.today().isoformat(),
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
-        "command": f"python benchmarks/first_failure.py --seeds {args.seeds} --budget {args.budget} "
-        f"--batch {args.batch}" + (f" --out {args.out}" if args.out != "first_failure.json" else ""),
+        "command": f"python benchmarks/first_failure.py --seeds {args.seeds} --first-seed {args.first_seed} "
+        f"--budget {args.budget} "
+        f"--searches {' '.join(args.searches)} --batch {args.batch} --out {args.out}",
         "volume_samples": args.volume_samples,
         "budget": args.budget,
         "batch": args.batch,
         "problems": problems,
     }
-    path = ROOT / "benchmarks" / "results" / args.out
+    path = ROOT / "benchmarks" / "results" / "first_failure" / f"{args.out}.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(out, indent=1) + "\n")
 
 

@@ -17,7 +17,7 @@ overhead per rollout: (wall time - time in rollouts) / rollouts, over the same r
 
     python benchmarks/high_dim_search.py --seeds 5
 
-Writes ``benchmarks/results/high_dim_search.json`` and prints a Markdown table per problem.
+Writes ``benchmarks/results/high_dim_search/<--out>.json`` and prints a Markdown table per problem.
 """
 
 from __future__ import annotations
@@ -85,7 +85,16 @@ def main() -> None:
     parser.add_argument("--cartpole-random-budget", type=int, default=600, help="real rollouts cost more")
     parser.add_argument("--batch", type=int, default=4, help="BO's batch size (the random search uses 1)")
     parser.add_argument("--volume-samples", type=int, default=1000)
+    parser.add_argument(
+        "--searches", nargs="+", default=["bo", "random"], help="random search is unchanged by BO's settings"
+    )
     parser.add_argument("--problems", nargs="+", default=["synthetic-40d", "cartpole-push-25"])
+    parser.add_argument(
+        "--first-seed", type=int, default=0, help="seeds first-seed .. first-seed + seeds - 1"
+    )
+    parser.add_argument(
+        "--out", default="trust-region", help="run name: benchmarks/results/high_dim_search/<out>.json"
+    )
     args = parser.parse_args()
     threadpool_limits(limits=1, user_api="blas")  # as find_counterexamples runs the search
     problems = {}
@@ -96,8 +105,8 @@ def main() -> None:
             robustness, volume, dim = synthetic_problem()
         else:
             robustness, volume, dim = cartpole_problem(args.volume_samples)
-        runs: dict[str, list[dict]] = {"bo": [], "random": []}
-        for seed in range(args.seeds):
+        runs: dict[str, list[dict]] = {s: [] for s in args.searches}
+        for seed in range(args.first_seed, args.first_seed + args.seeds):
             for search in runs:
                 batch = args.batch if search == "bo" else 1
                 run = first_failure(search, seed, budgets[search], batch, robustness, dim)
@@ -123,14 +132,19 @@ def main() -> None:
     out = {
         "date": date.today().isoformat(),
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, shared",
-        "command": f"python benchmarks/high_dim_search.py --seeds {args.seeds} --bo-budget {args.bo_budget} "
+        "command": f"python benchmarks/high_dim_search.py --seeds {args.seeds} "
+        f"--first-seed {args.first_seed} "
+        f"--bo-budget {args.bo_budget} "
         f"--random-budget {args.random_budget} --cartpole-random-budget {args.cartpole_random_budget} "
-        f"--batch {args.batch} --volume-samples {args.volume_samples}",
+        f"--searches {' '.join(args.searches)} --batch {args.batch} --volume-samples {args.volume_samples} "
+        f"--problems {' '.join(args.problems)} --out {args.out}",
         "push_amplitude_n": AMPLITUDE,
         "batch": args.batch,
         "problems": problems,
     }
-    (ROOT / "benchmarks" / "results" / "high_dim_search.json").write_text(json.dumps(out, indent=1) + "\n")
+    path = ROOT / "benchmarks" / "results" / "high_dim_search" / f"{args.out}.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(out, indent=1) + "\n")
 
 
 if __name__ == "__main__":

@@ -10,15 +10,19 @@ warm from it (ours starts from its defaults).
 
 Two implementations, interleaved in one run on the same data:
 
-- ``ours``: ``pytest_policysafety.search`` (own marginal likelihood with analytic gradients,
-  Cholesky extended by the new rows between refits, one finite-difference L-BFGS-B polish of EI).
+- ``ours``: ``pytest_policysafety.search``'s GP (own marginal likelihood with analytic gradients,
+  Cholesky extended by the new rows between refits) with the EI maximiser the search used before
+  its trust region (one finite-difference L-BFGS-B polish of EI after the candidates; kept here as
+  ``polish_maximise``). The search now scores 1024 candidates and polishes nothing, so its
+  maximisation costs at most this table's.
 - ``sklearn``: the implementation it replaced, kept here only for comparison: scikit-learn's
   ``GaussianProcessRegressor`` refit (L-BFGS-B capped at 25 iterations, warm-started), a full
   Cholesky per fit, and three rounds of 128 local random points after the candidates.
 
     python benchmarks/overhead.py
 
-Writes ``benchmarks/results/overhead.json`` and prints a Markdown table: per (d, n), the median
+Writes ``benchmarks/results/overhead/<--out>.json`` (default ``polish-maximiser``) and prints a
+Markdown table: per (d, n), the median
 over ``--repeats`` of the amortised milliseconds per GP per iteration (window total / w), of the
 slowest iteration, and of the parts (one refit, one fixed-hyperparameter fit, one maximisation).
 Each time is wall clock and, in brackets, this process's CPU time: on a shared machine the wall
@@ -34,6 +38,7 @@ import platform
 import statistics
 import time
 import warnings
+from collections.abc import Callable
 from datetime import date
 from pathlib import Path
 
@@ -45,7 +50,7 @@ from sklearn.gaussian_process import GaussianProcessRegressor
 from sklearn.gaussian_process.kernels import ConstantKernel, Matern, WhiteKernel
 from threadpoolctl import threadpool_info, threadpool_limits
 
-from pytest_policysafety.search.acquisition import expected_improvement, maximise
+from pytest_policysafety.search.acquisition import expected_improvement
 from pytest_policysafety.search.bo import sobol_points
 from pytest_policysafety.search.gp import PredicateGP, matern52
 
@@ -118,7 +123,66 @@ def local_rounds_maximise(acquisition, candidates, allowed, rng):
     return best
 
 
-IMPLEMENTATIONS = {"ours": (PredicateGP, maximise), "sklearn": (SklearnGP, local_rounds_maximise)}
+_STEP = 1e-6  # forward-difference step in the unit cube
+POLISH_FTOL = 1e-6
+
+
+def polish_maximise(
+    acquisition: Callable[[np.ndarray], np.ndarray],
+    candidates: np.ndarray,
+    allowed: Callable[[np.ndarray], np.ndarray],
+    rng: np.random.Generator | None = None,
+    *,
+    polish_iterations: int = 40,
+) -> np.ndarray | None:
+    """The best allowed point found of ``acquisition`` (m, dim) -> (m,) over ``[0, 1]^dim``.
+
+    Scores the ``candidates`` (m, dim), then polishes the best allowed one with one L-BFGS-B run
+    in the cube (at most ``polish_iterations`` iterations) on forward-difference gradients: each
+    gradient is one vectorised call on ``dim + 1`` points. The polished point is returned when it
+    is allowed and scores higher; otherwise the best candidate. Returns (dim,), or None when no
+    candidate is allowed. Deterministic: ``rng`` is accepted for callers and not used.
+
+    The search's maximiser until the trust region replaced it (``search/bo.py`` now scores the
+    region's candidates and takes the best ``q``, with no polish); kept here so that the table
+    this script printed can be reproduced.
+    """
+    scores = np.where(allowed(candidates), acquisition(candidates), -np.inf)
+    i = int(np.argmax(scores))
+    if not np.isfinite(scores[i]):
+        return None
+    best, best_score = candidates[i], float(scores[i])
+    if best_score <= 1e-200 or polish_iterations < 1:  # nothing to gain, or its scale would overflow
+        return best
+    polished, polished_score = _polish(acquisition, best, best_score, polish_iterations)
+    if polished_score > best_score and allowed(polished[None, :])[0]:
+        return polished
+    return best
+
+
+def _polish(
+    acquisition: Callable[[np.ndarray], np.ndarray], start: np.ndarray, score: float, iterations: int
+) -> tuple[np.ndarray, float]:
+    """L-BFGS-B ascent of ``acquisition`` from ``start`` (dim,) whose value is ``score`` > 0."""
+    dim = len(start)
+
+    def objective(u: np.ndarray) -> tuple[float, np.ndarray]:
+        step = np.where(u + _STEP <= 1.0, _STEP, -_STEP)  # stay inside the cube
+        values = acquisition(np.vstack([u, u + np.diag(step)])) / -score  # about -1: well scaled
+        return float(values[0]), (values[1:] - values[0]) / step
+
+    result = minimize(
+        objective,
+        start,
+        method="L-BFGS-B",
+        jac=True,
+        bounds=[(0.0, 1.0)] * dim,
+        options={"maxiter": iterations, "ftol": POLISH_FTOL},
+    )
+    return np.clip(result.x, 0.0, 1.0), -float(result.fun) * score
+
+
+IMPLEMENTATIONS = {"ours": (PredicateGP, polish_maximise), "sklearn": (SklearnGP, local_rounds_maximise)}
 
 
 def window(name: str, x: np.ndarray, y: np.ndarray, n: int, w: int, seed: int) -> dict:
@@ -159,6 +223,9 @@ def main() -> None:
     parser.add_argument("--dims", type=int, nargs="+", default=[2, 4, 8])
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--refit-every", type=int, default=10)
+    parser.add_argument(
+        "--out", default="polish-maximiser", help="run name: benchmarks/results/overhead/<out>.json"
+    )
     args = parser.parse_args()
     threadpool_limits(limits=1, user_api="blas")  # as find_counterexamples runs the search
     load_before = os.getloadavg()[0]
@@ -188,7 +255,8 @@ def main() -> None:
         "load_average": [load_before, os.getloadavg()[0]],  # 1-minute, at the start and the end
         "rows": rows,
     }
-    path = ROOT / "benchmarks" / "results" / "overhead.json"
+    path = ROOT / "benchmarks" / "results" / "overhead" / f"{args.out}.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(out, indent=1) + "\n")
     print()
     print(

@@ -7,7 +7,7 @@ from sklearn.gaussian_process import GaussianProcessRegressor
 from sklearn.gaussian_process.kernels import ConstantKernel, Matern, WhiteKernel
 
 from pytest_policysafety.search import gp as gp_module
-from pytest_policysafety.search.acquisition import expected_improvement, maximise
+from pytest_policysafety.search.acquisition import expected_improvement
 from pytest_policysafety.search.bo import BayesianSearch, RandomSearch
 from pytest_policysafety.search.gp import REFIT_POINTS, PredicateGP, log_marginal_likelihood
 from pytest_policysafety.search.regions import FailureRegions, group_failures
@@ -156,30 +156,6 @@ def test_expected_improvement_matches_monte_carlo(mean, std, best):
 def test_expected_improvement_grows_with_uncertainty_and_with_a_lower_mean():
     ei = expected_improvement(np.array([1.0, 1.0, 0.5]), np.array([0.1, 1.0, 0.1]), best=0.8)
     assert ei[1] > ei[0] and ei[2] > ei[0]
-
-
-def test_maximise_skips_disallowed_points():
-    candidates = np.array([[0.1, 0.1], [0.9, 0.9], [0.5, 0.5]])
-    acquisition = lambda u: -np.abs(u - 0.1).sum(1)  # noqa: E731
-    allowed = lambda u: np.linalg.norm(u - 0.1, axis=1) > 0.2  # noqa: E731
-    best = maximise(acquisition, candidates, allowed, np.random.default_rng(0))
-    assert allowed(best[None])[0]
-    assert (
-        maximise(acquisition, candidates, lambda u: np.zeros(len(u), bool), np.random.default_rng(0)) is None
-    )
-
-
-def test_maximise_polishes_the_best_candidate_towards_the_optimum():
-    optimum = np.array([0.3137, 0.7211, 0.5555])
-    acquisition = lambda u: np.exp(-20 * ((u - optimum) ** 2).sum(1))  # noqa: E731
-    candidates = np.random.default_rng(0).random((64, 3))
-    everywhere = lambda u: np.ones(len(u), bool)  # noqa: E731
-    best_candidate = candidates[np.argmax(acquisition(candidates))]
-    best = maximise(acquisition, candidates, everywhere)
-    assert np.linalg.norm(best - optimum) < 1e-3 < np.linalg.norm(best_candidate - optimum)
-    # a polished point inside a removed region is not returned: the best allowed candidate is
-    outside = lambda u: np.linalg.norm(u - optimum, axis=1) > 0.01  # noqa: E731
-    assert np.array_equal(maximise(acquisition, candidates, outside), best_candidate)
 
 
 def _first_hit(search, seed, f, threshold, budget=60):

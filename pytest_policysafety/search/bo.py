@@ -1,16 +1,33 @@
-"""Bayesian-optimisation falsifier: one GP per predicate, Expected Improvement, region removal.
+"""Bayesian-optimisation falsifier: one GP per predicate, Expected Improvement in a trust region,
+region removal.
 
-Each iteration (Algorithm 1 of Gangopadhyay & Dasgupta, NeurIPS 2021):
+The initial design (:func:`initial_design`): :data:`DESIGN_POINTS` points, the first
+:data:`DESIGN_CORNERS` of them distinct corners of the cube, the rest scrambled Sobol points.
+Then each iteration (Algorithm 1 of Gangopadhyay & Dasgupta, NeurIPS 2021, with a trust region
+after TuRBO-1, Eriksson et al., NeurIPS 2019):
 
-1. Fit one :class:`PredicateGP` per predicate ``k`` to the robustness values seen so far.
+1. Fit one :class:`PredicateGP` per predicate ``k`` (ARD Matern-5/2) to the robustness values
+   seen so far.
 2. For each predicate, the incumbent ``best_k`` is the lowest robustness among evaluated points
-   that lie outside every failure region (0 when there is none): improving on it means finding a
-   new low, or a new failure, away from the failures already found.
-3. The next point maximises ``max_k EI_k(u) / s_k`` over the allowed part of the cube, where
-   ``s_k`` is predicate ``k``'s output standard deviation, so predicates of different scales
-   compete in the same units.
+   that lie outside every failure region, and at most 0 once ``k`` has failed anywhere:
+   improving on it means a new low before the first failure, a new failure away from the modes
+   already found after it.
+3. Candidates: :data:`CANDIDATES` points of the trust region (:class:`.trust_region.TrustRegion`),
+   a box around the centre ``c`` (the point of lowest ``min_k y_k / s_k`` outside the failure
+   regions, ``s_k`` predicate ``k``'s output standard deviation) with sides proportional to the
+   ARD length scales of the GP of the predicate lowest at ``c``. Once a failure is found, another
+   :data:`CANDIDATES` Sobol points of the whole cube join them (the search then looks for other
+   modes, which need not be near the centre). Without a centre (nothing outside the failure
+   regions, or the batch after the region restarted), the whole cube's Sobol points alone.
+4. The batch is the ``q`` allowed candidates of highest ``max_k EI_k(u) / s_k`` (predicates of
+   different scales compete in the same units); uniform random points stand in when fewer than
+   ``q`` are allowed.
+5. The region's side doubles after 3 batches in a row that lower ``min_k y_k / s_k``, halves
+   after ``ceil(max(4 / q, d / q))`` that do not, and restarts (side 0.8, centre chosen among
+   the points evaluated after the restart) when it falls below ``2^-7`` or a new failure is found.
 
-The initial design is a scrambled Sobol sequence of ``max(8, 2 d)`` points (at most the budget).
+Every choice is a function of the seed and the values returned: the same seed and the same
+robustness give the same points, bit for bit, however many workers evaluate a batch.
 """
 
 from __future__ import annotations
@@ -20,12 +37,21 @@ from collections.abc import Callable
 import numpy as np
 from scipy.stats import qmc
 
-from .acquisition import expected_improvement, maximise
+from .acquisition import expected_improvement
 from .gp import PredicateGP
 from .regions import REMOVAL_MARGIN, FailureRegions, FoundModes
+from .trust_region import TrustRegion
 
 Evaluate = Callable[[np.ndarray], list[dict[str, float]]]
 """Evaluates a batch of points of the unit cube (q, dim); returns their robustness, in order."""
+
+#: Points of the initial design (at most the budget).
+DESIGN_POINTS = 8
+#: Corners of the cube among them (at most ``2^d``): failures of control policies often sit at
+#: extreme parameters, where a GP fitted to interior points has no reason to look first.
+DESIGN_CORNERS = 4
+#: Candidates scored per batch.
+CANDIDATES = 1024
 
 
 def sobol_points(dim: int, n: int, rng: np.random.Generator) -> np.ndarray:
@@ -33,6 +59,15 @@ def sobol_points(dim: int, n: int, rng: np.random.Generator) -> np.ndarray:
     engine = qmc.Sobol(dim, scramble=True, seed=rng)
     m = max(0, int(np.ceil(np.log2(max(n, 1)))))
     return engine.random_base2(m)[:n]
+
+
+def initial_design(dim: int, n: int, rng: np.random.Generator, corners: int = DESIGN_CORNERS) -> np.ndarray:
+    """``n`` points (n, dim): ``min(corners, 2^dim, n)`` distinct corners of the cube (Sobol
+    points rounded to 0 or 1, so they spread over the corners), then Sobol points inside it."""
+    picked = np.round(sobol_points(dim, max(corners, 1), rng))[:corners]
+    _, first = np.unique(picked, axis=0, return_index=True)
+    picked = picked[np.sort(first)][:n]
+    return np.vstack([picked, sobol_points(dim, n - len(picked), rng)])
 
 
 def _scaled_ei(models: list[tuple[PredicateGP, float]]) -> Callable[[np.ndarray], np.ndarray]:
@@ -46,33 +81,46 @@ def _scaled_ei(models: list[tuple[PredicateGP, float]]) -> Callable[[np.ndarray]
 
 
 class BayesianSearch:
-    """Propose-evaluate loop in batches of ``batch`` points.
+    """Propose-evaluate loop in batches of ``batch`` points (the module docstring's algorithm).
 
-    ``refit_every``: evaluations between hyperparameter refits. The points of a batch are picked
-    one after another by the Kriging believer: after each pick, every predicate's GP is
-    conditioned (hyperparameters fixed) on its own posterior mean there, as if that had been
-    observed, so the next pick goes elsewhere. The batch size, not the number of workers that
+    ``refit_every``: evaluations between hyperparameter refits. ``design``, ``corners``: the
+    initial design's size and its corners. The batch size, not the number of workers that
     evaluate it, fixes the points: the same seed gives the same search whatever runs it.
     """
 
     name = "bo"
 
-    def __init__(self, candidates: int = 1024, refit_every: int = 10, batch: int = 4) -> None:
+    def __init__(
+        self,
+        candidates: int = CANDIDATES,
+        refit_every: int = 10,
+        batch: int = 4,
+        *,
+        design: int = DESIGN_POINTS,
+        corners: int = DESIGN_CORNERS,
+    ) -> None:
         if batch < 1:
             raise ValueError(f"batch must be at least 1, got {batch}")
         self.candidates = candidates
         self.refit_every = refit_every
         self.batch = batch
+        self.design = design
+        self.corners = corners
 
     def run(self, evaluate: Evaluate, regions: FailureRegions, budget: int, seed: int) -> None:
-        """Evaluate exactly ``budget`` points of the unit cube, in batches of at most ``batch``."""
+        """Evaluate exactly ``budget`` points of the unit cube, in batches of at most ``batch``
+        after the initial design."""
         dim = regions.dim
         rng = np.random.default_rng([seed, 0xB0])
-        design = sobol_points(dim, min(budget, max(8, 2 * dim)), rng)
+        design = initial_design(dim, min(budget, max(1, self.design)), rng, self.corners)
         xs: list[np.ndarray] = list(design)
         ys: list[dict[str, float]] = list(evaluate(design))
         gps: dict[str, PredicateGP] = {}
+        region = TrustRegion(dim, self.batch)
         last_refit = -self.refit_every
+        failures_seen = 0
+        last_batch = 0
+        since = 0  # the region's centre is chosen among the points evaluated from here on
         while len(xs) < budget:
             x = np.array(xs)
             optimise = len(xs) - last_refit >= self.refit_every
@@ -82,7 +130,6 @@ class BayesianSearch:
             observed = {k: np.array([r[k] for r in ys]) for k in names}
             for k in names:
                 gps.setdefault(k, PredicateGP(dim, seed)).fit(x, observed[k], optimise=optimise)
-            # the GPs' estimate of the modes found so far; it follows the fantasies of a batch
             found = FoundModes(
                 [(gps[k], x[observed[k] < 0]) for k in names],
                 [REMOVAL_MARGIN * gps[k].y_scale for k in names],
@@ -99,24 +146,34 @@ class BayesianSearch:
                 best[k] = float(observed[k][allowed_seen].min()) if allowed_seen.any() else 0.0
                 if (observed[k] < 0).any():  # a mode is found: improving means a new failure
                     best[k] = min(best[k], 0.0)
-            picks: list[np.ndarray] = []
-            believed: dict[str, list[float]] = {k: [] for k in names}
-            for _ in range(min(self.batch, budget - len(xs))):
-                if picks:  # Kriging believer: condition on the believed values of the picks so far
-                    fantasy_x = np.vstack([x, picks])
-                    for k in names:
-                        gps[k].fit(fantasy_x, np.append(observed[k], believed[k]), optimise=False)
-                acquisition = _scaled_ei([(gps[k], best[k]) for k in names])
-                u = maximise(acquisition, sobol_points(dim, self.candidates, rng), allowed, rng)
-                if u is None:  # every candidate lies in a failure region: sample anywhere
-                    u = rng.random(dim)
-                for k in names:
-                    mean = float(gps[k].predict(u[None, :])[0][0])
-                    believed[k].append(mean)
-                    best[k] = min(best[k], mean)
-                picks.append(u)
+            scales = {k: max(gps[k].y_scale, 1e-12) for k in names}
+            scaled = np.min([observed[k] / scales[k] for k in names], axis=0)  # (n,)
+            failing = int((scaled < 0).sum())
+            if failing > failures_seen:  # a new failure: the region starts again elsewhere
+                region.restart()
+                failures_seen, since = failing, len(xs)
+            elif last_batch:  # did the last batch lower the lowest value before it (in today's scales)?
+                before = scaled[:-last_batch].min()
+                if region.update(bool(scaled[-last_batch:].min() < before - 1e-3 * abs(before))):
+                    since = len(xs)
+            eligible = allowed_seen.copy()
+            eligible[:since] = False
+            if eligible.any():
+                i = int(np.flatnonzero(eligible)[np.argmin(scaled[eligible])])
+                lead = gps[min(names, key=lambda k: observed[k][i] / scales[k])]
+                pool = region.candidates(x[i], lead.length_scales, self.candidates, rng)
+            else:
+                pool = sobol_points(dim, self.candidates, rng)
+            if failures_seen and eligible.any():  # looking for other modes: the whole cube as well
+                pool = np.vstack([pool, sobol_points(dim, self.candidates, rng)])
+            q = min(self.batch, budget - len(xs))
+            scores = np.where(allowed(pool), _scaled_ei([(gps[k], best[k]) for k in names])(pool), -np.inf)
+            top = np.argsort(-scores, kind="stable")[:q]
+            picks = [pool[j] if np.isfinite(scores[j]) else rng.random(dim) for j in top]
+            picks += [rng.random(dim) for _ in range(q - len(picks))]
             ys.extend(evaluate(np.array(picks)))
             xs.extend(picks)
+            last_batch = len(picks)
 
 
 class RandomSearch:

@@ -26,7 +26,8 @@ by L-BFGS-B in ``theta``, at most :data:`REFIT_ITERATIONS` iterations, on at mos
 :data:`REFIT_POINTS` of the data. Every refit starts cold, from :data:`INITIAL`: a refit
 warm-started from the previous optimum stays there once it has every length scale at its lower
 bound (the kernel matrix is then diagonal and the gradient vanishes), and such runs found a
-quarter fewer distinct failures (``benchmarks/search_settings.py``). Between refits the
+quarter fewer distinct failures (``benchmarks/results/search_settings/polish-and-refit-start.json``,
+from ``benchmarks/search_settings.py`` as of commit 90bd2c3). Between refits the
 hyperparameters stay fixed; when the new data extend the previous data (new rows appended,
 as in a BO loop or a batch of fantasies), the Cholesky factor is extended by the new rows instead
 of recomputed: O(n^2 k) for k new points instead of O(n^3).
