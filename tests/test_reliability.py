@@ -287,11 +287,12 @@ class Glitchy(gym.Wrapper):
     ``mode`` "raise" raises, "nan" ("inf") returns NaN (inf) observations, "nan-reward"
     ("inf-reward") a NaN (inf) reward,
     "nan-then-raise" returns NaN at ``at`` and raises 3 steps later; "reset" raises in a reset
-    with seed 7 (``glitch`` is only set after reset)."""
+    with seed 7 (``glitch`` is only set after reset). Below ``upper`` only, when given: a band
+    inside the box, away from its corners (where a search may start)."""
 
-    def __init__(self, mode, threshold=0.8, at=12):
+    def __init__(self, mode, threshold=0.8, at=12, upper=float("inf")):
         super().__init__(gym.make("CartPole-v1"))
-        self.mode, self.threshold, self.at = mode, threshold, at
+        self.mode, self.threshold, self.at, self.upper = mode, threshold, at, upper
         self.glitch, self.steps = 0.0, 0
 
     def reset(self, **kwargs):
@@ -303,7 +304,7 @@ class Glitchy(gym.Wrapper):
     def step(self, action):
         self.steps += 1
         obs, reward, terminated, truncated, info = self.env.step(action)
-        if self.glitch > self.threshold:
+        if self.threshold < self.glitch < self.upper:
             if self.steps == self.at and self.mode == "raise":
                 raise RuntimeError("simulator diverged")
             if self.steps == self.at and self.mode == "nan-reward":
@@ -396,11 +397,11 @@ def test_nan_observations_rewards_and_reset_errors_are_faults_at_the_step_they_h
 
 
 FAULT_SPECS = """
-@safety_spec(env=lambda: Glitchy("raise", 0.9), bounds=HEAVY, setup=set_glitch, budget=30, seed=3)
+@safety_spec(env=lambda: Glitchy("raise", 0.9, upper=0.97), bounds=HEAVY, setup=set_glitch, budget=30, seed=3)
 def test_env_raises(trajectory):
     return {"angle": 0.2 - np.abs(trajectory.signal("theta")).max()}
 
-@safety_spec(env=lambda: Glitchy("nan", 0.9), bounds=HEAVY, setup=set_glitch, budget=30, seed=3)
+@safety_spec(env=lambda: Glitchy("nan", 0.9, upper=0.97), bounds=HEAVY, setup=set_glitch, budget=30, seed=3)
 def test_env_nan(trajectory):
     return {"angle": 0.2 - np.abs(trajectory.signal("theta")).max()}
 """
@@ -440,7 +441,7 @@ def test_an_environment_fault_is_a_failing_spec_naming_params_step_and_exception
     specs = {s["nodeid"].split("::")[1]: s for s in json.loads(report.read_text())["specs"]}
     for spec in specs.values():
         fault = spec["environment_fault"]
-        assert spec["outcome"] == "failed" and fault["step"] == 12 and fault["params"]["glitch"] > 0.9
+        assert spec["outcome"] == "failed" and fault["step"] == 12 and 0.9 < fault["params"]["glitch"] < 0.97
         assert spec["evaluations"] == len(spec["history"]) == fault["evaluation"] - 1
         assert spec["failing_evaluations"] > 0 and spec["counterexamples"]  # found before the fault, kept
 
