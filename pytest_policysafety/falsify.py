@@ -106,7 +106,9 @@ def find_counterexamples(
     the search. When one still fails or faults, the result is the replays' (``result.stored``)
     and no search runs; otherwise the search runs, and what it found is recorded in the store
     (one entry per failure mode plus the shrunk and most severe, also after Ctrl-C).
-    ``result.known`` says what the replay gave.
+    ``result.known`` says what the replay gave. The replays run on the search's own simulators:
+    like the search, they rely on a rollout being a function of its params and seed alone (a
+    ``setup`` must write everything it changes on every reset).
 
     Faults, one rule for every phase: an :class:`EnvironmentFault` (the environment raised,
     returned NaN or inf, overran the timeout, or killed its worker twice) is a finding about its
@@ -129,46 +131,54 @@ def find_counterexamples(
     seed = spec.seed if seed is None else int(seed)
     episode_seed = seed if episode_seed is None else int(episode_seed)
     job = job_for(spec, policy, rollout_timeout)
+    stopped: KeyboardInterrupt | None = None
+    known = None
     with (
         threadpool_limits(limits=1, user_api="blas"),
         Rollouts(job, episode_seed, workers=workers, executor=executor) as rollouts,
     ):
         simulator, _ = rollouts.local()  # makes the environment and binds the policy, or fails here
-        result = SpecResult(
-            spec.name,
-            search,
-            seed,
-            budget,
-            simulator.horizon,
-            spec.distinct_radius,
-            episode_seed=episode_seed,
-        )
-        known = None
+
+        def new_result() -> SpecResult:
+            return SpecResult(
+                spec.name,
+                search,
+                seed,
+                budget,
+                simulator.horizon,
+                spec.distinct_radius,
+                episode_seed=episode_seed,
+            )
+
+        result = new_result()
         try:
             if store is not None:
                 known = KnownCounterexamples(store.path, store.shown_path)
                 result.known, result.phase = known, "store replay"
                 replay_stored(store, spec, rollouts, fixtures, known)
                 if known.findings:  # the spec fails on what is known: no search
-                    result_from_replays(known, spec, result, fixtures)
+                    replays = new_result()  # built whole, then kept: Ctrl-C while building loses nothing
+                    result_from_replays(known, spec, replays, fixtures)
+                    result = replays
                     result.phase = "done"
-                    result.worker_faults = rollouts.faults
-                    return result
+            if not result.stored:
                 result.phase = "search"
-            _search(spec, rollouts, result, search, batch, fixtures, progress, certify, confidence)
-        except KeyboardInterrupt as interrupt:  # leaving the block terminates the workers, without waiting
-            result.interrupted = True
-            if known is not None and result.phase == "store replay":
-                result_from_replays(known, spec, result, fixtures)  # the replays done before it
+                _search(spec, rollouts, result, search, batch, fixtures, progress, certify, confidence)
+        except KeyboardInterrupt as interrupt:
+            rollouts.close(terminate=True)  # the workers stop now, without waiting for their rollouts
+            stopped = interrupt
+            if known is not None and result.phase == "store replay":  # the replays done before it
+                known.interrupted = True
+                result = new_result()
+                result_from_replays(known, spec, result, fixtures)
             elif result.failures and not result.failure_modes:  # what was found before it, grouped
                 group_into_modes(result, spec.space, lambda c: c)
-            result.worker_faults = rollouts.faults
-            if store is not None and known is not None:
-                store.record(known, result, spec)
-            raise SearchInterrupted(result, str(interrupt)) from None
+            result.interrupted = True
         result.worker_faults = rollouts.faults
-    if store is not None and known is not None:
+    if store is not None and known is not None:  # after the workers are gone, also on Ctrl-C
         store.record(known, result, spec)
+    if stopped is not None:
+        raise SearchInterrupted(result, str(stopped)) from None
     return result
 
 

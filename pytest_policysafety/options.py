@@ -119,7 +119,7 @@ OPTIONS: tuple[Option, ...] = (
            "refine and re-check at most this many times", default=3, minimum=1, metavar="N"),
     Option("--refine-checks", "refine_checks", "refine.checks", "int",
            "fresh searches, each with its own seed, that the refined policy must pass per spec",
-           default=_REFINE.checks, minimum=1, maximum=RECHECK_SEED_STRIDE - 1, metavar="N"),
+           default=_REFINE.checks, minimum=1, maximum=RECHECK_SEED_STRIDE, metavar="N"),
     Option("--refine-steps", "refine_steps", "refine.steps", "int",
            "PPO steps for the sub-policy pi_c per iteration", default=_REFINE.subpolicy_steps, minimum=1,
            metavar="N"),

@@ -206,10 +206,10 @@ def test_every_number_option_of_the_table_refuses_a_value_out_of_its_bounds(spec
 
 
 def test_an_ini_value_is_checked_by_the_same_rule_and_named_by_its_flag(specs):
-    specs.makeini("[pytest]\nrefine_checks = 1000\n")
+    specs.makeini("[pytest]\nrefine_checks = 1001\n")
     result = specs.runpytest()
     assert result.ret == pytest.ExitCode.USAGE_ERROR
-    result.stderr.fnmatch_lines(["ERROR: --refine-checks must be at most 999, got 1000"])
+    result.stderr.fnmatch_lines(["ERROR: --refine-checks must be at most 1000, got 1001"])
 
 
 def test_a_malformed_spec_is_an_error_naming_it_and_others_still_run(pytester, cartpole_policy_path):

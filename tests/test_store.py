@@ -289,7 +289,7 @@ def test_an_interrupted_write_leaves_the_previous_file_whole(
     assert [p.name for p in Path(target.path.parent).iterdir()] == [target.path.name]
 
 
-TWO_ENDS = '''
+TWO_ENDS = """
 import numpy as np
 from pytest_policysafety import safety_spec
 
@@ -299,12 +299,10 @@ def test_two_ends(trajectory):
     # a planted spec on real rollouts: too light or too heavy a pole fails, the middle passes
     m = trajectory.params["masspole"]
     return {"mass": min(m - 0.06, 0.14 - m) + 0.0 * float(trajectory.observations[-1, 0])}
-'''
+"""
 
 
-def test_the_replay_reports_as_many_known_modes_as_the_run_that_stored_them(
-    pytester, cartpole_policy_path
-):
+def test_the_replay_reports_as_many_known_modes_as_the_run_that_stored_them(pytester, cartpole_policy_path):
     pytester.makepyfile(test_two=TWO_ENDS)
     args = (f"--policy={cartpole_policy_path}", "-p", "no:cacheprovider", "--safety-workers=1")
     first = pytester.runpytest(*args, "--safety-report=first.json")
@@ -322,3 +320,34 @@ def test_the_replay_reports_as_many_known_modes_as_the_run_that_stored_them(
     second.stdout.fnmatch_lines([f"*stored counterexamples still fail, in {modes} known failure modes*"])
     again = record_of(pytester.path / "second.json", "test_two_ends")
     assert again["store"]["known_modes"] == len(again["failure_modes"]) == modes
+
+
+def test_ctrl_c_while_the_replays_result_is_built_keeps_each_replay_once(
+    tmp_path, cartpole_policy, monkeypatch
+):
+    from pytest_policysafety import SearchInterrupted
+    from pytest_policysafety.spec import SafetySpec
+
+    spec = never_safe.safety_spec
+    store = CounterexampleStore(
+        tmp_path, "t.py::never_safe", policy={"fixture": "conftest.py::safety_policy"}
+    )
+    find_counterexamples(spec, cartpole_policy, search="random", seed=0, store=store)
+    before = store.path.read_bytes()
+    entries = len(stored(store.path))
+    original, calls = SafetySpec.saddle_step, []
+
+    def ctrl_c_once(self, trajectory, fixtures=None):  # Ctrl-C while the replays' saddle steps run
+        if not calls:
+            calls.append(trajectory)
+            raise KeyboardInterrupt
+        return original(self, trajectory, fixtures)
+
+    monkeypatch.setattr(SafetySpec, "saddle_step", ctrl_c_once)
+    with pytest.raises(SearchInterrupted) as info:
+        find_counterexamples(spec, cartpole_policy, search="random", seed=0, store=store)
+    result = info.value.result
+    assert result.interrupted and result.phase == "store replay" and result.stored
+    assert len(result.evaluations) == len(result.known.replayed) == entries  # each replay once
+    assert len(result.failures) == entries and result.failure_modes
+    assert store.path.read_bytes() == before  # the stored entries failed it: nothing to add

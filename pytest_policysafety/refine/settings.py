@@ -4,7 +4,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-#: A round's fresh searches use seeds run seed + this x iteration + 0, 1, ..., checks - 1.
+#: A round's fresh searches use seeds run seed + this x iteration + 0, 1, ..., checks - 1, so
+#: ``checks`` may be at most this many without two rounds sharing a seed.
 RECHECK_SEED_STRIDE = 1000
 
 

@@ -159,8 +159,8 @@ class FailureRegions:
 class FoundModes:
     """The GPs' estimate of the failure modes found so far (the module docstring's removal rule).
 
-    ``models``: per predicate with failures, its GP (as it is now: conditioned on fantasies too,
-    in a batch) and its failing observed points (f, dim). ``margins``: ``m_k`` per model.
+    ``models``: per predicate with failures, its GP (as fitted on every evaluation so far) and its
+    failing observed points (f, dim). ``margins``: ``m_k`` per model.
     """
 
     def __init__(self, models: Sequence[tuple[PredicateGP, np.ndarray]], margins: Sequence[float]) -> None:
