@@ -220,8 +220,10 @@ def test_ctrl_c_with_a_rollout_hung_in_a_worker_stops_at_once_and_kills_the_work
 ):
     pytester.makepyfile(
         test_specs=ENV_SPECS
+        # at its 12th reset a worker's environment hangs: past the 8-point first batch however the
+        # pool shares it out, so the search has results to keep when Ctrl-C comes
         + """
-@safety_spec(env=lambda: Signals(at=6, hang=True), bounds=BOUNDS, budget=200, horizon=200,
+@safety_spec(env=lambda: Signals(at=12, hang=True), bounds=BOUNDS, budget=200, horizon=200,
              nominal={"masspole": 0.1, "length": 0.5})
 def test_hangs(trajectory):
     return upright(trajectory)
