@@ -49,8 +49,6 @@ from pytest_policysafety import (
     write_failure_map,
 )
 
-ROOT = Path(__file__).resolve().parent.parent
-RESULTS = ROOT / "benchmarks" / "results"
 RATE, CONFIDENCE = 0.01, 0.95
 LOW, HIGH = 0.05, 0.15
 TEETH = 1000

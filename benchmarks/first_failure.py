@@ -19,7 +19,6 @@ Writes ``benchmarks/results/first_failure/<--out>.json`` and prints a Markdown t
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import statistics
@@ -29,11 +28,11 @@ from datetime import date
 from pathlib import Path
 
 import numpy as np
+from examples import result_path, save_json
 from threadpoolctl import threadpool_limits
 
 from pytest_policysafety import load_policy, safety_spec
 from pytest_policysafety.falsify import SEARCHES
-from pytest_policysafety.rollout import Simulator
 from pytest_policysafety.search.regions import FailureRegions
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -69,11 +68,12 @@ def analytic_problem(fraction: float) -> tuple[Callable[[np.ndarray], np.ndarray
     return (lambda u: styblinski_tang(u) - level), float(np.mean(values < level)), level
 
 
-def cartpole_problem(samples: int) -> tuple[Callable[[np.ndarray], np.ndarray], float, int]:
-    spec = rare_speeding.safety_spec
-    simulator = Simulator(spec.name, spec.env, spec.space)
-    policy = load_policy(POLICY)
-    actor = policy.bind(simulator.env.observation_space, simulator.env.action_space)
+def spec_problem(spec, samples: int) -> tuple[Callable[[np.ndarray], np.ndarray], float, int]:
+    """``(robustness, volume, dim)`` of a spec run with the committed CartPole policy: robustness
+    maps unit-cube points (n, dim) to each rollout's lowest robustness (n,), reset seed 0; volume
+    is the failing fraction of ``samples`` uniform points."""
+    simulator = spec.simulator()
+    actor = load_policy(POLICY).bind(simulator.env.observation_space, simulator.env.action_space)
 
     def robustness(us: np.ndarray) -> np.ndarray:
         out = []
@@ -85,6 +85,11 @@ def cartpole_problem(samples: int) -> tuple[Callable[[np.ndarray], np.ndarray], 
     rng = np.random.default_rng(12345)
     volume = float(np.mean(robustness(rng.random((samples, spec.space.dim))) < 0))
     return robustness, volume, spec.space.dim
+
+
+def cartpole_problem(samples: int) -> tuple[Callable[[np.ndarray], np.ndarray], float, int]:
+    """The rare CartPole failure (:func:`spec_problem` of ``rare_speeding``)."""
+    return spec_problem(rare_speeding.safety_spec, samples)
 
 
 def first_failure(search: str, seed: int, budget: int, batch: int, robustness, dim: int) -> dict:
@@ -170,9 +175,7 @@ def main() -> None:
         "batch": args.batch,
         "problems": problems,
     }
-    path = ROOT / "benchmarks" / "results" / "first_failure" / f"{args.out}.json"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(out, indent=1) + "\n")
+    save_json(result_path(__file__, f"{args.out}.json"), out)
 
 
 if __name__ == "__main__":

@@ -23,7 +23,6 @@ Writes ``benchmarks/results/high_dim_search/<--out>.json`` and prints a Markdown
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import statistics
@@ -31,14 +30,13 @@ from datetime import date
 from pathlib import Path
 
 import numpy as np
-from first_failure import first_failure, styblinski_tang
+from examples import result_path, save_json
+from first_failure import first_failure, spec_problem, styblinski_tang
 from threadpoolctl import threadpool_limits
 
-from pytest_policysafety import load_policy, piecewise_constant, safety_spec
-from pytest_policysafety.rollout import Simulator
+from pytest_policysafety import piecewise_constant, safety_spec
 
 ROOT = Path(__file__).resolve().parent.parent
-POLICY = ROOT / "example_project" / "policies" / "cartpole.zip"
 RELEVANT = [0, 13, 26, 39]
 AMPLITUDE = 7.5
 SEGMENTS = 25
@@ -58,23 +56,6 @@ def synthetic_problem(dim: int = 40, fraction: float = 0.001):
 )
 def upright_under_pushes(trajectory):
     return 0.2 - np.abs(trajectory.signal("theta")).max()
-
-
-def cartpole_problem(samples: int):
-    spec = upright_under_pushes.safety_spec
-    simulator = Simulator(spec.name, spec.env, spec.space, horizon=spec.horizon)
-    actor = load_policy(POLICY).bind(simulator.env.observation_space, simulator.env.action_space)
-
-    def robustness(us: np.ndarray) -> np.ndarray:
-        out = []
-        for u in us:
-            trajectory = simulator.rollout(actor, spec.space.to_params(spec.space.from_unit(u)), 0)
-            out.append(min(spec.robustness(trajectory).values()))
-        return np.array(out)
-
-    rng = np.random.default_rng(12345)
-    volume = float(np.mean(robustness(rng.random((samples, spec.space.dim))) < 0))
-    return robustness, volume, spec.space.dim
 
 
 def main() -> None:
@@ -104,7 +85,7 @@ def main() -> None:
         if name == "synthetic-40d":
             robustness, volume, dim = synthetic_problem()
         else:
-            robustness, volume, dim = cartpole_problem(args.volume_samples)
+            robustness, volume, dim = spec_problem(upright_under_pushes.safety_spec, args.volume_samples)
         runs: dict[str, list[dict]] = {s: [] for s in args.searches}
         for seed in range(args.first_seed, args.first_seed + args.seeds):
             for search in runs:
@@ -142,9 +123,7 @@ def main() -> None:
         "batch": args.batch,
         "problems": problems,
     }
-    path = ROOT / "benchmarks" / "results" / "high_dim_search" / f"{args.out}.json"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(out, indent=1) + "\n")
+    save_json(result_path(__file__, f"{args.out}.json"), out)
 
 
 if __name__ == "__main__":

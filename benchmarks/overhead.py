@@ -43,6 +43,7 @@ from datetime import date
 from pathlib import Path
 
 import numpy as np
+from examples import result_path, save_json
 from scipy.linalg import cho_solve, cholesky, solve_triangular
 from scipy.optimize import minimize
 from sklearn.exceptions import ConvergenceWarning
@@ -255,9 +256,7 @@ def main() -> None:
         "load_average": [load_before, os.getloadavg()[0]],  # 1-minute, at the start and the end
         "rows": rows,
     }
-    path = ROOT / "benchmarks" / "results" / "overhead" / f"{args.out}.json"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(out, indent=1) + "\n")
+    save_json(result_path(__file__, f"{args.out}.json"), out)
     print()
     print(
         "| d | n | ours: ms/iteration | ours: slowest | sklearn: ms/iteration | sklearn: slowest "

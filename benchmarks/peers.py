@@ -50,6 +50,7 @@ from importlib import metadata
 from pathlib import Path
 
 import numpy as np
+from examples import result_path, save_json
 from failure_modes import problem as planted_problem
 from first_failure import analytic_problem, cartpole_problem
 from high_dim_search import synthetic_problem
@@ -357,9 +358,7 @@ def main() -> None:
         "versions": {t: version(TOOLS[t][1]) for t in args.tools},
         "problems": results,
     }
-    path = ROOT / "benchmarks" / "results" / "peers" / f"{args.out}.json"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(out, indent=1) + "\n")
+    save_json(result_path(__file__, f"{args.out}.json"), out)
 
 
 if __name__ == "__main__":

@@ -13,13 +13,13 @@ Writes ``benchmarks/results/search_settings/<--out>.json`` and prints a Markdown
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import statistics
 from datetime import date
 from pathlib import Path
 
+from examples import result_path, save_json
 from first_failure import analytic_problem, cartpole_problem, first_failure
 from high_dim_search import synthetic_problem
 from threadpoolctl import threadpool_limits
@@ -90,9 +90,7 @@ def main() -> None:
         f"--problems {' '.join(args.problems)} --out {args.out}",
         "rollouts_to_first_failure": results,
     }
-    path = ROOT / "benchmarks" / "results" / "search_settings" / f"{args.out}.json"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(out, indent=1) + "\n")
+    save_json(result_path(__file__, f"{args.out}.json"), out)
 
 
 if __name__ == "__main__":
