@@ -142,8 +142,13 @@ class ParameterSpace:
         return parts if p.vector else parts[0]
 
     def from_unit(self, u: np.ndarray) -> np.ndarray:
-        """Map points of the unit cube to the box: ``u`` (..., dim) -> (..., dim)."""
-        return self.low + np.clip(u, 0.0, 1.0) * (self.high - self.low)
+        """Map points of the unit cube to the box: ``u`` (..., dim) -> (..., dim).
+
+        The result lies in ``[low, high]`` exactly, rounding included: ``low + 1.0 * (high - low)``
+        can exceed ``high`` by one ulp, so the sum is clipped to the box as well.
+        """
+        x = self.low + np.clip(u, 0.0, 1.0) * (self.high - self.low)
+        return np.clip(x, self.low, self.high)
 
     def to_unit(self, x: np.ndarray) -> np.ndarray:
         """Inverse of :meth:`from_unit`: ``x`` (..., dim) -> (..., dim)."""

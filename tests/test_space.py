@@ -2,6 +2,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from pytest_policysafety import SpecError, safety_spec
 from pytest_policysafety.space import ParameterSpace
@@ -15,6 +17,22 @@ def test_vector_and_scalar_parameters_map_to_and_from_the_unit_cube():
     assert x.tolist() == [1.0, -1.0, 20.0]
     assert space.to_params(x) == {"a": 1.0, "state": [-1.0, 20.0]}
     assert np.allclose(space.to_unit(space.to_vector({"a": 1.0, "state": [-1.0, 20.0]})), [0.5, 0, 1])
+
+
+def test_the_unit_cube_corners_map_inside_the_box_despite_rounding():
+    # 0.0898 + 1.0 * (0.3572 - 0.0898) rounds one ulp above 0.3572: CI found this bound.
+    space = ParameterSpace("s", {"masspole": (0.08976406298742831, 0.3571675459826161)})
+    assert space.from_unit(np.array([1.0])).tolist() == [0.3571675459826161]
+
+
+@given(
+    low=st.floats(-1e3, 0.0),
+    high=st.floats(1e-3, 1e3),
+    u=st.sampled_from([0.0, 1.0, 0.5, 1e-17, 1 - 1e-16]),
+)
+def test_every_point_of_the_unit_cube_maps_inside_the_box(low, high, u):
+    space = ParameterSpace("s", {"a": (low, high)})
+    assert space.contains(space.from_unit(np.array([u])))
 
 
 @pytest.mark.parametrize(
