@@ -11,10 +11,11 @@ import torch
 
 from pytest_policysafety import find_counterexamples, load_policy, safety_spec
 from pytest_policysafety.refine.algorithm import replay_known
-from pytest_policysafety.refine.correction import clipped_objective
+from pytest_policysafety.refine.correction import clipped_objective, reference_samples
 from pytest_policysafety.refine.distance import trajectory_distance, variation_distance
 from pytest_policysafety.refine.network import export, save, to_network
 from pytest_policysafety.refine.replay import ReplayMismatch, replay_to
+from pytest_policysafety.refine.subpolicy import Start, StartsBeforeSaddle
 from pytest_policysafety.refine.session import stored_known
 from pytest_policysafety.rollout import Simulator
 from pytest_policysafety.store import spec_file
@@ -102,6 +103,39 @@ def test_clipped_objective_pulls_towards_the_reference_action_and_stops_at_the_c
     log_prob = torch.distributions.Categorical(logits=logits).log_prob(torch.tensor([1]))
     (-clipped_objective(log_prob, reference, clip=0.2)).backward()
     assert logits.grad[0, 1] < 0 < logits.grad[0, 0]  # gradient descent raises the logit of a = 1
+
+
+def test_continuous_ratio_is_one_where_pi_theta_s_mean_is_pi_c_s_whatever_pi_c_s_std(pendulum_sb3_path):
+    old = to_network(load_policy(pendulum_sb3_path), gym.make("Pendulum-v1").action_space)
+    states = torch.as_tensor(np.random.default_rng(0).uniform(-1, 1, (64, 3)), dtype=torch.float32)
+    with torch.no_grad():
+        mean = old(states)
+    trained_std = torch.full_like(mean, 0.05)  # PPO shrank pi_c's std; pi_theta keeps pi_old's
+    subpolicy = torch.distributions.Normal(mean, trained_std)
+    draws = reference_samples(subpolicy, old, samples=50)
+    actions = torch.cat([a for a, _ in draws])
+    reference = torch.cat([lp for _, lp in draws])
+    with torch.no_grad():
+        ratio = torch.exp(old.log_prob(states.repeat(50, 1), actions) - reference)
+    torch.testing.assert_close(ratio, torch.ones_like(ratio))
+    # the actions spread with pi_old's std, not pi_c's, so the ratio's clip bounds each sample's pull
+    spread = float((actions - mean.repeat(50, 1)).std())
+    assert spread == pytest.approx(float(torch.exp(old.log_std)), rel=0.1)
+
+
+def test_sub_policy_episodes_carry_their_real_flags(failures):
+    failure = next(c for c in failures if c.trajectory.terminated)  # the pole fell: CartPole ended it
+    record = failure.trajectory
+    env = StartsBeforeSaddle([Start(upright.safety_spec, record, failure.saddle_step)], beta=1.0, window=5)
+    env.begin(env.starts[0], failure.saddle_step - 1)
+    assert not env.episode().terminated
+    flags = []
+    for action in record.actions[failure.saddle_step - 1 :]:
+        *_, terminated, truncated, _ = env.step(action)
+        flags.append((terminated, truncated))
+    episode = env.episode()
+    assert np.array_equal(episode.observations, record.observations)
+    assert (episode.terminated, episode.truncated) == flags[-1] == (True, False)
 
 
 def test_variation_distance_is_equation_6():

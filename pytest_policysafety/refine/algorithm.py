@@ -20,9 +20,9 @@ from ..result import Counterexample, SpecResult
 from ..rollout import Simulator
 from ..space import Params
 from ..spec import SafetySpec
-from .correction import CorrectionData, correct
+from .correction import CorrectionData, correct, reference_samples
 from .distance import variation_distance
-from .network import export, to_network
+from .network import PolicyNetwork, export, to_network
 from .settings import RECHECK_SEED_STRIDE, RefineSettings
 from .subpolicy import Start, StartsBeforeSaddle, train_subpolicy
 
@@ -84,9 +84,15 @@ def _starts(groups: Sequence[SpecFailures]) -> list[Start]:
 
 
 def _corrected_data(
-    env: StartsBeforeSaddle, model: Any, settings: RefineSettings
+    env: StartsBeforeSaddle, model: Any, settings: RefineSettings, old: PolicyNetwork
 ) -> tuple[CorrectionData, int]:
-    """pi_c's rollouts from evenly spaced pre-saddle states; keeps those that satisfy the spec."""
+    """pi_c's rollouts from evenly spaced pre-saddle states; keeps those that satisfy the spec
+    (scored with the episodes' real flags). Returns the correction's samples and how many
+    rollouts were kept.
+
+    Actions and their reference log-probabilities: :func:`reference_samples` (continuous actions
+    take the std of pi_old's network ``old``).
+    """
     torch.manual_seed(settings.seed)
     states, actions, log_probs, kept = [], [], [], 0
     for start in env.starts:
@@ -108,12 +114,11 @@ def _corrected_data(
             kept += 1
             batch = torch.as_tensor(np.stack(visited))
             with torch.no_grad():
-                distribution = model.policy.get_distribution(batch)
-                for _ in range(settings.samples):
-                    sample = distribution.sample()
+                subpolicy = model.policy.get_distribution(batch).distribution
+                for action, log_prob in reference_samples(subpolicy, old, settings.samples):
                     states.append(batch.numpy())
-                    actions.append(sample.numpy())
-                    log_probs.append(distribution.log_prob(sample).numpy())
+                    actions.append(action.numpy())
+                    log_probs.append(log_prob.numpy())
     if not states:
         return CorrectionData(np.empty((0,)), np.empty((0,)), np.empty((0,))), 0
     return CorrectionData(np.concatenate(states), np.concatenate(actions), np.concatenate(log_probs)), kept
@@ -161,8 +166,8 @@ def refine_policy(
         else None
     )
     model = train_subpolicy(env, settings.subpolicy_steps, settings.seed, init=init)
-    data, kept = _corrected_data(env, model, settings)
     network = init if init is not None else to_network(policy, env.action_space)  # pi_c only read init
+    data, kept = _corrected_data(env, model, settings, network)
     stats: dict[str, float] = {}
     if kept:
         retention_states = np.concatenate(

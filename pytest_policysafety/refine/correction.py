@@ -44,6 +44,30 @@ def retention_kl(network: PolicyNetwork, states: torch.Tensor, reference: torch.
     return ((out - reference) ** 2 / (2.0 * variance)).sum(-1).mean()
 
 
+def reference_samples(
+    subpolicy: torch.distributions.Distribution, old: PolicyNetwork, samples: int
+) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """``samples`` draws of (actions (B,) or (B, act_dim), their log-probability (B,)) from the
+    ratio's reference at B states, given pi_c's distribution there (``subpolicy``).
+
+    Discrete actions: pi_c itself. Continuous: pi_c's means with the std of pi_old's network
+    ``old``, the std the correction's pi_theta keeps (only its means move). Both sides of the
+    ratio then share one std: the ratio is exactly 1 where pi_theta's mean is pi_c's, and the clip
+    bounds how far each sample pulls the mean, whatever std PPO trained pi_c to.
+    """
+    if old.discrete:
+        reference = subpolicy
+    else:
+        mean = subpolicy.mean
+        std = torch.exp(old.log_std).expand_as(mean)
+        reference = torch.distributions.Independent(torch.distributions.Normal(mean, std), 1)
+    draws = []
+    for _ in range(samples):
+        action = reference.sample()
+        draws.append((action, reference.log_prob(action)))
+    return draws
+
+
 @dataclass(frozen=True)
 class CorrectionData:
     """States (N, obs_dim), actions of pi_c (N,) or (N, act_dim) and their log pi_c (N,)."""

@@ -61,6 +61,7 @@ class _Episode:
             values[: steps + 1] = record.extras[k][: steps + 1]
         self.t = steps
         self.record = record
+        self.terminated = self.truncated = False  # the episode's real flags, set by each step
 
     def append(self, obs: np.ndarray, action: Any, reward: float, extras: Mapping[str, float]) -> None:
         self.actions[self.t] = action
@@ -70,15 +71,16 @@ class _Episode:
         for k, values in self.extras.items():
             values[self.t] = extras[k]
 
-    def trajectory(self, terminated: bool = False, truncated: bool = False) -> Trajectory:
+    def trajectory(self) -> Trajectory:
+        """The episode so far, with the flags of its last step (a spec may read them)."""
         t = self.t
         return Trajectory(
             self.observations[: t + 1],
             self.actions[:t],
             self.rewards[:t],
             self.record.params,
-            terminated,
-            truncated,
+            self.terminated,
+            self.truncated,
             self.record.seed,
             extras={k: v[: t + 1] for k, v in self.extras.items()},
             channels=self.record.channels,
@@ -143,13 +145,15 @@ class StartsBeforeSaddle(gym.Env):
         adapter = simulator.adapter
         episode.append(obs, action, float(reward), adapter.extras(simulator.env) if adapter else {})
         truncated = truncated or episode.t >= simulator.horizon
-        penalty = self._violation(episode.trajectory(terminated, truncated))
+        episode.terminated, episode.truncated = bool(terminated), bool(truncated)
+        penalty = self._violation(episode.trajectory())
         shaped = float(reward) + self.beta * (penalty - self._penalty)
         self._penalty = penalty
         return obs, shaped, bool(terminated), bool(truncated), info
 
     def episode(self) -> Trajectory:
-        """The current episode from step 0, replayed prefix included."""
+        """The current episode from step 0, replayed prefix included, with its real
+        ``terminated``/``truncated`` flags (``truncated`` also at the spec's horizon)."""
         assert self._episode is not None
         return self._episode.trajectory()
 
