@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import math
 import os
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -164,6 +165,7 @@ def add_options(parser: pytest.Parser) -> None:
 class RefineOptions:
     """The ``--refine-*`` settings of a session that refines (``Options.refine``)."""
 
+    #: The refined policy's file, checked writable (None without ``--policy``: nothing to refine).
     out: str | None
     iterations: int
     checks: int
@@ -288,6 +290,37 @@ def _file_on_the_way(directory: Path) -> Path | None:
     return None
 
 
+def default_output(policy: str | Path) -> Path:
+    """``<name>.refined.<ext>`` next to the input policy."""
+    policy = Path(policy)
+    return policy.with_name(f"{policy.stem}.refined{policy.suffix}")
+
+
+def refined_output(policy: str, out: str | None) -> str:
+    """The file ``--refine`` writes: ``out``, else :func:`default_output` of ``policy``.
+
+    Raises ``pytest.UsageError`` before any work when it cannot be written: it is the input
+    policy, a directory, below a file, or in a directory without write permission.
+    """
+    given = out is not None
+    path = Path(out) if given else default_output(policy)
+    what = f"--refine-out {path}" if given else f"--refine-out (default {path})"
+    if path.resolve() == Path(policy).resolve():
+        raise pytest.UsageError(f"{what} is the input policy: the refined policy never overwrites it")
+    if path.is_dir():
+        raise pytest.UsageError(f"{what} must be a file path, but it is a directory")
+    blocked = _file_on_the_way(path.parent)
+    if blocked is not None:
+        raise pytest.UsageError(f"{what} cannot be written: {blocked} is a file")
+    existing = next(p for p in (path.parent, *path.parent.parents) if p.exists())
+    try:  # a probe file: permission bits alone do not tell (root, read-only mounts, /proc)
+        with tempfile.TemporaryFile(dir=existing):
+            pass
+    except OSError as exc:
+        raise pytest.UsageError(f"{what} cannot be written in {existing}: {exc.strerror}") from None
+    return str(path)
+
+
 def _timeout(config: pytest.Config, option: Option) -> float | None:
     """``--safety-rollout-timeout`` in seconds (default 600); 0 turns the limit off (None)."""
     value = _number(config, option.dest, option.ini, option.minimum, float)
@@ -368,6 +401,8 @@ def read_options(config: pytest.Config) -> Options:
     values = {option.field: _value(config, option) for option in OPTIONS}
     refine = {f.split(".", 1)[1]: v for f, v in values.items() if f.startswith("refine.")}
     plain = {f: v for f, v in values.items() if not f.startswith("refine.")}
+    if plain["refine"] and plain["policy"] is not None:
+        refine["out"] = refined_output(plain["policy"], refine["out"])
     plain["refine"] = RefineOptions(**refine) if plain["refine"] else None
     return Options(**plain)
 

@@ -54,7 +54,7 @@ def test_the_ci_recipe_is_a_workflow_that_gates_uploads_and_refines():
     assert "git+" in plugin or plugin.endswith(".whl[plots]")
     refine_run = next(s["run"] for s in refine["steps"] if s.get("run", "").startswith("pytest"))
     assert "--refine" in refine_run and "-n" not in refine_run.split()
-    from pytest_policysafety.refine.session import default_output
+    from pytest_policysafety.options import default_output
 
     refined = next(s for s in refine["steps"] if s.get("uses", "").startswith("actions/upload-artifact"))
     assert str(default_output("candidate.zip")) in refined["with"]["path"].split()

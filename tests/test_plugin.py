@@ -212,6 +212,38 @@ def test_an_ini_value_is_checked_by_the_same_rule_and_named_by_its_flag(specs):
     result.stderr.fnmatch_lines(["ERROR: --refine-checks must be at most 1000, got 1001"])
 
 
+@pytest.mark.parametrize(
+    ("out", "problem"),
+    [
+        ("policy.zip", "--refine-out */policy.zip is the input policy: the refined policy never overwrites it"),
+        (".", "--refine-out * must be a file path, but it is a directory"),
+        ("afile/refined.zip", "--refine-out */afile/refined.zip cannot be written: */afile is a file"),
+        ("/proc/refined.zip", "--refine-out /proc/refined.zip cannot be written in /proc: *"),
+    ],
+)
+def test_a_refine_output_that_cannot_be_written_stops_the_session_before_any_work(
+    specs, cartpole_policy_path, out, problem
+):
+    (specs.path / "policy.zip").write_bytes(cartpole_policy_path.read_bytes())
+    (specs.path / "afile").write_text("")
+    result = specs.runpytest("--policy=policy.zip", "--refine", f"--refine-out={out}")
+    assert result.ret == pytest.ExitCode.USAGE_ERROR
+    result.stderr.fnmatch_lines([f"ERROR: {problem}"])
+    result.stdout.no_fnmatch_line("*collected*")  # before collection: no spec ran
+
+
+def test_the_default_refine_output_is_checked_too(specs, cartpole_policy_path):
+    folder = specs.path / "policies"
+    folder.mkdir()
+    (folder / "policy.zip").write_bytes(cartpole_policy_path.read_bytes())
+    (folder / "policy.refined.zip").mkdir()  # where the default output would go
+    result = specs.runpytest("--policy=policies/policy.zip", "--refine")
+    assert result.ret == pytest.ExitCode.USAGE_ERROR
+    result.stderr.fnmatch_lines(
+        ["ERROR: --refine-out (default */policies/policy.refined.zip) must be a file path, but it is a directory"]
+    )
+
+
 def test_a_malformed_spec_is_an_error_naming_it_and_others_still_run(pytester, cartpole_policy_path):
     pytester.makepyfile(
         test_bad="""

@@ -9,7 +9,7 @@ import pytest
 
 from ..errors import SpecError
 from ..known import misfit
-from ..options import Options
+from ..options import Options, default_output
 from ..policies import TrustedSB3Policy, load_policy
 from ..report import format_table
 from ..spec import SafetySpec
@@ -17,12 +17,6 @@ from ..spec_item import ORIGIN_KEY, RESULT_KEY, RUN_KEY
 from ..store import CounterexampleStore
 from .algorithm import Known, RefineSettings, SpecRun, refine_until_safe
 from .network import save
-
-
-def default_output(path: str | Path) -> Path:
-    """``<name>.refined.<ext>`` next to the input."""
-    path = Path(path)
-    return path.with_name(f"{path.stem}.refined{path.suffix}")
 
 
 def stored_known(store: str | None, nodeid: str, spec: SafetySpec) -> list[Known]:
@@ -108,7 +102,7 @@ def refine_session(session: pytest.Session, options: Options) -> dict[str, Any] 
     if outcome.policy is None:
         section.update(message=outcome.message)
         return section
-    out = Path(asked.out) if asked.out else default_output(options.policy)
+    out = Path(asked.out if asked.out else default_output(options.policy))
     save(outcome.policy, options.policy, out)
     after = outcome.after
     known = sum(a["known_failures"] for a in after.values())
