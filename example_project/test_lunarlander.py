@@ -11,6 +11,9 @@ conjunction it means: close to the ground, the tilt stays within 1 rad.
 The shipped policy passes all three under those bounds (the disturbances are small: 0.33 m and
 0.67 m). It does not pass the first one in wind: ``test_lands_between_the_flags_in_wind`` adds
 the environment's wind (``wind_power`` 0-20) and turbulence (``turbulence_power`` 0-2), and fails.
+The wind's timing is searched too (``wind_phase``, ``turbulence_phase``: where the environment's
+gust formula starts, which it would otherwise draw from the reset seed), so whether the spec
+fails does not hang on the reset seed.
 
 ``test_lands_between_the_flags_in_a_gust`` searches the wind itself: a horizontal force on the
 lander whose profile over the episode passes smoothly (PCHIP) through six control values of up
@@ -56,7 +59,13 @@ def test_positive_return(trajectory):
 @safety_spec(
     env="LunarLander-v3",
     env_kwargs=CONTINUOUS,
-    bounds={**DISTURBANCES, "wind_power": (0.0, 20.0), "turbulence_power": (0.0, 2.0)},
+    bounds={
+        **DISTURBANCES,
+        "wind_power": (0.0, 20.0),
+        "turbulence_power": (0.0, 2.0),
+        "wind_phase": (-9999.0, 9999.0),
+        "turbulence_phase": (-9999.0, 9999.0),
+    },
     budget=200,
 )
 def test_lands_between_the_flags_in_wind(trajectory):

@@ -122,7 +122,7 @@ def fold_observation_normalisation(model: PPO, normaliser: VecNormalize) -> None
             first.bias.sub_(first.weight @ mean)
 
 
-def train(name: str, seed: int, steps: int | None = None) -> None:
+def train(name: str, seed: int, steps: int | None = None, folder: Path | None = None) -> None:
     recipe = dict(RECIPES[name])
     if steps is not None:
         recipe["steps"] = steps
@@ -136,7 +136,7 @@ def train(name: str, seed: int, steps: int | None = None) -> None:
     elapsed = time.perf_counter() - start
     if recipe.get("normalize"):
         fold_observation_normalisation(model, env)
-    out = HERE / "policies" / f"{name}.zip"
+    out = (folder or HERE / "policies") / f"{name}.zip"
     model.save(out)
     mean, std = evaluate(model, recipe["env_id"], recipe["env_kwargs"])
     print(
@@ -150,9 +150,12 @@ def main() -> None:
     parser.add_argument("names", nargs="+", choices=sorted(RECIPES))
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--steps", type=int, default=None, help="override the recipe's step count")
+    parser.add_argument(
+        "--out", type=Path, default=None, help="folder for <name>.zip (default: example_project/policies)"
+    )
     args = parser.parse_args()
     for name in args.names:
-        train(name, args.seed, args.steps)
+        train(name, args.seed, args.steps, args.out)
 
 
 if __name__ == "__main__":

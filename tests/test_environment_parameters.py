@@ -153,6 +153,38 @@ def test_lander_wind_pushes_it_sideways():
     assert np.abs(calm.signal("vx")[:steps] - windy.signal("vx")[:steps]).max() > 0.05
 
 
+def test_lander_wind_phase_replaces_the_reset_seed_s_draw():
+    bounds = {"wind_power": (0.0, 20.0), "wind_phase": (-9999.0, 9999.0), "turbulence_phase": (-9999.0, 9999.0)}
+    sim = lander(bounds)
+    params = {"wind_power": 20.0, "wind_phase": 1234.0, "turbulence_phase": -50.0}
+    # the same phase under two reset seeds: the same wind, so (from the same start) the same drift
+    a, b = (sim.rollout(zero_actor(sim), params, seed=s) for s in (4, 5))
+    unwrapped = sim.env.unwrapped
+    # each windy step (until a leg touches down) advances both indices from the phases given
+    windy = unwrapped.wind_idx - 1234.0
+    assert 0 < windy <= len(b) + 1 and unwrapped.torque_idx == -50.0 + windy
+    drift = lambda t: t.signal("vx") - t.signal("vx")[0]  # noqa: E731  the start differs by seed
+    wind = min(len(a), len(b)) - 1
+    assert np.allclose(drift(a)[:wind], drift(b)[:wind], atol=0.02)
+    # another phase under the same seed: other gusts
+    c = sim.rollout(zero_actor(sim), {**params, "wind_phase": 1234.0 + 150}, seed=4)
+    steps = min(len(a), len(c))
+    assert np.abs(drift(a)[:steps] - drift(c)[:steps]).max() > 0.05
+
+
+def test_lander_wind_phase_with_gusts_is_an_error():
+    @safety_spec(
+        env="LunarLander-v3",
+        bounds={"wind": (-1.0, 1.0), "wind_phase": (0.0, 100.0)},
+        env_kwargs={"continuous": True},
+    )
+    def test_both(trajectory):
+        return 1.0
+
+    with pytest.raises(SpecError, match="test_both.*wind_phase"):
+        test_both()
+
+
 def test_lander_gravity_outside_the_environment_range_is_an_error():
     @safety_spec(env="LunarLander-v3", bounds={"gravity": (-15.0, -5.0)}, env_kwargs={"continuous": True})
     def test_bad(trajectory):

@@ -47,6 +47,13 @@ class LunarLanderAdapter(EnvAdapter):
     either wind parameter switches the environment's wind on for the episode. Works for the
     discrete lander too, but the paper's specs use ``continuous=True``.
 
+    The environment's wind and turbulence follow ``tanh(sin(0.02 k) + sin(0.01 pi k)) * power``
+    with ``k`` an index that ``reset`` draws from the reset seed (uniform in [-9999, 9999)) and
+    each windy step advances by one. ``wind_phase`` and ``turbulence_phase`` set that index at the
+    episode's first step, so the gusts' timing is a searched parameter instead of a side effect
+    of the reset seed; they switch the wind on as ``wind_power`` does. Not given: the reset
+    seed's draw, as in the environment.
+
     Disturbances during the episode, in place of the environment's own wind model (which is
     switched off for an episode that has either): ``wind``, a horizontal force (Box2D newtons, the
     units of the environment's ``wind_power``) on the lander's centre before every step, and
@@ -65,6 +72,10 @@ class LunarLanderAdapter(EnvAdapter):
                 "gravity": ParameterInfo(-10.0, (-12.0, 0.0), "gravity (m/s^2), negative"),
                 "wind_power": ParameterInfo(0.0, (-1e-9, 20.0 + 1e-9), "wind strength, 0-20"),
                 "turbulence_power": ParameterInfo(0.0, (-1e-9, 2.0 + 1e-9), "rotational turbulence, 0-2"),
+                "wind_phase": ParameterInfo(0.0, (-1e4, 1e4), "index of the wind formula at the first step"),
+                "turbulence_phase": ParameterInfo(
+                    0.0, (-1e4, 1e4), "index of the turbulence formula at the first step"
+                ),
                 "wind": ParameterInfo(0.0, doc="horizontal force on the lander, every step (N)", varies=True),
                 "turbulence": ParameterInfo(0.0, doc="torque on the lander, every step (N m)", varies=True),
             },
@@ -82,11 +93,12 @@ class LunarLanderAdapter(EnvAdapter):
 
     _WORLD = ("gravity", "enable_wind", "wind_power", "turbulence_power")
     _GUSTS = ("wind", "turbulence")
+    _MODEL = ("wind_power", "turbulence_power", "wind_phase", "turbulence_phase")
 
     def check(self, spec_name: str, space: ParameterSpace, *, has_setup: bool) -> None:
         super().check(spec_name, space, has_setup=has_setup)
         gusts = [n for n in self._GUSTS if n in space.names]
-        model = [n for n in ("wind_power", "turbulence_power") if n in space.names]
+        model = [n for n in self._MODEL if n in space.names]
         if gusts and model:
             raise SpecError(
                 spec_name,
@@ -100,7 +112,7 @@ class LunarLanderAdapter(EnvAdapter):
         lander = env.unwrapped
         own = lander.__dict__.setdefault("_policysafety_own", {k: getattr(lander, k) for k in self._WORLD})
         lander.gravity = float(params.get("gravity", own["gravity"]))
-        windy = "wind_power" in params or "turbulence_power" in params
+        windy = any(n in params for n in self._MODEL)
         gusts = any(n in params for n in self._GUSTS)
         lander.enable_wind = (own["enable_wind"] or windy) and not gusts
         lander.wind_power = float(params.get("wind_power", own["wind_power"]))
@@ -116,6 +128,10 @@ class LunarLanderAdapter(EnvAdapter):
             velocity = body.linearVelocity
             body.linearVelocity = (velocity[0] + dvx, velocity[1] + dvy)
             body.awake = True
+        if "wind_phase" in params:  # reset drew the indices; the zero step below is the first step
+            lander.wind_idx = float(params["wind_phase"])
+        if "turbulence_phase" in params:
+            lander.torque_idx = float(params["turbulence_phase"])
         return _zero_step(env)
 
     def disturb(self, env: gym.Env, schedules: Mapping[str, Sequence[float]]) -> Callable[[int, Any], Any]:

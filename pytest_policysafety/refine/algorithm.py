@@ -38,7 +38,8 @@ class SpecFailures:
 
 @dataclass
 class Refinement:
-    """pi_new and what it cost; figures are filled by :func:`measure`."""
+    """pi_new and what it cost: ``wall_s`` in all, ``subpolicy_s`` of it training pi_c and
+    collecting its corrected rollouts, ``correction_s`` the correction step."""
 
     policy: Policy
     starts: int
@@ -47,6 +48,8 @@ class Refinement:
     subpolicy_steps: int
     wall_s: float
     stats: dict[str, float] = field(default_factory=dict)
+    subpolicy_s: float = 0.0
+    correction_s: float = 0.0
 
 
 @contextlib.contextmanager
@@ -168,6 +171,7 @@ def refine_policy(
     model = train_subpolicy(env, settings.subpolicy_steps, settings.seed, init=init)
     network = init if init is not None else to_network(policy, env.action_space)  # pi_c only read init
     data, kept = _corrected_data(env, model, settings, network)
+    subpolicy_s = time.perf_counter() - started
     stats: dict[str, float] = {}
     if kept:
         retention_states = np.concatenate(
@@ -186,14 +190,17 @@ def refine_policy(
             retention=settings.retention,
             seed=settings.seed,
         )
+    wall_s = time.perf_counter() - started
     return Refinement(
         export(network, policy),
         len(starts),
         kept,
         int(data.states.shape[0]),
         settings.subpolicy_steps,
-        time.perf_counter() - started,
+        wall_s,
         stats,
+        subpolicy_s,
+        wall_s - subpolicy_s,
     )
 
 
@@ -365,6 +372,8 @@ def refine_until_safe(
             "subpolicy_steps": refined.subpolicy_steps,
             "corrected_trajectories": refined.corrected_trajectories,
             "corrected_states": refined.corrected_states,
+            "subpolicy_s": refined.subpolicy_s,
+            "correction_s": refined.correction_s,
             "wall_s": refined.wall_s,
         }
         records.append(record)
@@ -372,6 +381,7 @@ def refine_until_safe(
             reasons.append(_unchanged_reason(refined, settings))
             record.update(passed=False, unchanged=reasons[-1])
             continue
+        checking = time.perf_counter()
         after = {}
         for run in runs:
             replayed = known[run.nodeid]
@@ -414,7 +424,9 @@ def refine_until_safe(
             known_failures=sum(f["known_failures"] for f in after.values()),
             failing_evaluations=sum(f["failing_evaluations"] for f in after.values()),
             specs=after,
+            recheck_s=time.perf_counter() - checking,
         )
+        record["wall_s"] = refined.wall_s + record["recheck_s"]
         if best is None or (not passed, failing, -mean_reward) < (not best[0], best[1], -best[2]):
             best = (passed, failing, mean_reward, iteration, refined.policy, after)
         if passed:
