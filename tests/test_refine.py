@@ -15,7 +15,7 @@ from pytest_policysafety.refine.correction import clipped_objective, reference_s
 from pytest_policysafety.refine.distance import trajectory_distance, variation_distance
 from pytest_policysafety.refine.network import export, save, to_network
 from pytest_policysafety.refine.replay import ReplayMismatch, replay_to
-from pytest_policysafety.refine.subpolicy import Start, StartsBeforeSaddle
+from pytest_policysafety.refine.subpolicy import Start, StartsBeforeSaddle, deterministic_actor
 from pytest_policysafety.refine.session import stored_known
 from pytest_policysafety.rollout import Simulator
 from pytest_policysafety.store import spec_file
@@ -121,6 +121,22 @@ def test_continuous_ratio_is_one_where_pi_theta_s_mean_is_pi_c_s_whatever_pi_c_s
     # the actions spread with pi_old's std, not pi_c's, so the ratio's clip bounds each sample's pull
     spread = float((actions - mean.repeat(50, 1)).std())
     assert spread == pytest.approx(float(torch.exp(old.log_std)), rel=0.1)
+
+
+@pytest.mark.parametrize("env_id", ["CartPole-v1", "Pendulum-v1"])
+def test_the_sub_policy_s_numpy_actor_acts_as_sb3_s_deterministic_predict(env_id):
+    from stable_baselines3 import PPO
+
+    env = gym.make(env_id)
+    model = PPO("MlpPolicy", env, seed=3, device="cpu", policy_kwargs={"activation_fn": torch.nn.ReLU})
+    with torch.no_grad():  # move the weights off their initialisation, the mean far past the bounds
+        for p in model.policy.parameters():
+            p.mul_(3.0)
+    actor = deterministic_actor(model, env)
+    for obs in np.random.default_rng(0).uniform(-2, 2, (200, *env.observation_space.shape)):
+        obs = obs.astype(np.float32)
+        expected, _ = model.predict(obs, deterministic=True)
+        np.testing.assert_allclose(np.asarray(actor(obs), dtype=float), np.asarray(expected, dtype=float), atol=1e-5)
 
 
 def test_sub_policy_episodes_carry_their_real_flags(failures):

@@ -24,7 +24,7 @@ from .correction import CorrectionData, correct, reference_samples
 from .distance import variation_distance
 from .network import PolicyNetwork, export, to_network
 from .settings import RECHECK_SEED_STRIDE, RefineSettings
-from .subpolicy import Start, StartsBeforeSaddle, train_subpolicy
+from .subpolicy import SUBPOLICY_ENVS, Start, StartsBeforeSaddle, deterministic_actor, train_subpolicy
 
 
 @dataclass(frozen=True)
@@ -97,6 +97,7 @@ def _corrected_data(
     take the std of pi_old's network ``old``).
     """
     torch.manual_seed(settings.seed)
+    actor = deterministic_actor(model, env)
     states, actions, log_probs, kept = [], [], [], 0
     for start in env.starts:
         steps = start.steps(env.window)
@@ -109,8 +110,7 @@ def _corrected_data(
             done = False
             while not done:
                 visited.append(np.asarray(obs, dtype=np.float32))
-                action, _ = model.predict(obs, deterministic=True)
-                obs, _, terminated, truncated, _ = env.step(action)
+                obs, _, terminated, truncated, _ = env.step(actor(obs))
                 done = terminated or truncated
             if min(start.spec.robustness(env.episode(), start.fixtures).values()) < 0:
                 continue
@@ -162,17 +162,28 @@ def refine_policy(
     starts = _starts(groups)
     if not starts:  # every failure violates the spec in its initial state: nothing to learn
         return Refinement(policy, 0, 0, 0, 0, time.perf_counter() - started)
-    env = StartsBeforeSaddle(starts, settings.beta, settings.window)
+    envs = [StartsBeforeSaddle(starts, settings.beta, settings.window) for _ in range(SUBPOLICY_ENVS)]
+    env = envs[0]
     init = (
         to_network(policy, env.action_space)
         if settings.init == "old" and isinstance(policy, MlpPolicy)
         else None
     )
-    model = train_subpolicy(env, settings.subpolicy_steps, settings.seed, init=init)
+    model = train_subpolicy(envs, settings.subpolicy_steps, settings.seed, init=init)
     network = init if init is not None else to_network(policy, env.action_space)  # pi_c only read init
     data, kept = _corrected_data(env, model, settings, network)
     subpolicy_s = time.perf_counter() - started
     stats: dict[str, float] = {}
+
+    def corrected(candidate: PolicyNetwork) -> bool:
+        """Whether pi_theta passes every failure it is corrected on, replayed (the round's
+        acceptance asks that, and more): the correction stops there."""
+        new = export(candidate, policy)
+        return not any(
+            any(replay_known(g.spec, new, _known_of(g.failures), g.fixtures, settings.rollout_timeout))
+            for g in groups
+        )
+
     if kept:
         retention_states = np.concatenate(
             [
@@ -189,6 +200,7 @@ def refine_policy(
             epochs=settings.epochs,
             retention=settings.retention,
             seed=settings.seed,
+            stop=corrected if settings.early_stop else None,
         )
     wall_s = time.perf_counter() - started
     return Refinement(
@@ -372,6 +384,7 @@ def refine_until_safe(
             "subpolicy_steps": refined.subpolicy_steps,
             "corrected_trajectories": refined.corrected_trajectories,
             "corrected_states": refined.corrected_states,
+            "correction_epochs": int(refined.stats.get("epochs", 0)),
             "subpolicy_s": refined.subpolicy_s,
             "correction_s": refined.correction_s,
             "wall_s": refined.wall_s,

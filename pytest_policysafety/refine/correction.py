@@ -19,6 +19,7 @@ the retention term three quarters of the correction's time (``benchmarks/correct
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -88,12 +89,16 @@ def correct(
     batch_size: int = 256,
     retention: float = 1.0,
     seed: int = 0,
+    stop: Callable[[PolicyNetwork], bool] | None = None,
 ) -> dict[str, float]:
-    """Update ``network`` (starting at pi_old) in place; returns the final objective values.
+    """Update ``network`` (starting at pi_old) in place; returns the final objective values and
+    ``epochs``, how many ran.
 
-    ``epochs`` passes over ``data`` in minibatches of ``batch_size``; each minibatch's retention
-    term is the mean KL over ``batch_size`` retention states drawn without replacement (all of
-    them when there are fewer). Deterministic for a given ``seed``.
+    At most ``epochs`` passes over ``data`` in minibatches of ``batch_size``; each minibatch's
+    retention term is the mean KL over ``batch_size`` retention states drawn without replacement
+    (all of them when there are fewer). ``stop``, asked after each pass, ends the correction when
+    it returns True (the refinement asks whether the corrected failures pass). Deterministic
+    for a given ``seed`` (and ``stop``).
     """
     generator = torch.Generator().manual_seed(seed)
     states = torch.as_tensor(data.states, dtype=torch.float32)
@@ -105,6 +110,7 @@ def correct(
     optimiser = torch.optim.Adam(network.parameters(), lr=learning_rate)
     n, m = states.shape[0], kept.shape[0]
     objective = kl = torch.tensor(0.0)
+    done = 0
     for _ in range(epochs):
         order = torch.randperm(n, generator=generator)
         for i in range(0, n, batch_size):
@@ -121,4 +127,7 @@ def correct(
             optimiser.zero_grad()
             loss.backward()
             optimiser.step()
-    return {"clip_objective": float(objective.detach()), "retention_kl": float(kl.detach())}
+        done += 1
+        if stop is not None and stop(network):
+            break
+    return {"clip_objective": float(objective.detach()), "retention_kl": float(kl.detach()), "epochs": done}

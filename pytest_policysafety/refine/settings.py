@@ -17,7 +17,10 @@ class RefineSettings:
     window: states before each saddle point that pi_c may start from.
     subpolicy_steps: PPO environment steps for pi_c.
     init: "old" starts pi_c from pi_old's actor weights (SB3 policies), "fresh" from scratch.
-    clip, learning_rate, epochs, retention: the correction (see ``correction``).
+    clip, learning_rate, epochs, retention: the correction (see ``correction``); ``epochs`` is
+        at most how many passes it makes.
+    early_stop: end the correction after the first pass at which pi_theta passes every failure
+        it is corrected on, replayed.
     samples: actions drawn from pi_c per corrected state.
     starts_per_failure: corrected rollouts per failure, from evenly spaced pre-saddle states.
     paired_rollouts, nominal_rollouts: rollouts for the variation distance and the reward.
@@ -35,6 +38,7 @@ class RefineSettings:
     learning_rate: float = 1e-3
     epochs: int = 30
     retention: float = 1.0
+    early_stop: bool = True
     samples: int = 4
     starts_per_failure: int = 3
     paired_rollouts: int = 20

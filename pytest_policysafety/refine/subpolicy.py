@@ -158,14 +158,24 @@ class StartsBeforeSaddle(gym.Env):
         return self._episode.trajectory()
 
 
-def train_subpolicy(env: StartsBeforeSaddle, steps: int, seed: int, *, init: Any = None) -> Any:
-    """Train pi_c with Stable-Baselines3 PPO on ``env`` for ``steps`` environment steps.
+#: Environments pi_c's PPO steps in lock-step: one forward pass of its networks serves them all
+#: (SB3 costs about a millisecond per forward pass, far more than a CartPole step).
+SUBPOLICY_ENVS = 8
+#: PPO steps between updates, over all the environments together.
+SUBPOLICY_ROLLOUT = 512
+
+
+def train_subpolicy(envs: Sequence[StartsBeforeSaddle], steps: int, seed: int, *, init: Any = None) -> Any:
+    """Train pi_c with Stable-Baselines3 PPO on ``envs`` (copies of one
+    :class:`StartsBeforeSaddle`, stepped together) for ``steps`` environment steps in all.
 
     ``init``: a ``PolicyNetwork`` of pi_old whose weights (hidden layers, head, log std) start
     pi_c's actor, or None for a fresh network of the same default shape. Returns the SB3 model.
+    Deterministic for a given ``seed`` and number of environments.
     """
     import torch
     from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import DummyVecEnv
 
     torch.set_num_threads(1)
     kwargs: dict[str, Any] = {}
@@ -173,13 +183,14 @@ def train_subpolicy(env: StartsBeforeSaddle, steps: int, seed: int, *, init: Any
         hidden = [m.out_features for m in init.body if isinstance(m, torch.nn.Linear)][:-1]
         activation = next((type(m) for m in init.body if not isinstance(m, torch.nn.Linear)), torch.nn.Tanh)
         kwargs["policy_kwargs"] = {"net_arch": {"pi": hidden, "vf": [64, 64]}, "activation_fn": activation}
+    vector = DummyVecEnv([(lambda e=e: e) for e in envs])
     model = PPO(
         "MlpPolicy",
-        env,
+        vector,
         seed=seed,
         device="cpu",
         verbose=0,
-        n_steps=512,
+        n_steps=max(1, SUBPOLICY_ROLLOUT // len(envs)),
         batch_size=64,
         n_epochs=10,
         **kwargs,
@@ -188,6 +199,25 @@ def train_subpolicy(env: StartsBeforeSaddle, steps: int, seed: int, *, init: Any
         _copy_actor(init, model.policy)
     model.learn(total_timesteps=steps)
     return model
+
+
+def deterministic_actor(model: Any, env: gym.Env) -> Any:
+    """pi_c's deterministic action for one observation, as SB3's ``predict(obs,
+    deterministic=True)`` gives it (the most probable action, or the mean clipped to the action
+    space), computed by a numpy copy of its actor: SB3's ``predict`` costs about a millisecond a call."""
+    import torch
+
+    from ..policies import MlpPolicy, sb3_actor_layers
+
+    state = model.policy.state_dict()
+    layers = [
+        (state[f"{n}.weight"].numpy().copy(), state[f"{n}.bias"].numpy().copy()) for n in sb3_actor_layers(state)
+    ]
+    activation = next(
+        (type(m).__name__ for m in model.policy.mlp_extractor.policy_net if not isinstance(m, torch.nn.Linear)),
+        "Identity",
+    )
+    return MlpPolicy("pi_c", "sb3", layers, activation).bind(env.observation_space, env.action_space)
 
 
 def _copy_actor(network: Any, policy: Any) -> None:
