@@ -7,7 +7,10 @@ index of its first failing search rollout), and the shrunk counterexample of see
 
     python benchmarks/environments.py cartpole pendulum lunarlander bipedalwalker --seeds 3
 
-Writes ``benchmarks/results/environments/table1.json`` and prints Markdown.
+Writes ``benchmarks/results/environments/table1.json`` and prints Markdown. With ``--merge``
+the environments run replace only their own rows of the file (an environment's policy retrained,
+say), the other rows and the runs that measured them kept: ``runs`` lists each run's date,
+commit, command and environments.
 """
 
 from __future__ import annotations
@@ -59,23 +62,48 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--out", default="environments/table1.json")
     parser.add_argument("--print-only", action="store_true", help="print the tables of --out, run nothing")
+    parser.add_argument(
+        "--merge",
+        action="store_true",
+        help="keep --out's rows of the environments not run now (and the runs that measured them)",
+    )
     args = parser.parse_args()
     if args.print_only:
         print_table(json.loads((ROOT / "benchmarks" / "results" / args.out).read_text())["results"])
         return
     path = ROOT / "benchmarks" / "results" / args.out
-    header = {
+    run = {
         "date": date.today().isoformat(),
         "commit": _commit(),
-        "command": f"python benchmarks/environments.py {' '.join(args.envs)} --seeds {args.seeds}",
+        "command": f"python benchmarks/environments.py {' '.join(args.envs)} --seeds {args.seeds}"
+        + (" --merge" if args.merge else ""),
+        "envs": list(args.envs),
     }
+    kept: list[dict] = []
+    runs = [run]
+    order = list(dict.fromkeys(args.envs))
+    if args.merge and path.exists():
+        old = json.loads(path.read_text())
+        kept = [r for r in old["results"] if r["env"] not in args.envs]
+        kept_envs = {r["env"] for r in kept}
+        old_runs = old.get("runs") or [{k: old[k] for k in ("date", "commit", "command") if k in old}]
+        for r in old_runs:
+            envs = [
+                e for e in r.get("envs", dict.fromkeys(x["env"] for x in old["results"])) if e in kept_envs
+            ]
+            if envs:
+                runs.insert(-1, {**r, "envs": envs})
+        order = list(dict.fromkeys([r["env"] for r in old["results"]] + order))
 
     def write(rows: list[dict]) -> None:
         """Rewritten after every spec, so a stopped run keeps what it measured."""
+        merged = sorted(kept + rows, key=lambda r: order.index(r["env"]))  # stable: file order within an env
         path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps({**header, "results": rows}, indent=1) + "\n")
+        path.write_text(json.dumps({"runs": runs, "results": merged}, indent=1) + "\n")
 
     rows: list[dict] = []
+    if args.merge:
+        write(rows)
     for env in args.envs:
         policy = load_policy(example_policy_path(env))
         for spec in example_specs(env):
