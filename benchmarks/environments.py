@@ -80,7 +80,7 @@ def main() -> None:
         "envs": list(args.envs),
     }
     kept: list[dict] = []
-    runs = [run]
+    run_headers = [run]
     order = list(dict.fromkeys(args.envs))
     if args.merge and path.exists():
         old = json.loads(path.read_text())
@@ -92,14 +92,14 @@ def main() -> None:
                 e for e in r.get("envs", dict.fromkeys(x["env"] for x in old["results"])) if e in kept_envs
             ]
             if envs:
-                runs.insert(-1, {**r, "envs": envs})
+                run_headers.insert(-1, {**r, "envs": envs})
         order = list(dict.fromkeys([r["env"] for r in old["results"]] + order))
 
     def write(rows: list[dict]) -> None:
         """Rewritten after every spec, so a stopped run keeps what it measured."""
         merged = sorted(kept + rows, key=lambda r: order.index(r["env"]))  # stable: file order within an env
         path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps({"runs": runs, "results": merged}, indent=1) + "\n")
+        path.write_text(json.dumps({"runs": run_headers, "results": merged}, indent=1) + "\n")
 
     rows: list[dict] = []
     if args.merge:
