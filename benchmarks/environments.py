@@ -46,12 +46,16 @@ def modes_within(found_at: list[int], budget: int) -> dict[str, int]:
 
 
 def _commit() -> str:
-    """The measured tree's commit, with ``+dirty`` when it has uncommitted changes."""
+    """The measured tree's commit, with ``+dirty`` when it has uncommitted changes (outside
+    ``benchmarks/results/``: a ``--merge`` run after another has the results file changed)."""
     head = subprocess.run(
         ["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True, check=True
     ).stdout.strip()
     dirty = subprocess.run(
-        ["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT, capture_output=True, text=True
+        ["git", "status", "--porcelain", "--untracked-files=no", "--", ".", ":(exclude)benchmarks/results"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
     ).stdout.strip()
     return head + ("+dirty" if dirty else "")
 
