@@ -35,9 +35,8 @@ FINAL_SEEDS = (5000, 6000, 7000)
 #: Named settings: the extra ``pytest --refine`` flags of each.
 SETTINGS = {
     "default": [],
-    "epochs-30": ["--refine-epochs=30"],
-    "epochs-10": ["--refine-epochs=10"],
-    "epochs-5": ["--refine-epochs=5"],
+    "steps-10000": ["--refine-steps=10000"],
+    "steps-5000": ["--refine-steps=5000"],
     "epochs-3": ["--refine-epochs=3"],
 }
 
@@ -98,7 +97,7 @@ def table(rows: list[dict], trains: list[dict]) -> str:
     train_s = statistics.median(t["wall_s"] for t in trains)
     lines = [
         f"train.py cartpole: median {train_s:.1f} s over {len(trains)} runs "
-        f"({', '.join(f'{t['wall_s']:.1f}' for t in trains)})",
+        "(" + ", ".join(f"{t['wall_s']:.1f}" for t in trains) + ")",
         "",
         "| setting | runs | median wall s | / train.py | pi_c s | correction s | re-checks s | rounds | "
         "passed | known failures after | fresh failing (3 more seeds) | reward after |",
@@ -113,7 +112,8 @@ def table(rows: list[dict], trains: list[dict]) -> str:
             f"{', '.join(str(r['rounds']) for r in mine)} | {', '.join(str(r['passed']) for r in mine)} | "
             f"{', '.join(str((r['after'] or {}).get('known_failures', '-')) for r in mine)} | "
             f"{'; '.join(', '.join(map(str, r.get('final_searches', []))) for r in mine)} | "
-            f"{', '.join(f'{r.get('final_reward', float('nan')):.1f}' for r in mine)} |"
+            + ", ".join(f"{r.get('final_reward', float('nan')):.1f}" for r in mine)
+            + " |"
         )
     return "\n".join(lines)
 

@@ -34,7 +34,7 @@ SPECS = {
     "lunarlander": "test_lands_between_the_flags_in_wind",
     "bipedalwalker": "test_recovers_from_a_small_tilt",
 }
-RECHECK_SEEDS = (5000, 6000)  # fresh seeds, none used by the refinement's own re-checks
+RECHECK_SEEDS = (5000, 6000, 7000)  # fresh seeds, none used by the refinement's own re-checks
 
 
 def load_spec(env: str):
@@ -49,9 +49,9 @@ def run(env: str, init: str, steps: int, beta: float, iterations: int) -> dict:
     outcome = refine_until_safe(
         policy, [SpecRun(env, spec, before, None, spec.budget, spec.seed)], settings, iterations
     )
-    final = [
-        find_counterexamples(spec, outcome.policy, seed=s, episode_seed=spec.seed) for s in RECHECK_SEEDS
-    ]
+    refined = outcome.policy if outcome.policy is not None else policy  # unchanged: nothing written
+    final = [find_counterexamples(spec, refined, seed=s, episode_seed=spec.seed) for s in RECHECK_SEEDS]
+    after = outcome.after.get(env, {})
     return {
         "env": env,
         "spec": spec.name,
@@ -61,16 +61,26 @@ def run(env: str, init: str, steps: int, beta: float, iterations: int) -> dict:
         "budget": spec.budget,
         "iterations_run": len(outcome.iterations),
         "best_iteration": outcome.best_iteration,
+        "passed": outcome.passed,
         "failing_before": len(before.failures),
+        "modes_before": len(before.failure_modes),
         "distinct_before": len(before.counterexamples),
+        "known_replayed": after.get("known_replayed"),
+        "known_failing_after": after.get("known_failures"),
         "failing_per_iteration": [r["failing_evaluations"] for r in outcome.iterations],
         "failing_after": [len(a.failures) for a in final],
+        "modes_after": [len(a.failure_modes) for a in final],
+        "evaluations_after": [len(a.evaluations) for a in final],
         "distinct_after": [len(a.counterexamples) for a in final],
         "reward_before": nominal_states_and_reward(spec, policy, 20, 0)[1],
-        "reward_after": nominal_states_and_reward(spec, outcome.policy, 20, 0)[1],
-        "variation_distance": paired_distance(spec, policy, outcome.policy, before.failures, 100, 0),
+        "reward_after": nominal_states_and_reward(spec, refined, 20, 0)[1],
+        "variation_distance": paired_distance(spec, policy, refined, before.failures, 100, 0),
         "corrected_states": [r["corrected_states"] for r in outcome.iterations],
         "refine_s": outcome.wall_s,
+        "split_s": {
+            k: sum(r.get(k, 0.0) for r in outcome.iterations) for k in ("subpolicy_s", "correction_s", "recheck_s")
+        },
+        "correction_epochs": [r.get("correction_epochs") for r in outcome.iterations],
     }
 
 
@@ -97,14 +107,15 @@ def main() -> None:
     }
     result_path(__file__, args.out).write_text(json.dumps(out, indent=1) + "\n")
     print(
-        "| spec | pi_c init | failing before (distinct) | re-check failing per iteration "
-        "| best policy failing, 2 more fresh seeds | reward before -> after | D_v | pi_c steps per iteration "
+        "| spec | pi_c init | failing before (modes) | known failures after | re-check failing per round "
+        "| best policy failing, 3 more fresh seeds | reward before -> after | D_v | pi_c steps per round "
         "| refine wall s |"
     )
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(
-            f"| {r['env']}: {r['spec']} | {r['init']} | {r['failing_before']} ({r['distinct_before']}) | "
+            f"| {r['env']}: {r['spec']} | {r['init']} | {r['failing_before']} ({r['modes_before']}) | "
+            f"{r['known_failing_after']} of {r['known_replayed']} | "
             f"{', '.join(map(str, r['failing_per_iteration']))} | "
             f"{', '.join(map(str, r['failing_after']))} | "
             f"{r['reward_before']:.1f} -> {r['reward_after']:.1f} | "

@@ -131,7 +131,8 @@ OPTIONS: tuple[Option, ...] = (
     Option("--refine-lr", "refine_lr", "refine.lr", "float",
            "learning rate of the correction", default=_REFINE.learning_rate, minimum=1e-9, metavar="X"),
     Option("--refine-epochs", "refine_epochs", "refine.epochs", "int",
-           "epochs of the correction", default=_REFINE.epochs, minimum=1, metavar="N"),
+           "at most this many epochs of the correction, which stops once the failures it corrects pass",
+           default=_REFINE.epochs, minimum=1, metavar="N"),
 )  # fmt: skip
 
 _BY_FIELD = {o.field: o for o in OPTIONS}
