@@ -11,7 +11,7 @@ import torch
 
 from pytest_policysafety import find_counterexamples, load_policy, safety_spec
 from pytest_policysafety.refine.algorithm import replay_known
-from pytest_policysafety.refine.correction import clipped_objective, reference_samples
+from pytest_policysafety.refine.correction import CorrectionData, clipped_objective, correct, reference_samples
 from pytest_policysafety.refine.distance import trajectory_distance, variation_distance
 from pytest_policysafety.refine.network import export, save, to_network
 from pytest_policysafety.refine.replay import ReplayMismatch, replay_to
@@ -152,6 +152,23 @@ def test_sub_policy_episodes_carry_their_real_flags(failures):
     episode = env.episode()
     assert np.array_equal(episode.observations, record.observations)
     assert (episode.terminated, episode.truncated) == flags[-1] == (True, False)
+
+
+def test_the_correction_stops_at_the_first_epoch_after_which_its_stop_rule_holds(cartpole_policy):
+    network = to_network(cartpole_policy, gym.spaces.Discrete(2))
+    rng = np.random.default_rng(0)
+    states = rng.uniform(-0.05, 0.05, (512, 4)).astype(np.float32)
+    data = CorrectionData(states, np.ones(512, dtype=np.int64), np.full(512, np.log(0.9), dtype=np.float32))
+    asked = []
+
+    def stop(candidate):
+        asked.append(candidate.act(states[:1]).copy())
+        return len(asked) == 2
+
+    figures = correct(network, data, states, epochs=30, stop=stop)
+    assert figures["epochs"] == 2 and len(asked) == 2
+    assert not np.array_equal(asked[0], asked[1])  # each pass moved pi_theta before it was asked
+    assert correct(to_network(cartpole_policy, gym.spaces.Discrete(2)), data, states, epochs=3)["epochs"] == 3
 
 
 def test_variation_distance_is_equation_6():

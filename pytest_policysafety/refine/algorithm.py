@@ -175,13 +175,19 @@ def refine_policy(
     subpolicy_s = time.perf_counter() - started
     stats: dict[str, float] = {}
 
+    correctable: dict[int, tuple[SafetySpec, Mapping[str, Any] | None, list[Known]]] = {}
+    for start in starts:  # the failures with a state before their saddle step
+        entry = correctable.setdefault(id(start.spec), (start.spec, start.fixtures, []))
+        entry[2].append((start.trajectory.params, int(start.trajectory.seed)))
+
     def corrected(candidate: PolicyNetwork) -> bool:
         """Whether pi_theta passes every failure it is corrected on, replayed (the round's
-        acceptance asks that, and more): the correction stops there."""
+        acceptance asks that, and more): the correction stops there. A failure violated at reset
+        is left out: no policy can pass it, and it must not keep the correction going."""
         new = export(candidate, policy)
         return not any(
-            any(replay_known(g.spec, new, _known_of(g.failures), g.fixtures, settings.rollout_timeout))
-            for g in groups
+            any(replay_known(spec, new, known, fixtures, settings.rollout_timeout))
+            for spec, fixtures, known in correctable.values()
         )
 
     if kept:
