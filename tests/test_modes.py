@@ -2,6 +2,7 @@
 
 import numpy as np
 
+from pytest_policysafety.search import regions
 from pytest_policysafety.search.gp import PredicateGP
 from pytest_policysafety.search.regions import FoundModes, connected_below, group_failures
 
@@ -16,6 +17,21 @@ def test_a_parameter_that_does_not_matter_does_not_split_a_mode():
     assert np.array_equal(np.sort(modes[0]), failing)
     # the failures span the whole box in the two parameters that do not matter
     assert np.ptp(u[failing, 1]) > 0.8 and np.ptp(u[failing, 2]) > 0.8
+
+
+def test_a_failure_that_a_noise_bound_gp_does_not_reproduce_is_not_a_mode_of_its_own(monkeypatch):
+    rng = np.random.default_rng(8)
+    u = rng.random((150, 3))
+    y = np.abs(u[:, 0] - 0.5) - 0.15 + rng.normal(0, 0.15, 150)  # one slab, noisy robustness
+    gp = PredicateGP(3, 0)
+    gp.fit(u, y, optimise=True)
+    assert gp.noise >= regions.NOISE_CEILING  # the fit reads the scatter as noise
+    scores = [{"f": v} for v in y]
+    modes = group_failures(u, scores, seed=0)
+    assert len(modes) == 1 and np.array_equal(np.sort(modes[0]), np.flatnonzero(y < 0))
+    monkeypatch.setattr(regions, "NOISE_CEILING", np.inf)  # without the rule: a stray single "mode"
+    alone = [m for m in group_failures(u, scores, seed=0) if len(m) == 1]
+    assert len(alone) == 1 and gp.predict_mean(u[alone[0]])[0] >= 0
 
 
 def test_two_separate_regions_are_two_modes_largest_first():

@@ -14,7 +14,10 @@ one posterior standard deviation: the GP does not rule out a failure there); mod
 connected components (single linkage, by union-find) of that relation. Only each failure's
 :data:`NEIGHBOURS` nearest failures are tested, in the metric ``||(a - b) / l||`` with ``l`` the
 smallest length scale per dimension over those GPs, so that a parameter the predicates ignore
-(a long length scale) does not keep two failures of one mode apart.
+(a long length scale) does not keep two failures of one mode apart. When a GP's fitted noise
+sits at its upper bound (it explains part of the data as noise), a failure left alone in a mode
+that no GP reproduces (every posterior mean at it is >= 0) joins the mode of its nearest failure
+that some GP does reproduce: the fit gives no evidence of a region of its own.
 
 **Removal** (:class:`FoundModes`, the search's Algorithm 1 step "remove the failure region"):
 a point ``u`` is removed when it lies within ``r = distinct_radius * sqrt(d)`` of a failing
@@ -33,7 +36,7 @@ from collections.abc import Callable, Sequence
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .gp import PredicateGP
+from .gp import BOUNDS, PredicateGP
 
 #: Interior points of a segment at which a connection is tested.
 SEGMENT_POINTS = 8
@@ -43,6 +46,8 @@ NEIGHBOURS = 8
 #: 100-105 of ``benchmarks/failure_modes.py`` (0.25: 39% of the later rollouts in the found
 #: ball's shell; 0.4: one seed of six missed a ball; 0.5: 1% in the shell, every ball found).
 REMOVAL_MARGIN = 0.5
+#: A fitted noise variance at (within 1% of) its upper bound: the fit reads the scatter as noise.
+NOISE_CEILING = 0.99 * BOUNDS[2][1]
 #: Points predicted at once (bounds the kernel matrix: CHUNK x n).
 _CHUNK = 4096
 
@@ -118,10 +123,25 @@ def group_failures(points: np.ndarray, robustness: Sequence[dict[str, float]], s
             i = parent[i]
         return i
 
-    for i, j in joined:
+    def union(i: int, j: int) -> None:
         ri, rj = root(i), root(j)
         if ri != rj:
             parent[max(ri, rj)] = min(ri, rj)
+
+    for i, j in joined:
+        union(i, j)
+    # A GP whose noise sits at its upper bound explains part of the data as noise. A failure
+    # it leaves alone in a mode and that no GP reproduces (every mean at it is >= 0) is then no
+    # evidence of a region of its own: it joins the mode of its nearest reproduced failure.
+    if any(gp.noise >= NOISE_CEILING for gp in gps):
+        seen = (np.array([gp.predict_mean(f) for gp in gps]) < 0).any(0)
+        sizes = np.bincount([root(i) for i in range(len(f))], minlength=len(f))
+        unseen = np.flatnonzero(~seen & (sizes[[root(i) for i in range(len(f))]] == 1))
+        if unseen.size and seen.any():
+            anchors = np.flatnonzero(seen)
+            _, nearest = cKDTree(scaled[anchors]).query(scaled[unseen], k=1)
+            for i, j in zip(unseen, anchors[np.atleast_1d(nearest)], strict=True):
+                union(int(i), int(j))
     roots = np.array([root(i) for i in range(len(f))])
     modes = [failing[roots == r] for r in np.unique(roots)]
     return sorted(modes, key=lambda m: (-len(m), m[0]))
