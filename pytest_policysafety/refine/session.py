@@ -9,7 +9,7 @@ import pytest
 
 from ..errors import SpecError
 from ..known import misfit
-from ..options import Options, default_output
+from ..options import Options
 from ..policies import TrustedSB3Policy, load_policy
 from ..report import format_table
 from ..spec import SafetySpec
@@ -102,7 +102,8 @@ def refine_session(session: pytest.Session, options: Options) -> dict[str, Any] 
     if outcome.policy is None:
         section.update(message=outcome.message)
         return section
-    out = Path(asked.out if asked.out else default_output(options.policy))
+    assert asked.out is not None  # read_options resolves it whenever --policy is given
+    out = Path(asked.out)
     save(outcome.policy, options.policy, out)
     after = outcome.after
     known = sum(a["known_failures"] for a in after.values())

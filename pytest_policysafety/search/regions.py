@@ -133,16 +133,16 @@ def group_failures(points: np.ndarray, robustness: Sequence[dict[str, float]], s
     # A GP whose noise sits at its upper bound explains part of the data as noise. A failure
     # it leaves alone in a mode and that no GP reproduces (every mean at it is >= 0) is then no
     # evidence of a region of its own: it joins the mode of its nearest reproduced failure.
+    roots = np.array([root(i) for i in range(len(f))])
     if any(gp.noise >= NOISE_CEILING for gp in gps):
         seen = (np.array([gp.predict_mean(f) for gp in gps]) < 0).any(0)
-        sizes = np.bincount([root(i) for i in range(len(f))], minlength=len(f))
-        unseen = np.flatnonzero(~seen & (sizes[[root(i) for i in range(len(f))]] == 1))
+        unseen = np.flatnonzero(~seen & (np.bincount(roots, minlength=len(f))[roots] == 1))
         if unseen.size and seen.any():
             anchors = np.flatnonzero(seen)
             _, nearest = cKDTree(scaled[anchors]).query(scaled[unseen], k=1)
             for i, j in zip(unseen, anchors[np.atleast_1d(nearest)], strict=True):
                 union(int(i), int(j))
-    roots = np.array([root(i) for i in range(len(f))])
+            roots = np.array([root(i) for i in range(len(f))])
     modes = [failing[roots == r] for r in np.unique(roots)]
     return sorted(modes, key=lambda m: (-len(m), m[0]))
 
