@@ -105,7 +105,7 @@ def table(rows: list[dict], trains: list[dict]) -> str:
     ]
     for name in dict.fromkeys(r["setting"] for r in rows):
         mine = [r for r in rows if r["setting"] == name]
-        med = lambda key: statistics.median(r[key] for r in mine)  # noqa: E731
+        med = lambda key, mine=mine: statistics.median(r[key] for r in mine)  # noqa: E731
         lines.append(
             f"| {name} | {len(mine)} | {med('wall_s'):.1f} | {med('wall_s') / train_s:.2f} | "
             f"{med('subpolicy_s'):.1f} | {med('correction_s'):.1f} | {med('recheck_s'):.1f} | "
@@ -132,7 +132,8 @@ def main() -> None:
             print(f"repeat {repeat}: train.py {trains[-1]['wall_s']:.1f} s", flush=True)
             for name in args.settings:
                 rows.append({"repeat": repeat, **refine(name, folder)})
-                print(f"repeat {repeat}: {name} {rows[-1]['wall_s']:.1f} s, passed {rows[-1]['passed']}", flush=True)
+                row = rows[-1]
+                print(f"repeat {repeat}: {name} {row['wall_s']:.1f} s, passed {row['passed']}", flush=True)
     path = result_path(__file__, args.out)
     save_json(path, {"date": str(date.today()), "spec": SPEC, "train": trains, "refine": rows})
     print(table(rows, trains))

@@ -78,7 +78,8 @@ def run(env: str, init: str, steps: int, beta: float, iterations: int) -> dict:
         "corrected_states": [r["corrected_states"] for r in outcome.iterations],
         "refine_s": outcome.wall_s,
         "split_s": {
-            k: sum(r.get(k, 0.0) for r in outcome.iterations) for k in ("subpolicy_s", "correction_s", "recheck_s")
+            k: sum(r.get(k, 0.0) for r in outcome.iterations)
+            for k in ("subpolicy_s", "correction_s", "recheck_s")
         },
         "correction_epochs": [r.get("correction_epochs") for r in outcome.iterations],
     }

@@ -154,7 +154,11 @@ def test_lander_wind_pushes_it_sideways():
 
 
 def test_lander_wind_phase_replaces_the_reset_seed_s_draw():
-    bounds = {"wind_power": (0.0, 20.0), "wind_phase": (-9999.0, 9999.0), "turbulence_phase": (-9999.0, 9999.0)}
+    bounds = {
+        "wind_power": (0.0, 20.0),
+        "wind_phase": (-9999.0, 9999.0),
+        "turbulence_phase": (-9999.0, 9999.0),
+    }
     sim = lander(bounds)
     params = {"wind_power": 20.0, "wind_phase": 1234.0, "turbulence_phase": -50.0}
     # the same phase under two reset seeds: the same wind, so (from the same start) the same drift

@@ -215,7 +215,10 @@ def test_an_ini_value_is_checked_by_the_same_rule_and_named_by_its_flag(specs):
 @pytest.mark.parametrize(
     ("out", "problem"),
     [
-        ("policy.zip", "--refine-out */policy.zip is the input policy: the refined policy never overwrites it"),
+        (
+            "policy.zip",
+            "--refine-out */policy.zip is the input policy: the refined policy never overwrites it",
+        ),
         (".", "--refine-out * must be a file path, but it is a directory"),
         ("afile/refined.zip", "--refine-out */afile/refined.zip cannot be written: */afile is a file"),
         ("/proc/refined.zip", "--refine-out /proc/refined.zip cannot be written in /proc: *"),
@@ -240,7 +243,9 @@ def test_the_default_refine_output_is_checked_too(specs, cartpole_policy_path):
     result = specs.runpytest("--policy=policies/policy.zip", "--refine")
     assert result.ret == pytest.ExitCode.USAGE_ERROR
     result.stderr.fnmatch_lines(
-        ["ERROR: --refine-out (default */policies/policy.refined.zip) must be a file path, but it is a directory"]
+        [
+            "ERROR: --refine-out (default */policies/policy.refined.zip) must be a file path, but it is a directory"
+        ]
     )
 
 

@@ -11,12 +11,17 @@ import torch
 
 from pytest_policysafety import find_counterexamples, load_policy, safety_spec
 from pytest_policysafety.refine.algorithm import replay_known
-from pytest_policysafety.refine.correction import CorrectionData, clipped_objective, correct, reference_samples
+from pytest_policysafety.refine.correction import (
+    CorrectionData,
+    clipped_objective,
+    correct,
+    reference_samples,
+)
 from pytest_policysafety.refine.distance import trajectory_distance, variation_distance
 from pytest_policysafety.refine.network import export, save, to_network
 from pytest_policysafety.refine.replay import ReplayMismatch, replay_to
-from pytest_policysafety.refine.subpolicy import Start, StartsBeforeSaddle, deterministic_actor
 from pytest_policysafety.refine.session import stored_known
+from pytest_policysafety.refine.subpolicy import Start, StartsBeforeSaddle, deterministic_actor
 from pytest_policysafety.rollout import Simulator
 from pytest_policysafety.store import spec_file
 
@@ -136,7 +141,9 @@ def test_the_sub_policy_s_numpy_actor_acts_as_sb3_s_deterministic_predict(env_id
     for obs in np.random.default_rng(0).uniform(-2, 2, (200, *env.observation_space.shape)):
         obs = obs.astype(np.float32)
         expected, _ = model.predict(obs, deterministic=True)
-        np.testing.assert_allclose(np.asarray(actor(obs), dtype=float), np.asarray(expected, dtype=float), atol=1e-5)
+        np.testing.assert_allclose(
+            np.asarray(actor(obs), dtype=float), np.asarray(expected, dtype=float), atol=1e-5
+        )
 
 
 def test_sub_policy_episodes_carry_their_real_flags(failures):

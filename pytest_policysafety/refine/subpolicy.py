@@ -211,12 +211,11 @@ def deterministic_actor(model: Any, env: gym.Env) -> Any:
 
     state = model.policy.state_dict()
     layers = [
-        (state[f"{n}.weight"].numpy().copy(), state[f"{n}.bias"].numpy().copy()) for n in sb3_actor_layers(state)
+        (state[f"{n}.weight"].numpy().copy(), state[f"{n}.bias"].numpy().copy())
+        for n in sb3_actor_layers(state)
     ]
-    activation = next(
-        (type(m).__name__ for m in model.policy.mlp_extractor.policy_net if not isinstance(m, torch.nn.Linear)),
-        "Identity",
-    )
+    hidden = model.policy.mlp_extractor.policy_net
+    activation = next((type(m).__name__ for m in hidden if not isinstance(m, torch.nn.Linear)), "Identity")
     return MlpPolicy("pi_c", "sb3", layers, activation).bind(env.observation_space, env.action_space)
 
 
