@@ -184,14 +184,16 @@ class DisturbancePlan:
         return out
 
     def bind(
-        self, env: gym.Env, actor: Callable[[np.ndarray], Any], step: Callable[[Any], tuple], params: Params
-    ) -> tuple[Callable[[np.ndarray], Any], Callable[[Any], tuple], dict[str, np.ndarray]]:
-        """``(actor, step, recorded)`` for one episode that has just been reset under ``params``.
+        self, env: gym.Env, step: Callable[[Any], tuple], params: Params
+    ) -> tuple[Callable[[np.ndarray], np.ndarray] | None, Callable[[Any], tuple], dict[str, np.ndarray]]:
+        """``(view, step, recorded)`` for one episode that has just been reset under ``params``.
 
         ``step(action)`` applies the disturbances of the next step (``action_offset`` added to
-        ``action``, then the adapter's physics) and steps the environment; ``actor(obs)`` shows
-        the policy ``obs + observation_offset``. ``recorded``: label -> (H,) value before each
-        step, by component (``push``, ``action_offset[1]``), for the trajectory.
+        ``action``, then the adapter's physics) and steps the environment; ``view(obs)`` is what
+        the policy sees of ``obs`` before the next step, ``obs + observation_offset`` (after the
+        last step, the last offset), None without an observation offset. ``recorded``: label ->
+        (H,) value before each step, by component (``push``, ``action_offset[1]``), for the
+        trajectory.
         """
         schedules = self.schedules(params)
         recorded = {}
@@ -217,14 +219,15 @@ class DisturbancePlan:
             t += 1
             return step(action)
 
-        disturbed_actor = actor
+        view = None
         if observation_offset is not None:
             offsets = observation_offset.astype(self._obs_dtype)
+            last = len(offsets) - 1
 
-            def disturbed_actor(obs: np.ndarray) -> Any:
-                return actor(obs + offsets[t])
+            def view(obs: np.ndarray) -> np.ndarray:
+                return obs + offsets[min(t, last)]
 
-        return disturbed_actor, disturbed_step, recorded
+        return view, disturbed_step, recorded
 
 
 def check_signals(spec_name: str, space: ParameterSpace, horizon: int | None) -> None:

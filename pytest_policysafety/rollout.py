@@ -67,6 +67,27 @@ class EnvSettings:
         )
 
 
+def _unchanged(observation: np.ndarray) -> np.ndarray:
+    return observation
+
+
+@dataclass
+class Episode:
+    """One episode, just reset (:meth:`Simulator.begin`), to be stepped by its caller.
+
+    ``observation``: the true observation the episode is at. ``step(action)``: applies the
+    disturbances of the next step (the action offset, then the adapter's physics) and steps the
+    environment, returning its 5-tuple. ``view(observation)``: what the policy sees of it before
+    the next step (``observation + observation_offset``; the observation itself without an
+    offset). ``disturbances``: label -> (H,) value of each disturbance before step t ({} without).
+    """
+
+    observation: np.ndarray
+    step: Callable[[Any], tuple]
+    view: Callable[[np.ndarray], np.ndarray] = _unchanged
+    disturbances: dict[str, np.ndarray] = field(default_factory=dict)
+
+
 class Simulator:
     """Episodes of one spec's environment, made once and reset for every rollout.
 
@@ -201,6 +222,17 @@ class Simulator:
                 obs = applied
         return obs
 
+    def begin(self, params: Params, seed: int) -> Episode:
+        """Reset with ``seed`` and ``params`` and bind the episode's disturbances: the one way
+        an episode starts, for rollouts and for refinement's replays alike."""
+        obs = self.reset(params, seed)
+        if self._disturbances is None:  # nothing per step: the plain step
+            assert self._step is not None
+            return Episode(obs, self._step)
+        assert self._step is not None
+        view, step, recorded = self._disturbances.bind(self.env, self._step, params)
+        return Episode(obs, step, view or _unchanged, recorded)
+
     def rollout(self, actor: Actor, params: Params, seed: int, timeout: float | None = None) -> Trajectory:
         """One episode of at most ``horizon`` steps with the deterministic ``actor``.
 
@@ -209,12 +241,20 @@ class Simulator:
         extension) is not stopped here, only by running the rollout in a worker process.
         """
         env = self.env
-        step_env = self._step
         deadline = None if timeout is None else time.monotonic() + timeout
-        obs = self.reset(params, seed)
-        disturbances: dict[str, np.ndarray] = {}
-        if self._disturbances is not None:  # else nothing per step: the loop below is the plain one
-            actor, step_env, disturbances = self._disturbances.bind(env, actor, step_env, params)
+        episode = self.begin(params, seed)
+        obs, step_env, view, disturbances = (
+            episode.observation,
+            episode.step,
+            episode.view,
+            episode.disturbances,
+        )
+        if view is not _unchanged:  # an observation offset: the policy sees the offset observation
+            policy = actor
+
+            def actor(observation: np.ndarray) -> Any:
+                return policy(view(observation))
+
         observations = [np.array(obs)]
         actions, rewards = [], []
         record = self._adapter.extras if self._adapter is not None else None

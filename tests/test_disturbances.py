@@ -184,15 +184,13 @@ def test_lander_wind_changes_its_momentum_by_force_times_time_and_replaces_the_e
         "LunarLander-v3", bounds, horizon=10, env_kwargs={"continuous": True, "enable_wind": True}
     )
     lander = sim.env.unwrapped
-    zero = lambda obs: np.zeros(2, np.float32)  # noqa: E731 - no engine fires
     momentum = []
     for wind in ([0.0, 0.0], [15.0, -10.0]):
-        sim.reset({"wind": wind, "turbulence": 0.0}, seed=4)
+        episode = sim.begin({"wind": wind, "turbulence": 0.0}, seed=4)
         assert lander.enable_wind is False  # the environment's own wind model is off
-        actor, step, _ = sim._disturbances.bind(sim.env, zero, sim._step, {"wind": wind, "turbulence": 0.0})
         series = []
         for _ in range(10):
-            step(actor(None))
+            episode.step(np.zeros(2, np.float32))  # no engine fires
             bodies = (lander.lander, *lander.legs)
             series.append(sum(b.mass * b.linearVelocity[0] for b in bodies))
         momentum.append(np.array(series))

@@ -9,8 +9,14 @@ import numpy as np
 import pytest
 import torch
 
-from pytest_policysafety import find_counterexamples, load_policy, safety_spec
-from pytest_policysafety.refine.algorithm import replay_known
+from pytest_policysafety import (
+    find_counterexamples,
+    interpolated,
+    load_policy,
+    piecewise_constant,
+    safety_spec,
+)
+from pytest_policysafety.refine.algorithm import nominal_states_and_reward, replay_known
 from pytest_policysafety.refine.correction import (
     CorrectionData,
     clipped_objective,
@@ -54,11 +60,11 @@ def test_replay_reaches_the_recorded_state_bit_for_bit(failures):
     failure = failures[0]
     sim = simulator()
     steps = failure.saddle_step - 1
-    obs = replay_to(sim, failure.trajectory, steps)
-    assert np.array_equal(obs, failure.trajectory.observations[steps])
+    episode = replay_to(sim, failure.trajectory, steps)
+    assert np.array_equal(episode.observation, failure.trajectory.observations[steps])
     # the environment really is in that state: one more recorded action gives the next observation
     assert np.array_equal(
-        sim.env.step(failure.trajectory.actions[steps])[0], failure.trajectory.observations[steps + 1]
+        episode.step(failure.trajectory.actions[steps])[0], failure.trajectory.observations[steps + 1]
     )
 
 
@@ -159,6 +165,54 @@ def test_sub_policy_episodes_carry_their_real_flags(failures):
     episode = env.episode()
     assert np.array_equal(episode.observations, record.observations)
     assert (episode.terminated, episode.truncated) == flags[-1] == (True, False)
+
+
+@safety_spec(
+    env="CartPole-v1",
+    bounds={
+        "push": piecewise_constant((-9.0, 9.0), segments=5),
+        "observation_offset": [
+            (-0.02, 0.02),
+            (-0.01, 0.01),
+            interpolated((-0.05, 0.05), control_points=3),
+            (-0.01, 0.01),
+        ],
+    },
+    horizon=200,
+    budget=24,
+    shrink_budget=0,
+)
+def pushed(trajectory):
+    return 0.2 - np.abs(trajectory.signal("theta")).max()
+
+
+def test_sub_policy_episodes_replay_and_continue_under_the_failure_s_own_disturbances(cartpole_policy):
+    """A failure under pushes and observation offsets is replayed with them (without them the
+    replay leaves the record at the first push), pi_c's episode goes on under the same schedule,
+    and pi_c sees what the policy saw: the true observation plus the offset."""
+    spec = pushed.safety_spec
+    result = find_counterexamples(spec, cartpole_policy, seed=0)
+    failure = next(c for c in result.counterexamples if c.saddle_step and c.saddle_step > 3)
+    record = failure.trajectory
+    assert np.abs(record.disturbances["push"]).max() > 0
+    env = StartsBeforeSaddle([Start(spec, record, failure.saddle_step)], beta=1.0, window=5)
+    start = failure.saddle_step - 3
+    seen = [env.begin(env.starts[0], start)]
+    for action in record.actions[start:]:
+        seen.append(env.step(action)[0])
+    episode = env.episode()
+    assert np.array_equal(episode.observations, record.observations)
+    assert set(episode.disturbances) == set(record.disturbances)
+    for label, values in record.disturbances.items():
+        assert np.array_equal(episode.disturbances[label], values)
+    offsets = np.stack([record.disturbances[f"observation_offset[{i}]"] for i in range(4)], axis=1).astype(
+        np.float32
+    )
+    expected = record.observations[start:-1] + offsets[start:]
+    assert np.array_equal(np.stack(seen[:-1]), expected)
+    # the nominal rollouts (reward, retention states) run the spec without disturbances
+    states, reward = nominal_states_and_reward(spec, cartpole_policy, 2, 0)
+    assert reward == 200.0 and states.shape == (400, 4)
 
 
 def test_the_correction_stops_at_the_first_epoch_after_which_its_stop_rule_holds(cartpole_policy):

@@ -128,11 +128,12 @@ def _corrected_data(
 
 
 def _nominal_params(spec: SafetySpec, simulator: Simulator) -> dict[str, Any]:
-    """Parameters of a nominal rollout: the environment's own values for what the adapter knows
-    (so reset's own randomness stays), the spec's nominal values for the rest."""
+    """Parameters of a nominal rollout: the environment's own values for what the adapter sets
+    at reset (so reset's own randomness stays), the spec's nominal values for the rest; a
+    disturbance's nominal is none (every control value 0)."""
     known = simulator.adapter.parameters if simulator.adapter else {}
     nominal = spec.space.to_params(spec.nominal)
-    return {k: v for k, v in nominal.items() if k not in known}
+    return {k: v for k, v in nominal.items() if k not in known or known[k].varies}
 
 
 def nominal_states_and_reward(

@@ -1,15 +1,16 @@
 """Reaching a recorded state again by replaying parameters, seed and action prefix.
 
 Box2D environments cannot be set to a state directly, so a state of a recorded trajectory is
-reached by resetting with the recorded parameters and seed and replaying the recorded actions.
-The replay is checked against the recorded observations, bit for bit.
+reached by resetting with the recorded parameters and seed and replaying the recorded actions,
+under the episode's own disturbances (pushes, offsets: :meth:`Simulator.begin`). The replay is
+checked against the recorded observations, bit for bit.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from ..rollout import Simulator
+from ..rollout import Episode, Simulator
 from ..trajectory import Trajectory
 
 
@@ -18,21 +19,22 @@ class ReplayMismatch(RuntimeError):
     deterministic given parameters and seed, or the trajectory came from elsewhere)."""
 
 
-def replay_to(simulator: Simulator, trajectory: Trajectory, steps: int) -> np.ndarray:
-    """Reset ``simulator`` and replay ``trajectory.actions[:steps]``; returns ``observations[steps]``.
+def replay_to(simulator: Simulator, trajectory: Trajectory, steps: int) -> Episode:
+    """Reset ``simulator`` and replay ``trajectory.actions[:steps]``; returns the episode, at
+    ``observations[steps]`` (its ``observation``), to be stepped on from there.
 
-    Afterwards ``simulator.env`` is in the recorded state at step ``steps``. Raises
-    :class:`ReplayMismatch` at the first observation that differs from the record.
+    Raises :class:`ReplayMismatch` at the first observation that differs from the record.
     """
     if not 0 <= steps <= len(trajectory):
         raise ValueError(f"steps must be in [0, {len(trajectory)}], got {steps}")
-    obs = simulator.reset(trajectory.params, trajectory.seed)
+    episode = simulator.begin(trajectory.params, trajectory.seed)
+    obs = episode.observation
     _check(obs, trajectory, 0)
-    env = simulator.env
     for t in range(steps):
-        obs = env.step(trajectory.actions[t])[0]
+        obs = episode.step(trajectory.actions[t])[0]
         _check(obs, trajectory, t + 1)
-    return np.asarray(obs)
+    episode.observation = np.asarray(obs)
+    return episode
 
 
 def _check(obs: np.ndarray, trajectory: Trajectory, t: int) -> None:

@@ -24,7 +24,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from ..rollout import Simulator
+from ..rollout import Episode, Simulator
 from ..spec import SafetySpec
 from ..trajectory import Trajectory
 from .replay import replay_to
@@ -45,11 +45,19 @@ class Start:
         return range(max(0, self.saddle_step - window), max(self.saddle_step, 1))
 
 
-class _Episode:
+class _Record:
     """Observations, actions and rewards of one episode, in preallocated arrays."""
 
-    def __init__(self, start: Start, steps: int, horizon: int, action_space: gym.Space) -> None:
+    def __init__(
+        self,
+        start: Start,
+        steps: int,
+        horizon: int,
+        action_space: gym.Space,
+        disturbances: dict[str, np.ndarray],
+    ) -> None:
         record = start.trajectory
+        self.disturbances = disturbances  # label -> (H,), the episode's whole schedule
         self.observations = np.empty((horizon + 1, *record.observations.shape[1:]), record.observations.dtype)
         self.actions = np.empty((horizon, *(action_space.shape or ())), dtype=record.actions.dtype)
         self.rewards = np.empty(horizon)
@@ -84,6 +92,7 @@ class _Episode:
             self.record.seed,
             extras={k: v[: t + 1] for k, v in self.extras.items()},
             channels=self.record.channels,
+            disturbances={k: v[:t] for k, v in self.disturbances.items()},
         )
 
 
@@ -107,7 +116,8 @@ class StartsBeforeSaddle(gym.Env):
         self.observation_space = first.env.observation_space
         self.action_space = first.env.action_space
         self._start: Start | None = None
-        self._episode: _Episode | None = None
+        self._run: Episode | None = None  # the environment's episode, stepped with its disturbances
+        self._episode: _Record | None = None  # what it recorded, replayed prefix included
 
     def _simulator(self, start: Start) -> Simulator:
         key = id(start.spec)
@@ -116,13 +126,14 @@ class StartsBeforeSaddle(gym.Env):
         return self._simulators[key]
 
     def begin(self, start: Start, step: int) -> np.ndarray:
-        """Replay ``start`` to ``step`` and begin an episode there; returns the observation."""
+        """Replay ``start`` to ``step`` and begin an episode there; returns what the policy sees
+        (the observation, plus the spec's observation offset if it has one)."""
         simulator = self._simulator(start)
-        obs = replay_to(simulator, start.trajectory, step)
+        self._run = replay_to(simulator, start.trajectory, step)
         self._start = start
-        self._episode = _Episode(start, step, simulator.horizon, self.action_space)
+        self._episode = _Record(start, step, simulator.horizon, self.action_space, self._run.disturbances)
         self._penalty = self._violation(self._episode.trajectory())
-        return obs
+        return self._run.view(self._run.observation)
 
     def _violation(self, trajectory: Trajectory) -> float:
         """``min(0, rho) / s`` of the current start's spec on ``trajectory``."""
@@ -138,9 +149,9 @@ class StartsBeforeSaddle(gym.Env):
         return self.begin(start, step), {}
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict]:
-        assert self._start is not None and self._episode is not None, "reset first"
+        assert self._start is not None and self._episode is not None and self._run is not None, "reset first"
         simulator = self._simulator(self._start)
-        obs, reward, terminated, truncated, info = simulator.env.step(action)
+        obs, reward, terminated, truncated, info = self._run.step(action)  # the episode's disturbances
         episode = self._episode
         adapter = simulator.adapter
         episode.append(obs, action, float(reward), adapter.extras(simulator.env) if adapter else {})
@@ -149,7 +160,7 @@ class StartsBeforeSaddle(gym.Env):
         penalty = self._violation(episode.trajectory())
         shaped = float(reward) + self.beta * (penalty - self._penalty)
         self._penalty = penalty
-        return obs, shaped, bool(terminated), bool(truncated), info
+        return self._run.view(obs), shaped, bool(terminated), bool(truncated), info
 
     def episode(self) -> Trajectory:
         """The current episode from step 0, replayed prefix included, with its real
