@@ -243,12 +243,7 @@ class Simulator:
         env = self.env
         deadline = None if timeout is None else time.monotonic() + timeout
         episode = self.begin(params, seed)
-        obs, step_env, view, disturbances = (
-            episode.observation,
-            episode.step,
-            episode.view,
-            episode.disturbances,
-        )
+        obs, step_env, view = episode.observation, episode.step, episode.view
         if view is not _unchanged:  # an observation offset: the policy sees the offset observation
             policy = actor
 
@@ -301,7 +296,7 @@ class Simulator:
             seed=seed,
             extras={k: np.array([e[k] for e in extras]) for k in (extras[0] if extras and extras[0] else {})},
             channels=self.channels,
-            disturbances={k: v[: len(rewards)] for k, v in disturbances.items()},
+            disturbances={k: v[: len(rewards)] for k, v in episode.disturbances.items()},
         )
 
     def _check_nan(self, params: Params, seed: int, observations: np.ndarray, rewards: np.ndarray) -> None:
