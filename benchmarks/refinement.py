@@ -30,7 +30,7 @@ from pytest_policysafety.refine.algorithm import (
 
 SPECS = {
     "cartpole": "test_pole_upright_with_heavier_pole",
-    "pendulum": "test_swing_up_costs_at_most_300",
+    "pendulum": "test_stays_up_under_a_changing_torque",
     "lunarlander": "test_lands_between_the_flags_in_wind",
     "bipedalwalker": "test_recovers_from_a_small_tilt",
 }
@@ -51,6 +51,9 @@ def run(env: str, init: str, steps: int, beta: float, iterations: int) -> dict:
     )
     refined = outcome.policy if outcome.policy is not None else policy  # unchanged: nothing written
     final = [find_counterexamples(spec, refined, seed=s, episode_seed=spec.seed) for s in RECHECK_SEEDS]
+    # the same searches of pi_old: BO leaves a found mode, so a search's failing count is not a
+    # failure rate, and only the same search of both policies compares them
+    original = [find_counterexamples(spec, policy, seed=s, episode_seed=spec.seed) for s in RECHECK_SEEDS]
     after = outcome.after.get(env, {})
     return {
         "env": env,
@@ -69,6 +72,8 @@ def run(env: str, init: str, steps: int, beta: float, iterations: int) -> dict:
         "known_failing_after": after.get("known_failures"),
         "failing_per_iteration": [r["failing_evaluations"] for r in outcome.iterations],
         "failing_after": [len(a.failures) for a in final],
+        "failing_old_same_seeds": [len(a.failures) for a in original],
+        "modes_old_same_seeds": [len(a.failure_modes) for a in original],
         "modes_after": [len(a.failure_modes) for a in final],
         "evaluations_after": [len(a.evaluations) for a in final],
         "distinct_after": [len(a.counterexamples) for a in final],
@@ -109,8 +114,8 @@ def main() -> None:
     result_path(__file__, args.out).write_text(json.dumps(out, indent=1) + "\n")
     print(
         "| spec | pi_c init | failing before (modes) | known failures after | re-check failing per round "
-        "| best policy failing, 3 more fresh seeds | reward before -> after | D_v | pi_c steps per round "
-        "| refine wall s |"
+        "| best policy failing, 3 more fresh seeds (pi_old's) | reward before -> after | D_v "
+        "| pi_c steps per round | refine wall s |"
     )
     print("|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
@@ -118,7 +123,8 @@ def main() -> None:
             f"| {r['env']}: {r['spec']} | {r['init']} | {r['failing_before']} ({r['modes_before']}) | "
             f"{r['known_failing_after']} of {r['known_replayed']} | "
             f"{', '.join(map(str, r['failing_per_iteration']))} | "
-            f"{', '.join(map(str, r['failing_after']))} | "
+            f"{', '.join(map(str, r['failing_after']))} "
+            f"({', '.join(map(str, r['failing_old_same_seeds']))}) | "
             f"{r['reward_before']:.1f} -> {r['reward_after']:.1f} | "
             f"{r['variation_distance']:.3g} | {r['subpolicy_steps']} | {r['refine_s']:.0f} |"
         )

@@ -8,11 +8,18 @@ velocity theta_dot in (0, 1), and "speed" in (-1, 1). The paper's code never app
 parameter; we read it as a perturbation of the angular-speed clip ``max_speed`` (nominal 8), so
 ``max_speed`` in (7, 9). The shipped policy fails this spec: starting near the bottom it
 sometimes swings the long way round.
+
+``test_stays_up_under_a_changing_torque`` is a safety spec in the other sense, the one
+refinement can repair (``pytest --refine``): started near upright, with a torque disturbance of
+up to 1.1 N m (55% of the motor's 2 N m) that changes every 40 steps, the pendulum must never
+lean more than 0.2 rad. It is satisfiable over its whole box: the saturated PD controller
+``u = clip(-(20 theta + 4 theta_dot), -2, 2)`` passes it (tests/test_examples.py runs the
+search against it), and the shipped policy, which holds the pendulum more loosely, fails it.
 """
 
 import math
 
-from pytest_policysafety import safety_spec, total_reward
+from pytest_policysafety import always, piecewise_constant, safety_spec, signal, total_reward
 
 
 @safety_spec(
@@ -22,3 +29,18 @@ from pytest_policysafety import safety_spec, total_reward
 )
 def test_swing_up_costs_at_most_300(trajectory):
     return total_reward() > -300
+
+
+@safety_spec(
+    env="Pendulum-v1",
+    bounds={
+        "theta": (-0.1, 0.1),
+        "theta_dot": (-0.2, 0.2),
+        "torque_disturbance": piecewise_constant((-1.1, 1.1), segments=5),
+    },
+    horizon=200,
+    budget=200,
+)
+def test_stays_up_under_a_changing_torque(trajectory):
+    """Never leans more than 0.2 rad from upright while a torque of up to 1.1 N m pushes it."""
+    return always(abs(signal("theta")) < 0.2)

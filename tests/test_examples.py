@@ -4,15 +4,21 @@ Each file runs at its specs' full budgets (46 s for the four on 2 cores) and giv
 the docs report; CartPole's failure line is the README's, word for word.
 """
 
+import importlib.util
+import math
 import shutil
 from pathlib import Path
 
+import numpy as np
 import pytest
+
+from pytest_policysafety import find_counterexamples, load_policy
+from pytest_policysafety.policies import CallablePolicy
 
 ROOT = Path(__file__).resolve().parent.parent
 EXAMPLES = ROOT / "example_project"
 # environment -> (passed, failed) at the specs' own budgets, seed 0
-EXPECTED = {"cartpole": (3, 2), "pendulum": (0, 1), "lunarlander": (3, 2), "bipedalwalker": (0, 2)}
+EXPECTED = {"cartpole": (3, 2), "pendulum": (0, 2), "lunarlander": (3, 2), "bipedalwalker": (0, 2)}
 
 
 def run_example(pytester, env, *args):
@@ -32,3 +38,30 @@ def test_examples_at_full_budget_give_the_documented_outcomes(pytester, env):
         readme = (ROOT / "README.md").read_text()
         documented = next(line for line in readme.splitlines() if "SafetySpecFailure" in line)
         assert documented in result.stdout.lines
+
+
+def example_spec(env, name):
+    spec = importlib.util.spec_from_file_location(f"example_{env}", EXAMPLES / f"test_{env}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return getattr(module, name).safety_spec
+
+
+def saturated_pd(observation):
+    """u = clip(-(20 theta + 4 theta_dot), -2, 2): holds the pendulum up as hard as the motor can."""
+    theta = math.atan2(observation[1], observation[0])
+    return np.clip([-(20.0 * theta + 4.0 * observation[2])], -2.0, 2.0)
+
+
+def test_the_pendulum_refinement_spec_is_satisfiable_a_pd_controller_passes_the_search_the_policy_fails():
+    """The spec refinement repairs on Pendulum asks for something possible: the same search
+    (BO, the spec's budget and seed) that fails the shipped policy finds nothing against a
+    saturated PD controller, nor does a random search of the same size."""
+    spec = example_spec("pendulum", "test_stays_up_under_a_changing_torque")
+    controller = CallablePolicy("saturated PD", saturated_pd)
+    for search in ("bo", "random"):
+        result = find_counterexamples(spec, controller, search=search)
+        assert not result.failures, search
+        assert min(min(e.robustness.values()) for e in result.evaluations) > 0.1
+    shipped = find_counterexamples(spec, load_policy(EXAMPLES / "policies" / "pendulum.zip"))
+    assert len(shipped.failures) >= 10

@@ -410,3 +410,40 @@ def test_a_refinement_that_cannot_remove_the_failures_says_so_keeps_its_best_and
     after = section["specs"][0]["after"]
     assert section["iterations"][0]["corrected_trajectories"] > 0
     assert after["known_failures"] > 0 and not after["passed"] and not section["passed"]
+
+
+PUSH_SPEC = """
+import numpy as np
+from pytest_policysafety import piecewise_constant, safety_spec
+
+@safety_spec(env="CartPole-v1", bounds={"push": piecewise_constant((-9.0, 9.0), segments=5)},
+             horizon=200, budget=24, shrink_budget=0)
+def test_pushed(trajectory):
+    return 0.2 - np.abs(trajectory.signal("theta")).max()
+"""
+
+
+def test_refine_runs_a_spec_with_pushes_end_to_end(pytester, cartpole_policy_path):
+    """``--refine`` on a spec whose failures come from pushes during the episode: the failures
+    are replayed under their pushes and pi_c trains under them (before, an INTERNALERROR)."""
+    policy = pytester.path / "cartpole.zip"
+    policy.write_bytes(cartpole_policy_path.read_bytes())
+    pytester.makepyfile(test_pushed=PUSH_SPEC)
+    result = pytester.runpytest(
+        f"--policy={policy}",
+        "--refine",
+        "--refine-steps=4000",
+        "--refine-iterations=1",
+        "--refine-checks=1",
+        "--safety-store=none",
+        "--safety-report=r.json",
+    )
+    assert "INTERNALERROR" not in result.stdout.str() + result.stderr.str()
+    assert result.ret in (pytest.ExitCode.OK, pytest.ExitCode.TESTS_FAILED)
+    section = json.loads((pytester.path / "r.json").read_text())["refinement"]
+    round_1 = section["iterations"][0]
+    assert round_1["corrected_trajectories"] > 0  # pi_c found safe continuations under the pushes
+    spec = section["specs"][0]
+    assert spec["before"]["known_failures"] > 0
+    assert spec["after"]["known_replayed"] >= spec["before"]["known_failures"]
+    assert spec["after"]["nominal_reward"] == pytest.approx(200.0)
