@@ -70,7 +70,7 @@ def run(env: str, init: str, steps: int, beta: float, iterations: int) -> dict:
         "distinct_before": len(before.counterexamples),
         "known_replayed": after.get("known_replayed"),
         "known_failing_after": after.get("known_failures"),
-        "failing_per_iteration": [r["failing_evaluations"] for r in outcome.iterations],
+        "failing_per_iteration": [r.get("failing_evaluations", "-") for r in outcome.iterations],
         "failing_after": [len(a.failures) for a in final],
         "failing_old_same_seeds": [len(a.failures) for a in original],
         "modes_old_same_seeds": [len(a.failure_modes) for a in original],

@@ -5,6 +5,7 @@ the docs report; CartPole's failure line is the README's, word for word.
 """
 
 import importlib.util
+import json
 import math
 import shutil
 from pathlib import Path
@@ -65,3 +66,28 @@ def test_the_pendulum_refinement_spec_is_satisfiable_a_pd_controller_passes_the_
         assert min(min(e.robustness.values()) for e in result.evaluations) > 0.1
     shipped = find_counterexamples(spec, load_policy(EXAMPLES / "policies" / "pendulum.zip"))
     assert len(shipped.failures) >= 10
+
+
+@pytest.mark.slow
+def test_refine_repairs_the_pendulum_under_a_changing_torque(pytester):
+    """``pytest --refine`` on the Pendulum refinement spec, as docs/refinement.md runs it: the
+    refined policy passes every known failure and two fresh searches, and keeps its reward
+    (about 5 minutes on 2 cores: ``pytest -m slow``)."""
+    result = run_example(
+        pytester,
+        "pendulum",
+        "-k",
+        "stays_up",
+        "--safety-store=none",
+        "--refine",
+        "--refine-steps=60000",
+        "--refine-out=refined.zip",
+        "--safety-report=r.json",
+    )
+    result.stdout.fnmatch_lines(["*test_stays_up_under_a_changing_torque* -> 0 of *  0, 0 *"])
+    assert result.ret == pytest.ExitCode.OK
+    section = json.loads((pytester.path / "r.json").read_text())["refinement"]
+    before, after = section["specs"][0]["before"], section["specs"][0]["after"]
+    assert before["known_failures"] > 0 and after["known_failures"] == 0
+    # Pendulum's rewards are negative: kept means at most 5% lower
+    assert after["nominal_reward"] >= before["nominal_reward"] - 0.05 * abs(before["nominal_reward"])
