@@ -1,0 +1,242 @@
+"""Variants of the BO search on tuning seeds: the levers issue 20 and issue 18 name, measured.
+
+Each variant patches the committed search (``pytest_policysafety.search``) for the length of its
+runs: a trust-region rule, the GP's length-scale bounds, the acquisition's incumbent, the number
+of candidates. Rollouts to the first failure (to the end of the batch holding it, batches of 4)
+on ``first_failure.py``'s problems and ``high_dim_search.py``'s ``synthetic-40d``, over the
+tuning seeds (100-119 by default): never the seeds the other benchmarks report.
+
+    python benchmarks/search_variants.py --seeds 100-119 --variants default known-level
+
+Writes ``benchmarks/results/search_settings/<--out>.json`` and prints a Markdown table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import math
+import os
+import platform
+import statistics
+from datetime import date
+
+import numpy as np
+from examples import result_path, save_json
+from first_failure import analytic_problem, cartpole_problem, first_failure
+from high_dim_search import synthetic_problem
+from scipy.special import erfcx, log_ndtr
+from threadpoolctl import threadpool_limits
+
+from pytest_policysafety.search import bo, trust_region
+
+BUDGETS = {"cartpole": 400, "styblinski-1%": 400, "styblinski-0.1%": 400, "synthetic-40d": 200}
+
+
+def log_expected_improvement(mean: np.ndarray, std: np.ndarray, best: float) -> np.ndarray:
+    """``log EI`` (m,), finite where EI underflows to 0: ``log sigma + log h(z)``,
+    ``h(z) = phi(z) + z Phi(z)``; for ``z < -1``, ``h(z) = phi(z) (1 - t R(t))`` with ``t = -z`` and
+    Mills' ratio ``R(t) = sqrt(pi / 2) erfcx(t / sqrt 2)``, and ``h(z) ~ phi(z) / t^2`` past t = 1e3."""
+    std = np.maximum(std, 1e-12)
+    z = (best - mean) / std
+    out = np.empty_like(z)
+    high = z >= -1.0
+    zh = z[high]
+    out[high] = np.log(np.exp(-0.5 * zh * zh) / math.sqrt(2 * math.pi) + zh * np.exp(log_ndtr(zh)))
+    t = -z[~high]
+    log_phi = -0.5 * t * t - 0.5 * math.log(2 * math.pi)
+    tail = np.minimum(t, 1e3)
+    ratio = 1.0 - tail * math.sqrt(math.pi / 2) * erfcx(tail / math.sqrt(2))
+    out[~high] = log_phi + np.where(t < 1e3, np.log(np.maximum(ratio, 1e-300)), -2.0 * np.log(t))
+    return out + np.log(std)
+
+
+def _scaled_log_ei(known_level: bool):
+    """``bo._scaled_ei`` with log EI (the same order where EI does not underflow; the scale ``s_k``
+    becomes ``- log s_k``); with ``known_level`` the incumbent is at most 0 before the first failure
+    too: the improvement asked for is a violation."""
+
+    def scaled(models):
+        def acquisition(u: np.ndarray) -> np.ndarray:
+            scores = []
+            for model, best in models:
+                level = min(best, 0.0) if known_level else best
+                scores.append(
+                    log_expected_improvement(*model.predict(u), level) - np.log(max(model.y_scale, 1e-12))
+                )
+            return np.max(scores, axis=0)
+
+        return acquisition
+
+    return scaled
+
+
+class _Patched:
+    """Context manager: set attributes for the length of a variant's runs, then restore them."""
+
+    def __init__(self, *patches: tuple[object, str, object]) -> None:
+        self.patches = patches
+
+    def __enter__(self):
+        self.saved = [(obj, name, getattr(obj, name)) for obj, name, _ in self.patches]
+        for obj, name, value in self.patches:
+            setattr(obj, name, value)
+
+    def __exit__(self, *exc):
+        for obj, name, value in reversed(self.saved):
+            setattr(obj, name, value)
+
+
+def _region(
+    failure_dim: float | None = None, weight_cap: float | None = None, min_length: float | None = None
+):
+    """A TrustRegion class whose halving count uses ``min(d, failure_dim)`` in place of d, whose box
+    weights come from length scales clipped at ``weight_cap``, and whose restart is below ``min_length``."""
+    base = trust_region.TrustRegion
+
+    class Region(base):
+        def __init__(self, dim: int, batch: int) -> None:
+            super().__init__(dim, batch)
+            if failure_dim is not None:
+                self.failure_tolerance = math.ceil(max(4.0 / batch, min(dim, failure_dim) / batch))
+
+        def bounds(self, centre, length_scales):
+            if weight_cap is not None:
+                length_scales = np.minimum(length_scales, weight_cap)
+            return super().bounds(centre, length_scales)
+
+        def update(self, improved: bool) -> bool:
+            if min_length is None:
+                return super().update(improved)
+            saved = trust_region.MIN_LENGTH
+            trust_region.MIN_LENGTH = min_length
+            try:
+                return super().update(improved)
+            finally:
+                trust_region.MIN_LENGTH = saved
+
+    return Region
+
+
+def _axis_moves(n: int, moved: int):
+    """A TrustRegion class whose candidates include ``n`` more: the centre with ``moved`` of its
+    coordinates (chosen uniformly) redrawn uniformly over the whole of [0, 1]."""
+    base = trust_region.TrustRegion
+
+    class Region(base):
+        def candidates(self, centre, length_scales, count, rng):
+            local = super().candidates(centre, length_scales, count, rng)
+            extra = np.repeat(centre[None], n, axis=0)
+            for _ in range(moved):
+                extra[np.arange(n), rng.integers(self.dim, size=n)] = rng.random(n)
+            return np.vstack([local, extra])
+
+    return Region
+
+
+def _gp_bounds(length_high: float):
+    return (bo, "MAX_LENGTH_SCALE", length_high)
+
+
+VARIANTS = {
+    "default": lambda: contextlib.nullcontext(),
+    "log-ei": lambda: _Patched((bo, "_scaled_ei", _scaled_log_ei(False))),
+    "known-level": lambda: _Patched((bo, "_scaled_ei", _scaled_log_ei(True))),
+    "box-weights-cap-2": lambda: _Patched((bo, "TrustRegion", _region(weight_cap=2.0))),
+    "box-weights-cap-1": lambda: _Patched((bo, "TrustRegion", _region(weight_cap=1.0))),
+    "gp-length-max-100": lambda: _Patched(_gp_bounds(100.0)),
+    "gp-length-max-30": lambda: _Patched(_gp_bounds(30.0)),
+    "gp-length-max-10": lambda: _Patched(_gp_bounds(10.0)),
+    "gp-length-max-5": lambda: _Patched(_gp_bounds(5.0)),
+    "gp-length-max-2": lambda: _Patched(_gp_bounds(2.0)),
+    "halve-after-d8": lambda: _Patched((bo, "TrustRegion", _region(failure_dim=8))),
+    "halve-after-d16": lambda: _Patched((bo, "TrustRegion", _region(failure_dim=16))),
+    "restart-below-2^-4": lambda: _Patched((bo, "TrustRegion", _region(min_length=2.0**-4))),
+    "axis-256": lambda: _Patched((bo, "TrustRegion", _axis_moves(256, 1))),
+    "axis-1024": lambda: _Patched((bo, "TrustRegion", _axis_moves(1024, 1))),
+    "axis-1024-2": lambda: _Patched((bo, "TrustRegion", _axis_moves(1024, 2))),
+    "candidates-4096": lambda: _Patched((bo, "CANDIDATES", 4096)),
+}
+
+
+def problem(name: str):
+    if name == "cartpole":
+        robustness, _, dim = cartpole_problem(1)
+    elif name == "synthetic-40d":
+        robustness, _, dim = synthetic_problem()
+    else:
+        robustness, _, _ = analytic_problem(float(name.split("-")[1].rstrip("%")) / 100)
+        dim = 4
+    return robustness, dim
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--seeds", default="100-119", help="a-b")
+    parser.add_argument("--batch", type=int, default=4)
+    parser.add_argument("--problems", nargs="+", default=list(BUDGETS))
+    parser.add_argument(
+        "--variants", nargs="+", default=list(VARIANTS), help="names of VARIANTS, or several joined by '+'"
+    )
+    parser.add_argument("--out", default="variants", help="run name")
+    args = parser.parse_args()
+    threadpool_limits(limits=1, user_api="blas")  # as find_counterexamples runs the search
+    first, last = (int(s) for s in args.seeds.split("-"))
+    seeds = list(range(first, last + 1))
+    results: dict[str, dict[str, dict]] = {}
+    for name in args.problems:
+        robustness, dim = problem(name)
+        budget = BUDGETS[name]
+        results[name] = {}
+        for variant in args.variants:
+            with contextlib.ExitStack() as stack:
+                for part in variant.split("+"):
+                    stack.enter_context(VARIANTS[part]())
+                from pytest_policysafety.falsify import SEARCHES
+
+                # CANDIDATES is read here, so a patched value takes effect
+                SEARCHES["_variant"] = lambda batch: bo.BayesianSearch(candidates=bo.CANDIDATES, batch=batch)
+                runs = [first_failure("_variant", s, budget, args.batch, robustness, dim) for s in seeds]
+                del SEARCHES["_variant"]
+            counts = [r["rollouts"] or budget + 1 for r in runs]
+            overhead = statistics.median(
+                1000 * (r["wall_s"] - r["rollout_s"]) / (r["rollouts"] or budget) for r in runs
+            )
+            results[name][variant] = {"counts": counts, "overhead_ms_per_rollout_median": round(overhead, 2)}
+            found = sum(c <= budget for c in counts)
+            print(
+                name,
+                variant,
+                f"median {statistics.median(counts):g} ({found}/{len(counts)})",
+                counts,
+                f"{overhead:.1f} ms",
+                flush=True,
+            )
+    print(f"\nseeds {args.seeds}, batch {args.batch}: median rollouts to the first failure (found), overhead")
+    print("| variant | " + " | ".join(f"{p} (budget {BUDGETS[p]})" for p in args.problems) + " |")
+    print("|---|" + "---|" * len(args.problems))
+    for variant in args.variants:
+        cells = []
+        for name in args.problems:
+            r = results[name][variant]
+            counts = r["counts"]
+            cells.append(
+                f"{statistics.median(counts):g} ({sum(c <= BUDGETS[name] for c in counts)}/{len(counts)}), "
+                f"{r['overhead_ms_per_rollout_median']:.1f} ms"
+            )
+        print(f"| {variant} | " + " | ".join(cells) + " |")
+    save_json(
+        result_path(__file__.replace("search_variants", "search_settings"), f"{args.out}.json"),
+        {
+            "date": date.today().isoformat(),
+            "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, shared",
+            "command": f"python benchmarks/search_variants.py --seeds {args.seeds} --batch {args.batch} "
+            f"--problems {' '.join(args.problems)} --variants {' '.join(args.variants)} --out {args.out}",
+            "budgets": BUDGETS,
+            "rollouts_to_first_failure": results,
+        },
+    )
+
+
+if __name__ == "__main__":
+    main()
