@@ -6,8 +6,8 @@ The initial design (:func:`initial_design`): :data:`DESIGN_POINTS` points, the f
 Then each iteration (Algorithm 1 of Gangopadhyay & Dasgupta, NeurIPS 2021, with a trust region
 after TuRBO-1, Eriksson et al., NeurIPS 2019):
 
-1. Fit one :class:`PredicateGP` per predicate ``k`` (ARD Matern-5/2) to the robustness values
-   seen so far.
+1. Fit one :class:`PredicateGP` per predicate ``k`` (ARD Matern-5/2, length scales at most
+   :data:`MAX_LENGTH_SCALE`) to the robustness values seen so far.
 2. For each predicate, the incumbent ``best_k`` is the lowest robustness among evaluated points
    that lie outside every failure region, and at most 0 once ``k`` has failed anywhere:
    improving on it means a new low before the first failure, a new failure away from the modes
@@ -52,6 +52,12 @@ DESIGN_POINTS = 8
 DESIGN_CORNERS = 4
 #: Candidates scored per batch.
 CANDIDATES = 1024
+#: Upper bound of the search GPs' length scales, in sides of the cube: past 10 a dimension is
+#: already flat to the kernel (correlation above 0.99 across the cube), and the old bound of 100
+#: let the ignored dimensions' scales squeeze the trust region's box in the ones that matter
+#: (its sides are relative to the scales' geometric mean). Chosen on tuning seeds 100-119
+#: (``benchmarks/search_variants.py``); the grouping of failures into modes keeps the GP's bound.
+MAX_LENGTH_SCALE = 10.0
 
 
 def sobol_points(dim: int, n: int, rng: np.random.Generator) -> np.ndarray:
@@ -129,7 +135,9 @@ class BayesianSearch:
             names = list(ys[0])
             observed = {k: np.array([r[k] for r in ys]) for k in names}
             for k in names:
-                gps.setdefault(k, PredicateGP(dim, seed)).fit(x, observed[k], optimise=optimise)
+                gps.setdefault(k, PredicateGP(dim, seed, MAX_LENGTH_SCALE)).fit(
+                    x, observed[k], optimise=optimise
+                )
             found = FoundModes(
                 [(gps[k], x[observed[k] < 0]) for k in names],
                 [REMOVAL_MARGIN * gps[k].y_scale for k in names],

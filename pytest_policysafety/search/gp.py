@@ -143,13 +143,16 @@ class PredicateGP:
     prediction is one triangular matrix product, not a triangular solve.
     """
 
-    def __init__(self, dim: int, seed: int) -> None:
+    def __init__(self, dim: int, seed: int, max_length_scale: float = BOUNDS[1][1]) -> None:
+        """``max_length_scale``: the length scales' upper bound in the refit (lower bound and the
+        other hyperparameters' bounds from :data:`BOUNDS`)."""
         self.dim = dim
         self.seed = seed
         s2, length, n2 = INITIAL
         self._initial = np.log(np.array([s2, *[length] * dim, n2]))
         self.theta = self._initial.copy()
-        self._bounds = np.log([BOUNDS[0], *[BOUNDS[1]] * dim, BOUNDS[2]])
+        length_bounds = (BOUNDS[1][0], max_length_scale)
+        self._bounds = np.log([BOUNDS[0], *[length_bounds] * dim, BOUNDS[2]])
         self._x: np.ndarray | None = None
 
     @property
