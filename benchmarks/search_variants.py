@@ -155,6 +155,8 @@ VARIANTS = {
     "axis-256": lambda: _Patched((bo, "TrustRegion", _axis_moves(256, 1))),
     "axis-1024": lambda: _Patched((bo, "TrustRegion", _axis_moves(1024, 1))),
     "axis-1024-2": lambda: _Patched((bo, "TrustRegion", _axis_moves(1024, 2))),
+    "no-stall-moves": lambda: _Patched((bo, "AXIS_MOVES", 0)),
+    "stall-20": lambda: _Patched((bo, "STALL_ROLLOUTS", 20)),
     "candidates-4096": lambda: _Patched((bo, "CANDIDATES", 4096)),
 }
 

@@ -9,6 +9,7 @@ from pytest_policysafety.search.bo import (
     DESIGN_POINTS,
     BayesianSearch,
     RandomSearch,
+    axis_moves,
     initial_design,
 )
 from pytest_policysafety.search.regions import FailureRegions
@@ -114,6 +115,25 @@ def test_same_seed_same_points_bit_for_bit_and_another_seed_searches_differently
     assert len(a) == 60  # the budget is honoured exactly
     assert np.array_equal(a, b)
     assert not np.array_equal(a, c)
+
+
+def test_axis_moves_redraw_one_coordinate_of_the_centre_over_the_whole_range():
+    centre = np.full(6, 0.5)
+    moves = axis_moves(centre, 200, np.random.default_rng(0))
+    changed = moves != centre
+    assert moves.shape == (200, 6)
+    assert (changed.sum(1) <= 1).all() and changed.any(0).all()  # one coordinate each, every one
+    assert moves.min() >= 0.0 and moves.max() <= 1.0 and np.ptp(moves[changed]) > 0.8
+
+
+def test_a_stalled_search_is_still_the_same_points_for_the_same_seed():
+    # never fails and soon stops improving: the stall rule adds its candidates in 8 of the batches
+    def bowl(us):
+        return 1.0 + np.linalg.norm(us[:, :2] - 0.3, axis=1)
+
+    a, _ = _record(BayesianSearch(), bowl, 10, 100, seed=5)
+    b, _ = _record(BayesianSearch(), bowl, 10, 100, seed=5)
+    assert len(a) == 100 and np.array_equal(a, b)
 
 
 def test_bo_finds_a_small_failure_region_among_40_parameters_far_sooner_than_random():

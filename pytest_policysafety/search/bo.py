@@ -19,6 +19,11 @@ after TuRBO-1, Eriksson et al., NeurIPS 2019):
    :data:`CANDIDATES` Sobol points of the whole cube join them (the search then looks for other
    modes, which need not be near the centre). Without a centre (nothing outside the failure
    regions, or the batch after the region restarted), the whole cube's Sobol points alone.
+   Before the first failure, when the last ``max(STALL_ROLLOUTS, d)`` rollouts since the region's
+   last restart did not lower ``min_k y_k / s_k`` by :data:`STALL_DROP` of it (the region has
+   converged on a local minimum above the failure level), :data:`AXIS_MOVES` candidates join
+   them: the centre with one coordinate redrawn over the whole of [0, 1] (:func:`axis_moves`),
+   which is how a search leaves a local minimum in a parameter the box is narrow in.
 4. The batch is the ``q`` allowed candidates of highest ``max_k EI_k(u) / s_k`` (predicates of
    different scales compete in the same units); uniform random points stand in when fewer than
    ``q`` are allowed.
@@ -52,6 +57,12 @@ DESIGN_POINTS = 8
 DESIGN_CORNERS = 4
 #: Candidates scored per batch.
 CANDIDATES = 1024
+#: Before the first failure, the search has stalled when the last ``max(STALL_ROLLOUTS, d)``
+#: rollouts since the region's last restart did not lower the best value by ``STALL_DROP`` of it.
+STALL_ROLLOUTS = 40
+STALL_DROP = 0.01
+#: Candidates added while stalled: the centre with one coordinate redrawn over the whole of [0, 1].
+AXIS_MOVES = 1024
 #: Upper bound of the search GPs' length scales, in sides of the cube: past 10 a dimension is
 #: already flat to the kernel (correlation above 0.99 across the cube), and the old bound of 100
 #: let the ignored dimensions' scales squeeze the trust region's box in the ones that matter
@@ -74,6 +85,14 @@ def initial_design(dim: int, n: int, rng: np.random.Generator, corners: int = DE
     _, first = np.unique(picked, axis=0, return_index=True)
     picked = picked[np.sort(first)][:n]
     return np.vstack([picked, sobol_points(dim, n - len(picked), rng)])
+
+
+def axis_moves(centre: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    """``n`` points (n, dim): ``centre`` (dim,) with one coordinate each, chosen uniformly, redrawn
+    uniformly over [0, 1]."""
+    moves = np.repeat(centre[None], n, axis=0)
+    moves[np.arange(n), rng.integers(len(centre), size=n)] = rng.random(n)
+    return moves
 
 
 def _scaled_ei(models: list[tuple[PredicateGP, float]]) -> Callable[[np.ndarray], np.ndarray]:
@@ -172,6 +191,11 @@ class BayesianSearch:
                 pool = region.candidates(x[i], lead.length_scales, self.candidates, rng)
             else:
                 pool = sobol_points(dim, self.candidates, rng)
+            window = max(STALL_ROLLOUTS, dim)
+            if not failures_seen and eligible.any() and len(xs) - since > window:
+                before = scaled[:-window].min()
+                if not scaled[-window:].min() < before - STALL_DROP * abs(before):  # stalled
+                    pool = np.vstack([pool, axis_moves(x[i], AXIS_MOVES, rng)])
             if failures_seen and eligible.any():  # looking for other modes: the whole cube as well
                 pool = np.vstack([pool, sobol_points(dim, self.candidates, rng)])
             q = min(self.batch, budget - len(xs))
