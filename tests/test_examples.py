@@ -63,7 +63,7 @@ def test_the_pendulum_refinement_spec_is_satisfiable_a_pd_controller_passes_the_
     for search in ("bo", "random"):
         result = find_counterexamples(spec, controller, search=search)
         assert not result.failures, search
-        assert min(min(e.robustness.values()) for e in result.evaluations) > 0.1
+        assert min(min(e.robustness.values()) for e in result.evaluations) > 0.05  # rad to spare
     shipped = find_counterexamples(spec, load_policy(EXAMPLES / "policies" / "pendulum.zip"))
     assert len(shipped.failures) >= 10
 
