@@ -38,6 +38,18 @@ DESIGNS = {
 }
 
 
+def tuning_problem(name: str):
+    """``(robustness, dim)`` of a tuning problem: cartpole, synthetic-40d, styblinski-<p>%."""
+    if name == "cartpole":
+        robustness, _, dim = cartpole_problem(1)
+    elif name == "synthetic-40d":
+        robustness, _, dim = synthetic_problem()
+    else:
+        robustness, _, _ = analytic_problem(float(name.split("-")[1].rstrip("%")) / 100)
+        dim = 4
+    return robustness, dim
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--seeds", default="100-119", help="a-b")
@@ -52,13 +64,7 @@ def main() -> None:
     seeds = list(range(first, last + 1))
     results = {}
     for name in args.problems:
-        if name == "cartpole":
-            robustness, _, dim = cartpole_problem(1)
-        elif name == "synthetic-40d":
-            robustness, _, dim = synthetic_problem()
-        else:
-            robustness, _, _ = analytic_problem(float(name.split("-")[1].rstrip("%")) / 100)
-            dim = 4
+        robustness, dim = tuning_problem(name)
         results[name] = {}
         for design, (size, corners) in DESIGNS.items():
             SEARCHES["_setting"] = lambda batch, size=size, corners=corners, dim=dim: BayesianSearch(

@@ -23,9 +23,9 @@ from datetime import date
 
 import numpy as np
 from examples import result_path, save_json
-from first_failure import analytic_problem, cartpole_problem, first_failure
-from high_dim_search import synthetic_problem
+from first_failure import first_failure
 from scipy.special import erfcx, log_ndtr
+from search_settings import tuning_problem
 from threadpoolctl import threadpool_limits
 
 from pytest_policysafety.search import bo, trust_region
@@ -161,17 +161,6 @@ VARIANTS = {
 }
 
 
-def problem(name: str):
-    if name == "cartpole":
-        robustness, _, dim = cartpole_problem(1)
-    elif name == "synthetic-40d":
-        robustness, _, dim = synthetic_problem()
-    else:
-        robustness, _, _ = analytic_problem(float(name.split("-")[1].rstrip("%")) / 100)
-        dim = 4
-    return robustness, dim
-
-
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--seeds", default="100-119", help="a-b")
@@ -187,7 +176,7 @@ def main() -> None:
     seeds = list(range(first, last + 1))
     results: dict[str, dict[str, dict]] = {}
     for name in args.problems:
-        robustness, dim = problem(name)
+        robustness, dim = tuning_problem(name)
         budget = BUDGETS[name]
         results[name] = {}
         for variant in args.variants:
