@@ -124,6 +124,9 @@ OPTIONS: tuple[Option, ...] = (
     Option("--refine-steps", "refine_steps", "refine.steps", "int",
            "PPO steps for the sub-policy pi_c per iteration", default=_REFINE.subpolicy_steps, minimum=1,
            metavar="N"),
+    Option("--refine-window", "refine_window", "refine.window", "int",
+           "states before each failure's saddle step that pi_c may start from", default=_REFINE.window,
+           minimum=1, metavar="N"),
     Option("--refine-beta", "refine_beta", "refine.beta", "float",
            "weight of the spec penalty in pi_c's reward", default=_REFINE.beta, minimum=0.0, metavar="X"),
     Option("--refine-clip", "refine_clip", "refine.clip", "float",
@@ -171,6 +174,7 @@ class RefineOptions:
     iterations: int
     checks: int
     steps: int
+    window: int
     beta: float
     clip: float
     lr: float

@@ -361,12 +361,13 @@ def test_a_refinement_that_changes_nothing_writes_nothing_says_why_and_exits_1(
         "--refine",
         "--refine-steps=1",
         "--refine-iterations=1",
+        "--refine-window=7",
         "--safety-report=r.json",
     )
     result.stdout.fnmatch_lines(
         [
             "*refinement changed nothing in 1 round, so no policy was written: no corrected trajectory: "
-            "pi_c found no safe continuation from the 25 states before the saddle step of any of the * failures*",
+            "pi_c found no safe continuation from the 7 states before the saddle step of any of the * failures*",
         ]
     )
     result.stdout.no_fnmatch_line("*written to*")

@@ -58,6 +58,7 @@ def refine_session(session: pytest.Session, options: Options) -> dict[str, Any] 
     assert asked is not None  # refine_session runs under --refine
     settings = RefineSettings(
         subpolicy_steps=asked.steps,
+        window=asked.window,
         beta=asked.beta,
         clip=asked.clip,
         learning_rate=asked.lr,
