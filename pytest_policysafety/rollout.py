@@ -226,10 +226,9 @@ class Simulator:
         """Reset with ``seed`` and ``params`` and bind the episode's disturbances: the one way
         an episode starts, for rollouts and for refinement's replays alike."""
         obs = self.reset(params, seed)
+        assert self._step is not None  # set with the environment, which reset made
         if self._disturbances is None:  # nothing per step: the plain step
-            assert self._step is not None
             return Episode(obs, self._step)
-        assert self._step is not None
         view, step, recorded = self._disturbances.bind(self.env, self._step, params)
         return Episode(obs, step, view or _unchanged, recorded)
 
