@@ -44,6 +44,8 @@ def sigterm_as_interrupt(config: pytest.Config, forward: Any = None) -> None:
         return
 
     def on_sigterm(signum: int, frame: Any) -> None:
+        # pytest's summary then names the code the signal interrupted, as for Ctrl-C, not this line
+        __tracebackhide__ = True
         if forward is not None:
             forward()
         raise KeyboardInterrupt("SIGTERM")

@@ -158,8 +158,12 @@ class _Reporter:
             else:
                 from .refine.algorithm import global_state_kept
 
-                with global_state_kept():
-                    self.refinement = refine_session(session, self.options)
+                try:
+                    with global_state_kept():
+                        self.refinement = refine_session(session, self.options)
+                except KeyboardInterrupt as stop:  # the report and summary still say what happened
+                    self.refinement = getattr(stop, "refinement", None)
+                    raise
         return result
 
     def add(self, record: dict[str, Any]) -> None:

@@ -343,3 +343,52 @@ def test_interrupting_pytest_n_2_reports_what_each_worker_found(
         assert record["interrupted"] is True and 20 <= record["evaluations"] < 400
     for name in records:
         assert (pytester.path / ".policysafety" / "test_specs" / f"{name}.json").exists()
+
+
+def test_sigterm_during_refinement_reports_the_rounds_so_far_and_writes_no_policy(
+    pytester, cartpole_policy_path, tmp_path
+):
+    policy = pytester.path / "cartpole.zip"
+    policy.write_bytes(cartpole_policy_path.read_bytes())
+    # the environment touches MARKER at its first reset after the last test: refinement has begun
+    pytester.makeconftest(
+        """
+import os
+
+def pytest_runtest_logfinish(nodeid):
+    os.environ["REFINING"] = "1"
+"""
+    )
+    pytester.makepyfile(
+        test_specs=ENV_SPECS
+        + """
+
+class Armed(gym.Wrapper):
+    def __init__(self):
+        super().__init__(gym.make("CartPole-v1"))
+
+    def reset(self, **kwargs):
+        if os.environ.get("REFINING"):
+            Path(os.environ["MARKER"]).touch()
+        return self.env.reset(**kwargs)
+
+
+@safety_spec(env=Armed, bounds={**BOUNDS, "force_mag": (7.0, 12.0), "state": [(-0.05, 0.05)] * 4},
+             budget=40, shrink_budget=5)
+def test_heavy_pole(trajectory):
+    return 0.2 - np.abs(trajectory.signal("theta")).max()
+"""
+    )
+    report = tmp_path / "report.json"
+    process = _start(pytester, f"--policy={policy}", "--refine", f"--safety-report={report}")
+    _wait_for(pytester.path / "marker", process)
+    process.send_signal(signal.SIGTERM)
+    status, out = _finish(process, [])
+    assert status == 2, out  # interrupted, not a verdict on the policy
+    assert "refinement interrupted by SIGTERM in round 1 of 3, so no policy was written\n" in out
+    assert "interrupts.py" not in out  # the summary's last line names the interrupted code, as for Ctrl-C
+    section = json.loads(report.read_text())["refinement"]
+    assert section["interrupted"] is True and section["output"] is None and section["iterations"] == []
+    record = _record(report, "test_heavy_pole")
+    assert record["outcome"] == "failed" and record["counterexamples"]  # the search's findings are kept
+    assert sorted(p.name for p in pytester.path.glob("*.zip")) == ["cartpole.zip"]

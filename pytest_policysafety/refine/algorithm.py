@@ -149,6 +149,35 @@ def nominal_states_and_reward(
     return states, float(np.mean([t.total_reward for t in trajectories]))
 
 
+def retention_states(group: SpecFailures, policy: Policy, settings: RefineSettings) -> np.ndarray:
+    """States (N, obs_dim) on which the correction keeps pi_old's action distribution: those of
+    ``settings.nominal_rollouts`` nominal episodes, plus those of every rollout that pi_old passes
+    among ``settings.retention_draws`` uniform draws of the spec's box (its own world: the
+    disturbances, physics and starts the spec searches, with the spec's episode seed).
+
+    Nominal states alone leave pi_old's behaviour under a disturbance unguarded, and the
+    correction is then free to change it where pi_old was safe.
+    """
+    states = [nominal_states_and_reward(group.spec, policy, settings.nominal_rollouts, settings.seed)[0]]
+    if settings.retention_draws:
+        spec = group.spec
+        simulator = spec.simulator()
+        try:
+            actor = policy.bind(simulator.env.observation_space, simulator.env.action_space)
+            rng = np.random.default_rng([settings.seed, 0x4E7])
+            for _ in range(settings.retention_draws):
+                params = spec.space.to_params(spec.space.from_unit(rng.random(spec.space.dim)))
+                try:
+                    trajectory = simulator.rollout(actor, params, spec.seed, settings.rollout_timeout)
+                except EnvironmentFault:
+                    continue
+                if min(spec.robustness(trajectory, group.fixtures).values()) >= 0:
+                    states.append(trajectory.observations[:-1])
+        finally:
+            simulator.close()
+    return np.concatenate(states)
+
+
 def refine_policy(
     policy: Policy, groups: Sequence[SpecFailures], settings: RefineSettings | None = None
 ) -> Refinement:
@@ -192,16 +221,10 @@ def refine_policy(
         )
 
     if kept:
-        retention_states = np.concatenate(
-            [
-                nominal_states_and_reward(g.spec, policy, settings.nominal_rollouts, settings.seed)[0]
-                for g in groups
-            ]
-        )
         stats = correct(
             network,
             data,
-            retention_states,
+            np.concatenate([retention_states(g, policy, settings) for g in groups]),
             clip=settings.clip,
             learning_rate=settings.learning_rate,
             epochs=settings.epochs,
@@ -348,7 +371,11 @@ def _unchanged_reason(refined: Refinement, settings: RefineSettings) -> str:
 
 
 def refine_until_safe(
-    original: Policy, runs: Sequence[SpecRun], settings: RefineSettings, iterations: int
+    original: Policy,
+    runs: Sequence[SpecRun],
+    settings: RefineSettings,
+    iterations: int,
+    records: list[dict[str, Any]] | None = None,
 ) -> Outcome:
     """Refine, then accept pi_new only on evidence; repeat from pi_new on every failure found so far
     until a round passes or ``iterations`` are spent.
@@ -359,6 +386,9 @@ def refine_until_safe(
     distinct seeds. A round that corrected nothing (pi_new is its pi_old) is not re-checked and is
     no candidate. The best candidate passed, else has the fewest failing known failures and
     fresh-search rollouts, then the highest nominal reward.
+
+    Each round's record is appended to ``records`` (a new list by default) once the round is
+    done, so a caller that is interrupted keeps the rounds that finished.
     """
     started = time.perf_counter()
     reward = lambda spec, policy: nominal_states_and_reward(spec, policy, settings.nominal_rollouts, 0)[1]  # noqa: E731
@@ -378,7 +408,8 @@ def refine_until_safe(
         }
         for run in runs
     }
-    current, records, best, reasons = original, [], None, []
+    records = [] if records is None else records
+    current, best, reasons = original, None, []
     for iteration in range(1, iterations + 1):
         groups = [
             SpecFailures(run.spec, failures[run.nodeid], run.fixtures) for run in runs if failures[run.nodeid]
@@ -396,10 +427,10 @@ def refine_until_safe(
             "correction_s": refined.correction_s,
             "wall_s": refined.wall_s,
         }
-        records.append(record)
         if not refined.corrected_trajectories:  # pi_new is pi_old: nothing to re-check
             reasons.append(_unchanged_reason(refined, settings))
             record.update(passed=False, unchanged=reasons[-1])
+            records.append(record)
             continue
         checking = time.perf_counter()
         after = {}
@@ -447,6 +478,7 @@ def refine_until_safe(
             recheck_s=time.perf_counter() - checking,
         )
         record["wall_s"] = refined.wall_s + record["recheck_s"]
+        records.append(record)
         if best is None or (not passed, failing, -mean_reward) < (not best[0], best[1], -best[2]):
             best = (passed, failing, mean_reward, iteration, refined.policy, after)
         if passed:

@@ -40,7 +40,8 @@ def refine_session(session: pytest.Session, options: Options) -> dict[str, Any] 
 
     Returns the report's ``refinement`` section, or None when no spec ran. The input file is never
     written to; the output is written atomically, with the input's permission bits, and only when
-    a round changed the policy.
+    a round changed the policy. An interrupt re-raises with the section, marked ``interrupted``
+    and holding the rounds that finished, as the exception's ``refinement`` attribute.
     """
     runs = []
     for item in session.items:
@@ -98,8 +99,19 @@ def refine_session(session: pytest.Session, options: Options) -> dict[str, Any] 
             f"{options.policy} is read as {policy.format}"
         )
         return section
-    outcome = refine_until_safe(policy, runs, settings, asked.iterations)
-    section.update(iterations=outcome.iterations, wall_s=outcome.wall_s)
+    try:
+        outcome = refine_until_safe(policy, runs, settings, asked.iterations, section["iterations"])
+    except KeyboardInterrupt as stop:  # Ctrl-C, or SIGTERM (interrupts.sigterm_as_interrupt)
+        done = len(section["iterations"])
+        section.update(
+            interrupted=True,
+            message=f"refinement interrupted by {stop.args[0] if stop.args else 'Ctrl-C'} in round "
+            f"{done + 1} of {asked.iterations}, so no policy was written"
+            + (f" ({done} round{'' if done == 1 else 's'} finished, none passed)" if done else ""),
+        )
+        stop.refinement = section  # type: ignore[attr-defined]  # the plugin reports it, then pytest stops
+        raise
+    section.update(wall_s=outcome.wall_s)
     if outcome.policy is None:
         section.update(message=outcome.message)
         return section
