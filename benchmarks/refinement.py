@@ -41,15 +41,11 @@ def load_spec(env: str):
     return getattr(example_module(env), SPECS[env]).safety_spec
 
 
-def run(
-    env: str, init: str, steps: int, beta: float, iterations: int, window: int = 25, retention_draws: int = 0
-) -> dict:
+def run(env: str, init: str, steps: int, beta: float, iterations: int, window: int = 25) -> dict:
     spec = load_spec(env)
     policy = load_policy(example_policy_path(env))
     before = find_counterexamples(spec, policy)
-    settings = RefineSettings(
-        subpolicy_steps=steps, init=init, beta=beta, window=window, retention_draws=retention_draws
-    )
+    settings = RefineSettings(subpolicy_steps=steps, init=init, beta=beta, window=window)
     outcome = refine_until_safe(
         policy, [SpecRun(env, spec, before, None, spec.budget, spec.seed)], settings, iterations
     )
@@ -66,7 +62,6 @@ def run(
         "subpolicy_steps": steps,
         "beta": beta,
         "window": window,
-        "retention_draws": retention_draws,
         "budget": spec.budget,
         "iterations_run": len(outcome.iterations),
         "best_iteration": outcome.best_iteration,
@@ -104,23 +99,17 @@ def main() -> None:
     parser.add_argument("--beta", type=float, default=10.0)
     parser.add_argument("--iterations", type=int, default=3)
     parser.add_argument("--window", type=int, default=25, help="as --refine-window")
-    parser.add_argument(
-        "--retention-draws", type=int, default=RefineSettings.retention_draws, help="as RefineSettings"
-    )
     parser.add_argument("--out", default="summary.json", help="file name in benchmarks/results/refinement/")
     args = parser.parse_args()
     rows = []
     for env in args.envs:
         for init in args.init:
-            rows.append(
-                run(env, init, args.steps, args.beta, args.iterations, args.window, args.retention_draws)
-            )
+            rows.append(run(env, init, args.steps, args.beta, args.iterations, args.window))
             print(json.dumps(rows[-1]), flush=True)
     out = {
         "date": date.today().isoformat(),
         "command": f"python benchmarks/refinement.py {' '.join(args.envs)} --init {' '.join(args.init)} "
-        f"--steps {args.steps} --beta {args.beta:g} --iterations {args.iterations} --window {args.window} "
-        f"--retention-draws {args.retention_draws}",
+        f"--steps {args.steps} --beta {args.beta:g} --iterations {args.iterations} --window {args.window}",
         "recheck_seeds": RECHECK_SEEDS,
         "results": rows,
     }

@@ -49,7 +49,7 @@ from typing import Any
 import numpy as np
 import torch
 from examples import ROOT, example_policy_path, load_json, result_path, save_json
-from refinement import load_spec
+from refinement import SPECS, load_spec
 from stable_baselines3 import PPO
 from stable_baselines3.common.env_util import make_vec_env
 
@@ -376,7 +376,7 @@ def save(files: tuple, env: str, command: str, started: float, entry: dict, comp
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("envs", nargs="+", choices=["cartpole", "pendulum"])
+    parser.add_argument("envs", nargs="+", choices=sorted(SPECS))
     parser.add_argument(
         "--rows", nargs="+", default=["A", "B", "C", "D"], choices=["plain", "A", "B", "C", "D"]
     )

@@ -149,35 +149,6 @@ def nominal_states_and_reward(
     return states, float(np.mean([t.total_reward for t in trajectories]))
 
 
-def retention_states(group: SpecFailures, policy: Policy, settings: RefineSettings) -> np.ndarray:
-    """States (N, obs_dim) on which the correction keeps pi_old's action distribution: those of
-    ``settings.nominal_rollouts`` nominal episodes, plus those of every rollout that pi_old passes
-    among ``settings.retention_draws`` uniform draws of the spec's box (its own world: the
-    disturbances, physics and starts the spec searches, with the spec's episode seed).
-
-    Nominal states alone leave pi_old's behaviour under a disturbance unguarded, and the
-    correction is then free to change it where pi_old was safe.
-    """
-    states = [nominal_states_and_reward(group.spec, policy, settings.nominal_rollouts, settings.seed)[0]]
-    if settings.retention_draws:
-        spec = group.spec
-        simulator = spec.simulator()
-        try:
-            actor = policy.bind(simulator.env.observation_space, simulator.env.action_space)
-            rng = np.random.default_rng([settings.seed, 0x4E7])
-            for _ in range(settings.retention_draws):
-                params = spec.space.to_params(spec.space.from_unit(rng.random(spec.space.dim)))
-                try:
-                    trajectory = simulator.rollout(actor, params, spec.seed, settings.rollout_timeout)
-                except EnvironmentFault:
-                    continue
-                if min(spec.robustness(trajectory, group.fixtures).values()) >= 0:
-                    states.append(trajectory.observations[:-1])
-        finally:
-            simulator.close()
-    return np.concatenate(states)
-
-
 def refine_policy(
     policy: Policy, groups: Sequence[SpecFailures], settings: RefineSettings | None = None
 ) -> Refinement:
@@ -221,10 +192,16 @@ def refine_policy(
         )
 
     if kept:
+        retention_states = np.concatenate(
+            [
+                nominal_states_and_reward(g.spec, policy, settings.nominal_rollouts, settings.seed)[0]
+                for g in groups
+            ]
+        )
         stats = correct(
             network,
             data,
-            np.concatenate([retention_states(g, policy, settings) for g in groups]),
+            retention_states,
             clip=settings.clip,
             learning_rate=settings.learning_rate,
             epochs=settings.epochs,

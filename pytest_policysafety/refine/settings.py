@@ -24,8 +24,6 @@ class RefineSettings:
     samples: actions drawn from pi_c per corrected state.
     starts_per_failure: corrected rollouts per failure, from evenly spaced pre-saddle states.
     paired_rollouts, nominal_rollouts: rollouts for the variation distance and the reward.
-    retention_draws: uniform draws of the spec's box whose passing rollouts join the nominal
-        rollouts' states in the correction's retention term (see ``retention_states``).
     checks: fresh BO searches per spec that a round's pi_new must pass, each with its own seed.
     workers: processes for the re-checks' rollouts (results do not depend on it).
     rollout_timeout: seconds one re-check rollout may take (None: no limit); a slower one is a
@@ -45,7 +43,6 @@ class RefineSettings:
     starts_per_failure: int = 3
     paired_rollouts: int = 20
     nominal_rollouts: int = 10
-    retention_draws: int = 0
     seed: int = 0
     checks: int = 2
     workers: int = 1
