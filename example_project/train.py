@@ -6,6 +6,16 @@ Each run is seeded and its step count fixed, so the committed policies can be re
 
 The mean reward over 20 deterministic evaluation episodes is printed and should be copied to
 ``example_project/POLICIES.md`` with the command.
+
+Long runs (the walker's: hours on two cores) can save checkpoints and go on from one:
+
+    python example_project/train.py bipedalwalker --checkpoint-every 500000 --out /tmp/walker
+    python example_project/train.py bipedalwalker --resume /tmp/walker/bipedalwalker_2031616.zip \
+        --steps 2000000
+
+A checkpoint is the SB3 model (``<name>_<steps>.zip``) and, for recipes behind ``VecNormalize``,
+its statistics (``.pkl`` beside it); ``--resume`` trains ``--steps`` more steps from it, with
+fresh environments seeded by ``--seed``.
 """
 
 from __future__ import annotations
@@ -18,6 +28,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 from stable_baselines3 import PPO
+from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import VecNormalize
 
@@ -122,25 +133,66 @@ def fold_observation_normalisation(model: PPO, normaliser: VecNormalize) -> None
             first.bias.sub_(first.weight @ mean)
 
 
-def train(name: str, seed: int, steps: int | None = None, folder: Path | None = None) -> None:
+class Checkpoints(BaseCallback):
+    """Saves the model (and its ``VecNormalize`` statistics) into ``folder`` at the first rollout
+    boundary after every ``every`` steps: after the update of the steps so far, so going on from
+    a checkpoint loses nothing but the optimiser's state."""
+
+    def __init__(self, name: str, every: int, folder: Path) -> None:
+        super().__init__()
+        self.name, self.every, self.folder, self.next = name, every, folder, every
+        self.started = time.perf_counter()
+
+    def _on_training_start(self) -> None:
+        self.next = self.num_timesteps + self.every  # a resumed run counts on from its checkpoint
+
+    def _on_step(self) -> bool:
+        return True
+
+    def _on_rollout_start(self) -> None:
+        if self.num_timesteps >= self.next:
+            self.next += self.every
+            path = self.folder / f"{self.name}_{self.num_timesteps}.zip"
+            self.model.save(path)
+            if isinstance(self.training_env, VecNormalize):
+                self.training_env.save(str(path.with_suffix(".pkl")))
+            print(f"checkpoint {path} after {time.perf_counter() - self.started:.0f} s", flush=True)
+
+
+def train(
+    name: str,
+    seed: int,
+    steps: int | None = None,
+    folder: Path | None = None,
+    checkpoint_every: int | None = None,
+    resume: Path | None = None,
+) -> None:
     recipe = dict(RECIPES[name])
     if steps is not None:
         recipe["steps"] = steps
+    folder = folder or HERE / "policies"
+    folder.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(1)
     env = make_vec_env(recipe["env_id"], n_envs=recipe["n_envs"], seed=seed, env_kwargs=recipe["env_kwargs"])
-    if recipe.get("normalize"):
-        env = VecNormalize(env, norm_obs=True, norm_reward=True, clip_obs=10.0)
-    model = PPO("MlpPolicy", env, seed=seed, verbose=0, device="cpu", **recipe["ppo"])
+    if resume is not None:
+        if recipe.get("normalize"):
+            env = VecNormalize.load(str(resume.with_suffix(".pkl")), env)
+        model = PPO.load(resume, env=env, device="cpu")
+    else:
+        if recipe.get("normalize"):
+            env = VecNormalize(env, norm_obs=True, norm_reward=True, clip_obs=10.0)
+        model = PPO("MlpPolicy", env, seed=seed, verbose=0, device="cpu", **recipe["ppo"])
+    callback = Checkpoints(name, checkpoint_every, folder) if checkpoint_every else None
     start = time.perf_counter()
-    model.learn(total_timesteps=recipe["steps"])
+    model.learn(total_timesteps=recipe["steps"], callback=callback, reset_num_timesteps=resume is None)
     elapsed = time.perf_counter() - start
     if recipe.get("normalize"):
         fold_observation_normalisation(model, env)
-    out = (folder or HERE / "policies") / f"{name}.zip"
+    out = folder / f"{name}.zip"
     model.save(out)
     mean, std = evaluate(model, recipe["env_id"], recipe["env_kwargs"])
     print(
-        f"{name}: {recipe['env_id']} seed={seed} steps={recipe['steps']} "
+        f"{name}: {recipe['env_id']} seed={seed} steps={model.num_timesteps} "
         f"train_s={elapsed:.0f} mean_reward={mean:.1f} +- {std:.1f} (20 episodes) -> {out}"
     )
 
@@ -153,9 +205,13 @@ def main() -> None:
     parser.add_argument(
         "--out", type=Path, default=None, help="folder for <name>.zip (default: example_project/policies)"
     )
+    parser.add_argument("--checkpoint-every", type=int, default=None, help="save a checkpoint every N steps")
+    parser.add_argument("--resume", type=Path, default=None, help="a checkpoint to go on from")
     args = parser.parse_args()
+    if args.resume is not None and len(args.names) != 1:
+        parser.error("--resume takes one name")
     for name in args.names:
-        train(name, args.seed, args.steps, args.out)
+        train(name, args.seed, args.steps, args.out, args.checkpoint_every, args.resume)
 
 
 if __name__ == "__main__":

@@ -91,3 +91,35 @@ def test_refine_repairs_the_pendulum_under_a_changing_torque(pytester):
     assert before["known_failures"] > 0 and after["known_failures"] == 0
     # Pendulum's rewards are negative: kept means at most 5% lower
     assert after["nominal_reward"] >= before["nominal_reward"] - 0.05 * abs(before["nominal_reward"])
+
+
+def test_train_py_saves_checkpoints_and_goes_on_from_one_with_its_normalisation(tmp_path, monkeypatch):
+    import gymnasium as gym
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+    module_spec = importlib.util.spec_from_file_location("example_train", EXAMPLES / "train.py")
+    train = importlib.util.module_from_spec(module_spec)
+    module_spec.loader.exec_module(train)
+    tiny = {"env_id": "CartPole-v1", "env_kwargs": {}, "steps": 256, "n_envs": 2, "normalize": True}
+    monkeypatch.setitem(train.RECIPES, "tiny", {**tiny, "ppo": dict(n_steps=64, batch_size=64, n_epochs=1)})
+    train.train("tiny", 0, folder=tmp_path, checkpoint_every=128)  # rollouts of 128 steps
+    # the model and VecNormalize's statistics
+    assert sorted(p.name for p in tmp_path.glob("tiny_*")) == ["tiny_128.pkl", "tiny_128.zip"]
+    train.train(
+        "tiny", 1, folder=tmp_path / "resumed", resume=tmp_path / "tiny_128.zip", checkpoint_every=128
+    )
+    assert PPO.load(tmp_path / "resumed" / "tiny.zip").num_timesteps == 128 + 256
+    # train.py's saved policy takes raw observations: folded, a checkpoint acts on them as it did
+    # on normalised ones
+    checkpoint = tmp_path / "resumed" / "tiny_256.zip"
+    env = gym.make("CartPole-v1")
+    normaliser = VecNormalize.load(str(checkpoint.with_suffix(".pkl")), DummyVecEnv([lambda: env]))
+    spread = np.random.default_rng(0).uniform(-3, 3, size=(200, 4))  # well inside clip_obs's 10
+    raw = (normaliser.obs_rms.mean + np.sqrt(normaliser.obs_rms.var) * spread).astype(np.float32)
+    expected = PPO.load(checkpoint).predict(normaliser.normalize_obs(raw), deterministic=True)[0]
+    folded = PPO.load(checkpoint)
+    train.fold_observation_normalisation(folded, normaliser)
+    folded.save(tmp_path / "folded.zip")
+    actor = load_policy(tmp_path / "folded.zip").bind(env.observation_space, env.action_space)
+    assert [int(actor(o)) for o in raw] == expected.tolist()
