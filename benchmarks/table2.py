@@ -63,7 +63,7 @@ from pytest_policysafety.refine.algorithm import (
     nominal_states_and_reward,
     refine_until_safe,
 )
-from pytest_policysafety.refine.subpolicy import Start, StartsBeforeSaddle, train_subpolicy
+from pytest_policysafety.refine.subpolicy import SUBPOLICY_ENVS, Start, StartsBeforeSaddle, train_subpolicy
 
 NOMINAL_SEED = 100_000  # reset seeds of the nominal starts: NOMINAL_SEED + i
 NOMINAL_STARTS = 10_000
@@ -299,8 +299,11 @@ def run(env: str, args: argparse.Namespace, save: Callable[[dict], None]) -> dic
         for name in [r for r in ("plain", "A", "B", "C") if r in args.rows]:
             started = time.perf_counter()
             if name == "B":
-                env_b = StartsBeforeSaddle(failure_starts, settings.beta, settings.window)
-                model, steps = train_subpolicy(env_b, args.pi_c_steps, seed), args.pi_c_steps
+                envs_b = [
+                    StartsBeforeSaddle(failure_starts, settings.beta, settings.window)
+                    for _ in range(SUBPOLICY_ENVS)
+                ]
+                model, steps = train_subpolicy(envs_b, args.pi_c_steps, seed), args.pi_c_steps
             elif name == "plain":
                 model, steps = train_plain_ppo(recipe, seed), recipe["steps"]
             else:

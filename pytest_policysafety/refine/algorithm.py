@@ -361,8 +361,9 @@ def refine_until_safe(
     failing rollout of pi_old, the store's entries and every failure the earlier rounds' searches
     found, and (b) passes ``settings.checks`` fresh searches in the same world (reset seed) with
     distinct seeds. A round that corrected nothing (pi_new is its pi_old) is not re-checked and is
-    no candidate. The best candidate passed, else has the fewest failing known failures and
-    fresh-search rollouts, then the highest nominal reward.
+    no candidate, and the next round trains pi_c for twice its steps. The best candidate passed,
+    else has the fewest failing known failures and fresh-search rollouts, then the highest
+    nominal reward.
 
     Each round's record is appended to ``records`` (a new list by default) once the round is
     done, so a caller that is interrupted keeps the rounds that finished.
@@ -386,13 +387,15 @@ def refine_until_safe(
         for run in runs
     }
     records = [] if records is None else records
-    current, best, reasons = original, None, []
+    current, best, reasons, steps = original, None, [], settings.subpolicy_steps
     for iteration in range(1, iterations + 1):
         groups = [
             SpecFailures(run.spec, failures[run.nodeid], run.fixtures) for run in runs if failures[run.nodeid]
         ]
         refined = refine_policy(
-            current, groups, dataclasses.replace(settings, seed=settings.seed + iteration)
+            current,
+            groups,
+            dataclasses.replace(settings, seed=settings.seed + iteration, subpolicy_steps=steps),
         )
         record: dict[str, Any] = {
             "iteration": iteration,
@@ -408,6 +411,8 @@ def refine_until_safe(
             reasons.append(_unchanged_reason(refined, settings))
             record.update(passed=False, unchanged=reasons[-1])
             records.append(record)
+            if refined.starts:  # pi_c found no safe continuation: give the next one longer
+                steps *= 2
             continue
         checking = time.perf_counter()
         after = {}
