@@ -214,7 +214,8 @@ def row_d(spec, env, shipped, before, settings, iterations, shipped_steps, seeds
             shipped, [SpecRun(env, spec, before, None, spec.budget, spec.seed)], settings, iterations
         )
     wall = time.perf_counter() - started
-    update = sum(r["corrected_states"] for r in outcome.iterations) * settings.epochs
+    # the correction stops early once its failures pass: count the epochs it ran
+    update = sum(r["corrected_states"] * r["correction_epochs"] for r in outcome.iterations)
     return {
         "row": "D",
         "epochs": settings.epochs,
@@ -223,6 +224,7 @@ def row_d(spec, env, shipped, before, settings, iterations, shipped_steps, seeds
         "best_iteration": outcome.best_iteration,
         "recheck_failing_per_iteration": [r["failing_evaluations"] for r in outcome.iterations],
         "corrected_states_per_iteration": [r["corrected_states"] for r in outcome.iterations],
+        "correction_epochs_per_iteration": [r["correction_epochs"] for r in outcome.iterations],
         "training_steps": {
             "shipped_policy": shipped_steps,
             "pi_c": sum(r["subpolicy_steps"] for r in outcome.iterations),
@@ -332,12 +334,12 @@ def steps_text(steps: dict[str, int]) -> str:
 
 def table(env: str, entry: dict) -> str:
     lines = [
-        f"| {env} row | train seed | failing, median (per check seed) | distinct, median "
+        f"| {env} row | train seed | failing, median (per check seed) | failure modes, median "
         "| shipped policy's counterexamples still failing | nominal return | training steps | train wall s |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for r in entry["rows"]:
-        label = r["row"] if r["row"] != "D" else f"D ({r['epochs']} correction epochs)"
+        label = r["row"] if r["row"] != "D" else f"D (at most {r['epochs']} correction epochs)"
         per_seed = ", ".join(str(s["failing"]) for s in r["searches"])
         wall = f"{r['train_wall_s']:.0f}" if "train_wall_s" in r else "-"
         lines.append(
