@@ -1,6 +1,13 @@
 from __future__ import annotations
 
+import signal
 from pathlib import Path
+
+# The interrupt tests send real SIGINTs to pytest subprocesses. A suite started in the background
+# of a non-interactive shell (``pytest &`` in a script) has SIGINT ignored, and the subprocesses
+# would inherit that; with Python's own handler here they start with the default, as from a terminal.
+if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 # pytester's in-process runs drop modules first imported inside them; torch cannot be imported
 # twice in one process, so the heavy dependencies are imported once here, up front.
