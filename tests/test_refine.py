@@ -360,13 +360,13 @@ def test_a_refinement_that_changes_nothing_writes_nothing_says_why_and_exits_1(
         f"--policy={policy}",
         "--refine",
         "--refine-steps=1",
-        "--refine-iterations=2",
+        "--refine-iterations=5",
         "--refine-window=7",
         "--safety-report=r.json",
     )
     result.stdout.fnmatch_lines(
         [
-            "*refinement changed nothing in 2 rounds, so no policy was written: no corrected trajectory: "
+            "*refinement changed nothing in 5 rounds, so no policy was written: no corrected trajectory: "
             "pi_c found no safe continuation from the 7 states before the saddle step of any of the * failures*",
         ]
     )
@@ -376,8 +376,9 @@ def test_a_refinement_that_changes_nothing_writes_nothing_says_why_and_exits_1(
     assert sorted(p.name for p in pytester.path.glob("*.zip")) == ["cartpole.zip"]
     section = json.loads((pytester.path / "r.json").read_text())["refinement"]
     assert section["output"] is None and not section["passed"]
-    assert [r["corrected_trajectories"] for r in section["iterations"]] == [0, 0]
-    assert [r["subpolicy_steps"] for r in section["iterations"]] == [1, 2]  # doubled after nothing
+    assert [r["corrected_trajectories"] for r in section["iterations"]] == [0] * 5
+    # pi_c's steps double after each round that corrected nothing, up to 8 times --refine-steps
+    assert [r["subpolicy_steps"] for r in section["iterations"]] == [1, 2, 4, 8, 8]
 
 
 def test_a_refinement_that_cannot_remove_the_failures_says_so_keeps_its_best_and_exits_1(

@@ -347,6 +347,10 @@ def _unchanged_reason(refined: Refinement, settings: RefineSettings) -> str:
     )
 
 
+#: After rounds that corrected nothing, pi_c's steps double up to this many times the setting's.
+MAX_STEP_GROWTH = 8
+
+
 def refine_until_safe(
     original: Policy,
     runs: Sequence[SpecRun],
@@ -361,7 +365,8 @@ def refine_until_safe(
     failing rollout of pi_old, the store's entries and every failure the earlier rounds' searches
     found, and (b) passes ``settings.checks`` fresh searches in the same world (reset seed) with
     distinct seeds. A round that corrected nothing (pi_new is its pi_old) is not re-checked and is
-    no candidate, and the next round trains pi_c for twice its steps. The best candidate passed,
+    no candidate, and the next round trains pi_c for twice its steps (at most ``MAX_STEP_GROWTH``
+    times ``settings.subpolicy_steps``). The best candidate passed,
     else has the fewest failing known failures and fresh-search rollouts, then the highest
     nominal reward.
 
@@ -412,7 +417,7 @@ def refine_until_safe(
             record.update(passed=False, unchanged=reasons[-1])
             records.append(record)
             if refined.starts:  # pi_c found no safe continuation: give the next one longer
-                steps *= 2
+                steps = min(2 * steps, MAX_STEP_GROWTH * settings.subpolicy_steps)
             continue
         checking = time.perf_counter()
         after = {}
