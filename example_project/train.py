@@ -208,16 +208,14 @@ def main() -> None:
     parser.add_argument("--checkpoint-every", type=int, default=None, help="save a checkpoint every N steps")
     parser.add_argument("--resume", type=Path, default=None, help="a checkpoint to go on from")
     args = parser.parse_args()
-    if args.resume is not None and len(args.names) != 1:
-        parser.error("--resume takes one name")
-    if args.resume is not None and not args.resume.is_file():
-        parser.error(f"--resume: no checkpoint at {args.resume}")
-    if (
-        args.resume is not None
-        and RECIPES[args.names[0]].get("normalize")
-        and not args.resume.with_suffix(".pkl").is_file()
-    ):
-        parser.error(f"--resume: {args.resume.with_suffix('.pkl')} (the VecNormalize statistics) is missing")
+    if args.resume is not None:
+        if len(args.names) != 1:
+            parser.error("--resume takes one name")
+        if not args.resume.is_file():
+            parser.error(f"--resume: no checkpoint at {args.resume}")
+        statistics = args.resume.with_suffix(".pkl")
+        if RECIPES[args.names[0]].get("normalize") and not statistics.is_file():
+            parser.error(f"--resume: {statistics} (the VecNormalize statistics) is missing")
     for name in args.names:
         train(name, args.seed, args.steps, args.out, args.checkpoint_every, args.resume)
 

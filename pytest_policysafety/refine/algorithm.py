@@ -366,9 +366,8 @@ def refine_until_safe(
     found, and (b) passes ``settings.checks`` fresh searches in the same world (reset seed) with
     distinct seeds. A round that corrected nothing (pi_new is its pi_old) is not re-checked and is
     no candidate, and the next round trains pi_c for twice its steps (at most ``MAX_STEP_GROWTH``
-    times ``settings.subpolicy_steps``). The best candidate passed,
-    else has the fewest failing known failures and fresh-search rollouts, then the highest
-    nominal reward.
+    times ``settings.subpolicy_steps``). The best candidate passed, else has the fewest failing
+    known failures and fresh-search rollouts, then the highest nominal reward.
 
     Each round's record is appended to ``records`` (a new list by default) once the round is
     done, so a caller that is interrupted keeps the rounds that finished.
