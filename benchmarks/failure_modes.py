@@ -19,6 +19,8 @@ at least one failure), and the failure modes the library reports (``pytest_polic
     python benchmarks/failure_modes.py --problems one-ball-4d --seeds 0 1 2 3 4 5 6 7 8 9 \
         --out one_ball.json
 
+``--variant`` runs BO as one of ``search_variants.py``'s variants of the committed search.
+
 BO (batches of 4) and random search (one point at a time), interleaved per seed. Writes
 ``benchmarks/results/failure_modes/<--out>`` (default ``summary.json``) and prints a Markdown table.
 """
@@ -26,6 +28,7 @@ BO (batches of 4) and random search (one point at a time), interleaved per seed.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
@@ -143,8 +146,18 @@ def main() -> None:
     parser.add_argument(
         "--out", default="summary.json", help="file name in benchmarks/results/failure_modes/"
     )
+    parser.add_argument(
+        "--variant",
+        default="default",
+        help="a variant of search_variants.py's VARIANTS (or several joined by '+')",
+    )
     args = parser.parse_args()
     threadpool_limits(limits=1, user_api="blas")  # as find_counterexamples runs the search
+    from search_variants import VARIANTS  # the committed search patched for this run
+
+    patches = contextlib.ExitStack()
+    for part in args.variant.split("+"):
+        patches.enter_context(VARIANTS[part]())
     results = {}
     for name in args.problems:
         p = problem(name)
@@ -183,7 +196,8 @@ def main() -> None:
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores (shared)",
         "command": f"python benchmarks/failure_modes.py --problems {' '.join(args.problems)} --seeds "
         + " ".join(map(str, args.seeds))
-        + f" --out {args.out}",
+        + f" --out {args.out}"
+        + (f" --variant {args.variant}" if args.variant != "default" else ""),
         "problems": results,
     }
     result_path(__file__, args.out).write_text(json.dumps(out, indent=1) + "\n")

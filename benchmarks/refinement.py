@@ -88,6 +88,9 @@ def run(env: str, init: str, steps: int, beta: float, iterations: int, window: i
             for k in ("subpolicy_s", "correction_s", "recheck_s")
         },
         "correction_epochs": [r.get("correction_epochs") for r in outcome.iterations],
+        "correction_kept_epoch": [r.get("correction_kept_epoch") for r in outcome.iterations],
+        "correction_failing": [r.get("correction_failing") for r in outcome.iterations],
+        "known_failing_per_iteration": [r.get("known_failures", "-") for r in outcome.iterations],
     }
 
 

@@ -88,10 +88,14 @@ class _Patched:
 
 
 def _region(
-    failure_dim: float | None = None, weight_cap: float | None = None, min_length: float | None = None
+    failure_dim: float | None = None,
+    weight_cap: float | None = None,
+    min_length: float | None = None,
+    min_failures: int | None = None,
 ):
     """A TrustRegion class whose halving count uses ``min(d, failure_dim)`` in place of d, whose box
-    weights come from length scales clipped at ``weight_cap``, and whose restart is below ``min_length``."""
+    weights come from length scales clipped at ``weight_cap``, whose restart is below ``min_length``,
+    and which halves after at least ``min_failures`` batches without progress."""
     base = trust_region.TrustRegion
 
     class Region(base):
@@ -99,6 +103,8 @@ def _region(
             super().__init__(dim, batch)
             if failure_dim is not None:
                 self.failure_tolerance = math.ceil(max(4.0 / batch, min(dim, failure_dim) / batch))
+            if min_failures is not None:
+                self.failure_tolerance = max(self.failure_tolerance, min_failures)
 
         def bounds(self, centre, length_scales):
             if weight_cap is not None:
@@ -134,6 +140,103 @@ def _axis_moves(n: int, moved: int):
     return Region
 
 
+def _fantasy_batch(pool, allowed, models, q, rng):
+    """``bo.choose_batch`` with a Kriging believer at fixed hyperparameters: after each pick, every
+    GP's posterior is conditioned on its own mean at the pick (the mean is unchanged, the variance
+    near the pick shrinks: ``var_j -= c(j, p)^2 / (var(p) + noise)``, ``c`` the posterior
+    covariance conditioned on the earlier picks) and the incumbent becomes ``min(best, mean(p))``;
+    the next pick is the highest ``max_k EI_k / s_k`` under these posteriors."""
+    from scipy.linalg.blas import dtrmm
+
+    from pytest_policysafety.search.acquisition import expected_improvement
+    from pytest_policysafety.search.gp import _SQRT5, _matern52_scaled
+
+    states = []
+    for gp, best in models:
+        scaled_pool = pool * (_SQRT5 / gp.length_scales)
+        k_star = _matern52_scaled(scaled_pool, gp._scaled_x, gp._scaled_norms) * gp.amplitude
+        v = dtrmm(1.0, gp._inverse_factor, k_star.T, lower=1)  # (n, m)
+        mean = gp._mean + gp._sd * (k_star @ gp._alpha)
+        var = gp._sd**2 * np.maximum(gp.amplitude - np.einsum("ij,ij->j", v, v), 1e-18)
+        states.append(
+            {"gp": gp, "best": best, "scaled": scaled_pool, "v": v, "mean": mean, "var": var, "g": []}
+        )
+    picks: list[np.ndarray] = []
+    allowed = allowed.copy()
+    for _ in range(q):
+        scores = np.max(
+            [
+                expected_improvement(st["mean"], np.sqrt(st["var"]), st["best"])
+                / max(st["gp"].y_scale, 1e-12)
+                for st in states
+            ],
+            axis=0,
+        )
+        scores = np.where(allowed, scores, -np.inf)
+        j = int(np.argmax(scores))
+        if not np.isfinite(scores[j]):
+            break
+        picks.append(pool[j])
+        allowed[j] = False
+        for st in states:
+            gp = st["gp"]
+            p = st["scaled"][j : j + 1]
+            k_p = _matern52_scaled(st["scaled"], p, (p * p).sum(1))[:, 0] * gp.amplitude  # (m,)
+            cov = gp._sd**2 * (k_p - st["v"].T @ st["v"][:, j])
+            for g in st["g"]:
+                cov -= g * g[j]
+            denominator = np.sqrt(max(st["var"][j], 0.0) + gp._sd**2 * gp.noise + 1e-18)
+            g = cov / denominator
+            st["g"].append(g)
+            st["var"] = np.maximum(st["var"] - g * g, 1e-18 * gp._sd**2)
+            st["best"] = min(st["best"], float(st["mean"][j]))
+    return picks + [rng.random(pool.shape[1]) for _ in range(q - len(picks))]
+
+
+def _with_prior(length: bool = True, amplitude: bool = True, noise: bool = True):
+    """``gp.log_marginal_likelihood`` plus the log prior of Optuna 5.1's GPSampler
+    (``optuna/_gp/prior.py``; inputs in the unit cube and standardised outputs there too):
+    ``-(0.1 l^2 + 0.1 / l^2)`` per length scale (largest at l = 1), Gamma(2, 1) on the amplitude
+    ``s^2``, Gamma(1.1, 30) on the noise ``n^2``, as Optuna adds them: densities in the
+    hyperparameters themselves (no Jacobian for the log parameters both optimise in)."""
+    from pytest_policysafety.search import gp as gp_module
+
+    base = gp_module.log_marginal_likelihood
+
+    def with_prior(theta, x, z):
+        value, grad = base(theta, x, z)
+        if not np.isfinite(value):
+            return value, grad
+        grad = grad.copy()
+        if length:
+            squared = np.exp(2.0 * theta[1:-1])
+            value -= float((0.1 * squared + 0.1 / squared).sum())
+            grad[1:-1] -= 0.2 * squared - 0.2 / squared
+        if amplitude:
+            s2 = np.exp(theta[0])
+            value += theta[0] - s2
+            grad[0] += 1.0 - s2
+        if noise:
+            n2 = np.exp(theta[-1])
+            value += 0.1 * theta[-1] - 30.0 * n2
+            grad[-1] += 0.1 - 30.0 * n2
+        return value, grad
+
+    return _Patched((gp_module, "log_marginal_likelihood", with_prior))
+
+
+def _fantasy_after_failure(pool, allowed, models, q, rng):
+    """``_fantasy_batch`` once some predicate has failed (its incumbent is at most 0), the
+    committed top ``q`` before: the first failure's search unchanged, the search for other
+    modes spread."""
+    if any(best <= 0 for _, best in models):
+        return _fantasy_batch(pool, allowed, models, q, rng)
+    return _COMMITTED_CHOOSE_BATCH(pool, allowed, models, q, rng)
+
+
+_COMMITTED_CHOOSE_BATCH = bo.choose_batch
+
+
 def _gp_bounds(length_high: float):
     return (bo, "MAX_LENGTH_SCALE", length_high)
 
@@ -158,6 +261,15 @@ VARIANTS = {
     "no-stall-moves": lambda: _Patched((bo, "AXIS_MOVES", 0)),
     "stall-20": lambda: _Patched((bo, "STALL_ROLLOUTS", 20)),
     "candidates-4096": lambda: _Patched((bo, "CANDIDATES", 4096)),
+    "halve-after-2-batches": lambda: _Patched((bo, "TrustRegion", _region(min_failures=2))),
+    "halve-after-3-batches": lambda: _Patched((bo, "TrustRegion", _region(min_failures=3))),
+    "optuna-prior": lambda: _with_prior(),
+    "optuna-prior-length": lambda: _with_prior(amplitude=False, noise=False),
+    "optuna-prior-noise": lambda: _with_prior(length=False, amplitude=False),
+    "fantasy-batch": lambda: _Patched((bo, "choose_batch", _fantasy_batch)),
+    "fantasy-after-failure": lambda: _Patched((bo, "choose_batch", _fantasy_after_failure)),
+    "success-1": lambda: _Patched((trust_region, "SUCCESS_TOLERANCE", 1)),
+    "success-2": lambda: _Patched((trust_region, "SUCCESS_TOLERANCE", 2)),
 }
 
 

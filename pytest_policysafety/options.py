@@ -134,7 +134,8 @@ OPTIONS: tuple[Option, ...] = (
     Option("--refine-lr", "refine_lr", "refine.lr", "float",
            "learning rate of the correction", default=_REFINE.learning_rate, minimum=1e-9, metavar="X"),
     Option("--refine-epochs", "refine_epochs", "refine.epochs", "int",
-           "at most this many epochs of the correction, which stops once the failures it corrects pass",
+           "at most this many epochs of the correction, which stops once the failures it corrects pass "
+           f"or after {_REFINE.patience} epochs without fewer of them failing, and keeps its best epoch",
            default=_REFINE.epochs, minimum=1, metavar="N"),
 )  # fmt: skip
 

@@ -1,5 +1,6 @@
 """Refinement parts on CartPole and one real end-to-end refinement through pytest --refine."""
 
+import copy
 import hashlib
 import json
 import stat
@@ -215,21 +216,42 @@ def test_sub_policy_episodes_replay_and_continue_under_the_failure_s_own_disturb
     assert reward == 200.0 and states.shape == (400, 4)
 
 
-def test_the_correction_stops_at_the_first_epoch_after_which_its_stop_rule_holds(cartpole_policy):
+def test_the_correction_stops_at_the_first_epoch_after_which_its_failures_pass(cartpole_policy):
     network = to_network(cartpole_policy, gym.spaces.Discrete(2))
     rng = np.random.default_rng(0)
     states = rng.uniform(-0.05, 0.05, (512, 4)).astype(np.float32)
     data = CorrectionData(states, np.ones(512, dtype=np.int64), np.full(512, np.log(0.9), dtype=np.float32))
     asked = []
 
-    def stop(candidate):
+    def failing(candidate):
         asked.append(candidate.act(states[:1]).copy())
-        return len(asked) == 2
+        return 3 - len(asked) if len(asked) < 3 else 0
 
-    figures = correct(network, data, states, epochs=30, stop=stop)
-    assert figures["epochs"] == 2 and len(asked) == 2
+    figures = correct(network, data, states, epochs=30, failing=failing)
+    assert figures["epochs"] == 3 and len(asked) == 3 and figures["failing"] == [2, 1, 0]
     assert not np.array_equal(asked[0], asked[1])  # each pass moved pi_theta before it was asked
     assert correct(to_network(cartpole_policy, gym.spaces.Discrete(2)), data, states, epochs=3)["epochs"] == 3
+
+
+def test_a_correction_whose_failures_never_all_pass_keeps_its_best_epoch_and_gives_up(cartpole_policy):
+    rng = np.random.default_rng(0)
+    states = rng.uniform(-0.05, 0.05, (512, 4)).astype(np.float32)
+    data = CorrectionData(states, np.ones(512, dtype=np.int64), np.full(512, np.log(0.9), dtype=np.float32))
+    counts, weights = iter([4, 2, 3, 2, 5, 2, 2, 9, 9]), []
+
+    def failing(candidate):
+        weights.append(copy.deepcopy(candidate.state_dict()))
+        return next(counts)
+
+    network = to_network(cartpole_policy, gym.spaces.Discrete(2))
+    figures = correct(network, data, states, epochs=30, failing=failing, patience=5)
+    # the lowest count (2) first at pass 2; five passes without a lower one: stop after pass 7
+    assert (
+        figures["epochs"] == 7 and figures["best_epoch"] == 2 and figures["failing"] == [4, 2, 3, 2, 5, 2, 2]
+    )
+    kept = network.state_dict()
+    assert all(torch.equal(kept[k], weights[1][k]) for k in kept)  # pass 2's weights, not the last
+    assert not all(torch.equal(kept[k], weights[-1][k]) for k in kept)
 
 
 def test_variation_distance_is_equation_6():

@@ -47,7 +47,7 @@ class Refinement:
     corrected_states: int
     subpolicy_steps: int
     wall_s: float
-    stats: dict[str, float] = field(default_factory=dict)
+    stats: dict[str, Any] = field(default_factory=dict)
     subpolicy_s: float = 0.0
     correction_s: float = 0.0
 
@@ -174,20 +174,20 @@ def refine_policy(
     network = init if init is not None else to_network(policy, env.action_space)  # pi_c only read init
     data, kept = _corrected_data(env, model, settings, network)
     subpolicy_s = time.perf_counter() - started
-    stats: dict[str, float] = {}
+    stats: dict[str, Any] = {}
 
     correctable: dict[int, tuple[SafetySpec, Mapping[str, Any] | None, list[Known]]] = {}
     for start in starts:  # the failures with a state before their saddle step
         entry = correctable.setdefault(id(start.spec), (start.spec, start.fixtures, []))
         entry[2].append((start.trajectory.params, int(start.trajectory.seed)))
 
-    def corrected(candidate: PolicyNetwork) -> bool:
-        """Whether pi_theta passes every failure it is corrected on, replayed (the round's
-        acceptance asks that, and more): the correction stops there. A failure violated at reset
-        is left out: no policy can pass it, and it must not keep the correction going."""
+    def still_failing(candidate: PolicyNetwork) -> int:
+        """How many of the failures pi_theta is corrected on it still fails, replayed (the
+        round's acceptance asks for none, and more): the correction stops at none, and keeps its
+        best pass. A failure violated at reset is left out: no policy can pass it."""
         new = export(candidate, policy)
-        return not any(
-            any(replay_known(spec, new, known, fixtures, settings.rollout_timeout))
+        return sum(
+            sum(replay_known(spec, new, known, fixtures, settings.rollout_timeout))
             for spec, fixtures, known in correctable.values()
         )
 
@@ -207,7 +207,8 @@ def refine_policy(
             epochs=settings.epochs,
             retention=settings.retention,
             seed=settings.seed,
-            stop=corrected if settings.early_stop else None,
+            failing=still_failing if settings.early_stop else None,
+            patience=settings.patience,
         )
     wall_s = time.perf_counter() - started
     return Refinement(
@@ -407,6 +408,8 @@ def refine_until_safe(
             "corrected_trajectories": refined.corrected_trajectories,
             "corrected_states": refined.corrected_states,
             "correction_epochs": int(refined.stats.get("epochs", 0)),
+            "correction_kept_epoch": refined.stats.get("best_epoch"),
+            "correction_failing": refined.stats.get("failing"),
             "subpolicy_s": refined.subpolicy_s,
             "correction_s": refined.correction_s,
             "wall_s": refined.wall_s,

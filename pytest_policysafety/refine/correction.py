@@ -19,13 +19,16 @@ the retention term three quarters of the correction's time (``benchmarks/correct
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
 
 from .network import PolicyNetwork
+from .settings import RefineSettings
 
 
 def clipped_objective(log_prob: torch.Tensor, log_prob_reference: torch.Tensor, clip: float) -> torch.Tensor:
@@ -89,16 +92,20 @@ def correct(
     batch_size: int = 256,
     retention: float = 1.0,
     seed: int = 0,
-    stop: Callable[[PolicyNetwork], bool] | None = None,
-) -> dict[str, float]:
-    """Update ``network`` (starting at pi_old) in place; returns the final objective values and
-    ``epochs``, how many ran.
+    failing: Callable[[PolicyNetwork], int] | None = None,
+    patience: int = RefineSettings.patience,
+) -> dict[str, Any]:
+    """Update ``network`` (starting at pi_old) in place; returns the final objective values,
+    ``epochs`` (passes run) and, with ``failing``, ``best_epoch`` and ``failing`` (per pass).
 
     At most ``epochs`` passes over ``data`` in minibatches of ``batch_size``; each minibatch's
     retention term is the mean KL over ``batch_size`` retention states drawn without replacement
-    (all of them when there are fewer). ``stop``, asked after each pass, ends the correction when
-    it returns True (the refinement asks whether the corrected failures pass). Deterministic
-    for a given ``seed`` (and ``stop``).
+    (all of them when there are fewer). ``failing``, asked after each pass, counts the corrected
+    failures pi_theta still fails (the refinement replays them): the correction ends at the
+    first pass with none, or after ``patience`` passes in a row without a new lowest count, and
+    ``network`` is left at the earliest pass with the lowest count (the fewest updates from pi_old
+    among the best), not the last. Without ``failing`` every pass runs and the last is kept.
+    Deterministic for a given ``seed`` (and ``failing``).
     """
     generator = torch.Generator().manual_seed(seed)
     states = torch.as_tensor(data.states, dtype=torch.float32)
@@ -111,6 +118,8 @@ def correct(
     n, m = states.shape[0], kept.shape[0]
     objective = kl = torch.tensor(0.0)
     done = 0
+    counts: list[int] = []
+    best: tuple[int, int, dict[str, torch.Tensor]] | None = None  # (count, pass, weights)
     for _ in range(epochs):
         order = torch.randperm(n, generator=generator)
         for i in range(0, n, batch_size):
@@ -128,6 +137,19 @@ def correct(
             loss.backward()
             optimiser.step()
         done += 1
-        if stop is not None and stop(network):
+        if failing is None:
+            continue
+        counts.append(int(failing(network)))
+        if best is None or counts[-1] < best[0]:
+            best = (counts[-1], done, copy.deepcopy(network.state_dict()))
+        if best[0] == 0 or done - best[1] >= patience:
             break
-    return {"clip_objective": float(objective.detach()), "retention_kl": float(kl.detach()), "epochs": done}
+    figures: dict[str, Any] = {
+        "clip_objective": float(objective.detach()),
+        "retention_kl": float(kl.detach()),
+        "epochs": done,
+    }
+    if best is not None:
+        network.load_state_dict(best[2])
+        figures.update(best_epoch=best[1], failing=counts)
+    return figures

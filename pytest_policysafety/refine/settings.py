@@ -20,7 +20,8 @@ class RefineSettings:
     clip, learning_rate, epochs, retention: the correction (see ``correction``); ``epochs`` is
         at most how many passes it makes.
     early_stop: end the correction after the first pass at which pi_theta passes every failure
-        it is corrected on, replayed.
+        it is corrected on, replayed, or after ``patience`` passes in a row without fewer of them
+        failing, and keep the earliest pass with the fewest failing.
     samples: actions drawn from pi_c per corrected state.
     starts_per_failure: corrected rollouts per failure, from evenly spaced pre-saddle states.
     paired_rollouts, nominal_rollouts: rollouts for the variation distance and the reward.
@@ -39,6 +40,7 @@ class RefineSettings:
     epochs: int = 30
     retention: float = 1.0
     early_stop: bool = True
+    patience: int = 5
     samples: int = 4
     starts_per_failure: int = 3
     paired_rollouts: int = 20

@@ -105,6 +105,22 @@ def _scaled_ei(models: list[tuple[PredicateGP, float]]) -> Callable[[np.ndarray]
     return acquisition
 
 
+def choose_batch(
+    pool: np.ndarray,
+    allowed: np.ndarray,
+    models: list[tuple[PredicateGP, float]],
+    q: int,
+    rng: np.random.Generator,
+) -> list[np.ndarray]:
+    """``q`` points (each (dim,)): the allowed candidates of ``pool`` (m, dim), ``allowed`` (m,)
+    bool, of highest ``max_k EI_k / s_k`` over ``models`` (each a GP and its incumbent), best
+    first; uniform random points stand in when fewer than ``q`` are allowed."""
+    scores = np.where(allowed, _scaled_ei(models)(pool), -np.inf)
+    top = np.argsort(-scores, kind="stable")[:q]
+    picks = [pool[j] if np.isfinite(scores[j]) else rng.random(pool.shape[1]) for j in top]
+    return picks + [rng.random(pool.shape[1]) for _ in range(q - len(picks))]
+
+
 class BayesianSearch:
     """Propose-evaluate loop in batches of ``batch`` points (the module docstring's algorithm).
 
@@ -199,10 +215,7 @@ class BayesianSearch:
             if failures_seen and eligible.any():  # looking for other modes: the whole cube as well
                 pool = np.vstack([pool, sobol_points(dim, self.candidates, rng)])
             q = min(self.batch, budget - len(xs))
-            scores = np.where(allowed(pool), _scaled_ei([(gps[k], best[k]) for k in names])(pool), -np.inf)
-            top = np.argsort(-scores, kind="stable")[:q]
-            picks = [pool[j] if np.isfinite(scores[j]) else rng.random(dim) for j in top]
-            picks += [rng.random(dim) for _ in range(q - len(picks))]
+            picks = choose_batch(pool, allowed(pool), [(gps[k], best[k]) for k in names], q, rng)
             ys.extend(evaluate(np.array(picks)))
             xs.extend(picks)
             last_batch = len(picks)
