@@ -1,10 +1,12 @@
 """Variants of the BO search on tuning seeds: the levers issue 20 and issue 18 name, measured.
 
 Each variant patches the committed search (``pytest_policysafety.search``) for the length of its
-runs: a trust-region rule, the GP's length-scale bounds, the acquisition's incumbent, the number
-of candidates. Rollouts to the first failure (to the end of the batch holding it, batches of 4)
-on ``first_failure.py``'s problems and ``high_dim_search.py``'s ``synthetic-40d``, over the
-tuning seeds (100-119 by default): never the seeds the other benchmarks report.
+runs: a trust-region rule, the GP's length-scale bounds or priors, the acquisition's incumbent,
+the number of candidates, how a batch is chosen (``bo.choose_batch``). Rollouts to the first
+failure (to the end of the batch holding it, batches of 4) on ``first_failure.py``'s problems and
+``high_dim_search.py``'s ``synthetic-40d``, over the tuning seeds (100-119 by default): never the
+seeds the other benchmarks report. ``failure_modes.py --variant`` runs the same variants on
+planted failure modes.
 
     python benchmarks/search_variants.py --seeds 100-119 --variants default known-level
 
