@@ -225,7 +225,7 @@ def test_the_correction_stops_at_the_first_epoch_after_which_its_failures_pass(c
 
     def failing(candidate):
         asked.append(candidate.act(states[:1]).copy())
-        return 3 - len(asked) if len(asked) < 3 else 0
+        return 3 - len(asked)  # 2, 1, 0
 
     figures = correct(network, data, states, epochs=30, failing=failing)
     assert figures["epochs"] == 3 and len(asked) == 3 and figures["failing"] == [2, 1, 0]
