@@ -121,6 +121,31 @@ def test_appending_rows_gives_the_same_posterior_as_a_fresh_factorisation():
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-9)
 
 
+def test_a_believer_posterior_is_the_exact_posterior_given_observations_at_its_picks():
+    rng, x, y = _smooth_data(40, 3)
+    gp = PredicateGP(3, seed=0)
+    gp.fit(x, y, optimise=True)
+    points = rng.random((60, 3))
+    believer = gp.believer(points)
+    mean, std = gp.predict(points)
+    np.testing.assert_allclose(believer.mean, mean, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(believer.std, std, rtol=0, atol=1e-12)
+    picks = [7, 31, 2, 50]
+    for j in picks:
+        believer.observe(j)
+    # the posterior covariance given the data and noisy observations at the picks, from scratch
+    kernel = ConstantKernel(gp.amplitude, "fixed") * Matern(gp.length_scales, "fixed", nu=2.5)
+    seen = np.vstack([x, points[picks]])
+    k_seen = kernel(seen) + (gp.noise + 1e-10) * np.eye(len(seen))
+    cross = kernel(seen, points)
+    var = np.diag(kernel(points)) - np.einsum("ij,ij->j", cross, np.linalg.solve(k_seen, cross))
+    np.testing.assert_allclose(
+        believer.std, gp.y_scale * np.sqrt(np.maximum(var, 1e-18)), rtol=1e-6, atol=1e-9
+    )
+    np.testing.assert_array_equal(believer.mean, mean)  # a fantasy at the mean moves no mean
+    assert (believer.std[picks] < 0.1 * std[picks]).all()
+
+
 def test_posterior_interpolates_the_data_and_is_uncertain_away_from_it():
     x = np.linspace(0, 1, 12)[:, None] * np.array([[1.0, 0.0]]) + np.array([[0.0, 0.5]])
     y = np.cos(5 * x[:, 0])

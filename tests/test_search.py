@@ -10,8 +10,10 @@ from pytest_policysafety.search.bo import (
     BayesianSearch,
     RandomSearch,
     axis_moves,
+    choose_batch,
     initial_design,
 )
+from pytest_policysafety.search.gp import PredicateGP
 from pytest_policysafety.search.regions import FailureRegions
 from pytest_policysafety.search.trust_region import TrustRegion
 
@@ -115,6 +117,25 @@ def test_same_seed_same_points_bit_for_bit_and_another_seed_searches_differently
     assert len(a) == 60  # the budget is honoured exactly
     assert np.array_equal(a, b)
     assert not np.array_equal(a, c)
+
+
+def test_after_a_failure_a_batch_spreads_over_candidate_modes_instead_of_crowding_the_best():
+    # data in x0 >= 0.5 only, failing near x0 = 0.9; the pool: 20 near-copies of the best
+    # candidate there, and one point of the unexplored half
+    rng = np.random.default_rng(0)
+    x = rng.random((30, 2)) * [0.5, 1.0] + [0.5, 0.0]
+    y = 1.0 - 2.0 * np.exp(-(((x[:, 0] - 0.9) / 0.1) ** 2))
+    gp = PredicateGP(2, seed=0)
+    gp.fit(x, y, optimise=True)
+    crowd = np.array([0.9, 0.5]) + 1e-3 * rng.standard_normal((20, 2))
+    pool = np.vstack([crowd, [[0.1, 0.5]]])
+    allowed = np.ones(len(pool), bool)
+    picks = np.array(choose_batch(pool, allowed, [(gp, 0.0)], 4, rng))  # failed: incumbent 0
+    assert len(np.unique(picks, axis=0)) == 4
+    assert (picks[:, 0] == 0.1).sum() == 1  # the unexplored half is in the batch
+    before = np.array(choose_batch(pool, allowed, [(gp, 2.0)], 4, rng))  # no failure yet
+    assert (np.abs(before[:, 0] - 0.9) < 0.01).all()  # the plain top 4: all in the crowd
+    assert np.array_equal(picks, np.array(choose_batch(pool, allowed, [(gp, 0.0)], 4, rng)))
 
 
 def test_axis_moves_redraw_one_coordinate_of_the_centre_over_the_whole_range():

@@ -24,8 +24,11 @@ after TuRBO-1, Eriksson et al., NeurIPS 2019):
    converged on a local minimum above the failure level), :data:`AXIS_MOVES` candidates join
    them: the centre with one coordinate redrawn over the whole of [0, 1] (:func:`axis_moves`),
    which is how a search leaves a local minimum in a parameter the box is narrow in.
-4. The batch is the ``q`` allowed candidates of highest ``max_k EI_k(u) / s_k`` (predicates of
-   different scales compete in the same units); uniform random points stand in when fewer than
+4. The batch (:func:`choose_batch`) scores the allowed candidates by ``max_k EI_k(u) / s_k``
+   (predicates of different scales compete in the same units). Before the first failure it is
+   the ``q`` of highest score; after it, a Kriging-believer batch (:func:`believer_batch`):
+   each pick the best once the GPs are conditioned on their own means at the picks before it,
+   so one batch can probe several new modes. Uniform random points stand in when fewer than
    ``q`` are allowed.
 5. The region's side doubles after 3 batches in a row that lower ``min_k y_k / s_k``, halves
    after ``ceil(max(4 / q, d / q))`` that do not, and restarts (side 0.8, centre chosen among
@@ -112,13 +115,55 @@ def choose_batch(
     q: int,
     rng: np.random.Generator,
 ) -> list[np.ndarray]:
-    """``q`` points (each (dim,)): the allowed candidates of ``pool`` (m, dim), ``allowed`` (m,)
-    bool, of highest ``max_k EI_k / s_k`` over ``models`` (each a GP and its incumbent), best
-    first; uniform random points stand in when fewer than ``q`` are allowed."""
-    scores = np.where(allowed, _scaled_ei(models)(pool), -np.inf)
-    top = np.argsort(-scores, kind="stable")[:q]
-    picks = [pool[j] if np.isfinite(scores[j]) else rng.random(pool.shape[1]) for j in top]
+    """``q`` points (each (dim,)) among the allowed candidates of ``pool`` (m, dim), ``allowed``
+    (m,) bool, scored by ``max_k EI_k / s_k`` over ``models`` (each a GP and its incumbent);
+    uniform random points stand in when fewer than ``q`` are allowed.
+
+    Before any predicate has failed (every incumbent above 0): the ``q`` of highest score, best
+    first. After (:func:`believer_batch`): each pick the best under the posteriors conditioned on
+    the picks before it, so a batch spreads over several candidate modes instead of crowding one.
+    """
+    if q > 1 and any(best <= 0 for _, best in models):
+        picks = believer_batch(pool, allowed, models, q)
+    else:
+        scores = np.where(allowed, _scaled_ei(models)(pool), -np.inf)
+        top = np.argsort(-scores, kind="stable")[:q]
+        picks = [pool[j] for j in top if np.isfinite(scores[j])]
     return picks + [rng.random(pool.shape[1]) for _ in range(q - len(picks))]
+
+
+def believer_batch(
+    pool: np.ndarray, allowed: np.ndarray, models: list[tuple[PredicateGP, float]], q: int
+) -> list[np.ndarray]:
+    """At most ``q`` distinct allowed points of ``pool`` (m, dim) (fewer when fewer are allowed),
+    picked in turn: each the allowed candidate of highest ``max_k EI_k / s_k`` after every GP
+    has been conditioned on its own posterior mean at the earlier picks (Kriging believer,
+    :class:`.gp.Believer`: the variance near a pick shrinks, so its neighbours lose the EI it
+    took) and each incumbent lowered to that mean where it is lower.
+
+    Chosen on tuning seeds 100-119 of ``benchmarks/failure_modes.py``'s three-balls problem
+    (``--variant fantasy-after-failure``): all three failure modes in 19 of 20 seeds against 17
+    with the plain top ``q``; before the first failure it made no difference that held
+    (``benchmarks/search_variants.py``, docs/benchmarks.md), so the first failure's search keeps
+    the plain top ``q``."""
+    believers = [(gp.believer(pool), gp.y_scale, best) for gp, best in models]
+    allowed = allowed.copy()
+    picks: list[np.ndarray] = []
+    for _ in range(q):
+        scores = np.max(
+            [expected_improvement(b.mean, b.std, best) / max(scale, 1e-12) for b, scale, best in believers],
+            axis=0,
+        )
+        scores = np.where(allowed, scores, -np.inf)
+        j = int(np.argmax(scores))
+        if not np.isfinite(scores[j]):
+            break
+        picks.append(pool[j])
+        allowed[j] = False
+        for i, (b, scale, best) in enumerate(believers):
+            b.observe(j)
+            believers[i] = (b, scale, min(best, float(b.mean[j])))
+    return picks
 
 
 class BayesianSearch:

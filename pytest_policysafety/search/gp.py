@@ -203,14 +203,23 @@ class PredicateGP:
 
     def predict(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Posterior mean (m,) and standard deviation (m,) at ``x`` (m, dim), in y's units."""
+        mean, v = self._cross(x)
+        var = np.maximum(self.amplitude - np.einsum("ij,ij->j", v, v), 1e-18)
+        return mean, self._sd * np.sqrt(var)
+
+    def believer(self, x: np.ndarray) -> Believer:
+        """The posterior at the fixed points ``x`` (m, dim), ready to be conditioned on
+        fantasised observations at some of them (:class:`Believer`)."""
+        mean, v = self._cross(x)
+        return Believer(self, x * (_SQRT5 / self.length_scales), mean, v)
+
+    def _cross(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Posterior mean (m,) at ``x`` (m, dim), in y's units, and ``L^-1 k(X, x)`` (n, m)."""
         assert self._x is not None, "fit before predict"
-        amplitude = self.amplitude
         k_star = _matern52_scaled(x * (_SQRT5 / self.length_scales), self._scaled_x, self._scaled_norms)
-        k_star *= amplitude
-        mean = k_star @ self._alpha
-        v = dtrmm(1.0, self._inverse_factor, k_star.T, lower=1)  # L^-1 k(X, X*): (n, m)
-        var = np.maximum(amplitude - np.einsum("ij,ij->j", v, v), 1e-18)
-        return self._mean + self._sd * mean, self._sd * np.sqrt(var)
+        k_star *= self.amplitude
+        v = dtrmm(1.0, self._inverse_factor, k_star.T, lower=1)
+        return self._mean + self._sd * (k_star @ self._alpha), v
 
     def predict_mean(self, x: np.ndarray) -> np.ndarray:
         """Posterior mean (m,) at ``x`` (m, dim), in y's units: :meth:`predict`'s mean without the
@@ -279,3 +288,43 @@ class PredicateGP:
         w[n_old:, :n_old] = -w22 @ (cross.T @ w11)
         w[n_old:, n_old:] = w22
         return w
+
+
+class Believer:
+    """A :class:`PredicateGP`'s posterior over ``m`` fixed points, conditioned in turn on
+    observations at some of them that equal their own posterior mean (the Kriging believer,
+    Ginsbourger et al. 2010), at the GP's current hyperparameters.
+
+    Guarantees: ``mean`` (m,) never changes (a fantasy at the mean moves no mean); after
+    :meth:`observe` at points ``p_1..p_t``, ``std`` (m,) is the posterior standard deviation
+    given the fitted data and noisy observations at ``p_1..p_t``, with the GP's
+    hyperparameters and output scale (what :meth:`PredicateGP.predict` gives for the data
+    alone), up to rounding. Each observation costs O(m (n + t + dim)).
+    """
+
+    def __init__(self, gp: PredicateGP, scaled: np.ndarray, mean: np.ndarray, v: np.ndarray) -> None:
+        self._gp = gp
+        self._scaled = scaled  # the points in the kernel's units (m, dim)
+        self._v = v  # L^-1 k(X, points): (n, m)
+        self.mean = mean
+        self._var = gp._sd**2 * np.maximum(gp.amplitude - np.einsum("ij,ij->j", v, v), 1e-18)
+        self._updates: list[np.ndarray] = []  # one (m,) per observation: cov(., p) / sqrt(var(p) + noise)
+
+    @property
+    def std(self) -> np.ndarray:
+        """Posterior standard deviation (m,), in y's units, given the observations so far."""
+        return np.sqrt(self._var)
+
+    def observe(self, j: int) -> None:
+        """Condition on a noisy observation at point ``j`` equal to ``mean[j]``: the variance
+        at every point drops by ``c(., j)^2 / (var(j) + noise)``, ``c`` the covariance given the
+        data and the earlier observations."""
+        gp = self._gp
+        p = self._scaled[j : j + 1]
+        prior = _matern52_scaled(self._scaled, p, (p * p).sum(1))[:, 0] * gp.amplitude  # (m,)
+        cov = gp._sd**2 * (prior - self._v.T @ self._v[:, j])
+        for update in self._updates:
+            cov -= update * update[j]
+        update = cov / np.sqrt(max(self._var[j], 0.0) + gp._sd**2 * (gp.noise + _JITTER))
+        self._updates.append(update)
+        self._var = np.maximum(self._var - update * update, 1e-18 * gp._sd**2)
