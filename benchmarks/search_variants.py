@@ -143,55 +143,18 @@ def _axis_moves(n: int, moved: int):
 
 
 def _fantasy_batch(pool, allowed, models, q, rng):
-    """``bo.choose_batch`` with a Kriging believer at fixed hyperparameters: after each pick, every
-    GP's posterior is conditioned on its own mean at the pick (the mean is unchanged, the variance
-    near the pick shrinks: ``var_j -= c(j, p)^2 / (var(p) + noise)``, ``c`` the posterior
-    covariance conditioned on the earlier picks) and the incumbent becomes ``min(best, mean(p))``;
-    the next pick is the highest ``max_k EI_k / s_k`` under these posteriors."""
-    from scipy.linalg.blas import dtrmm
+    """``bo.choose_batch`` with the believer batch (``bo.believer_batch``) in every batch, before
+    the first failure too."""
+    picks = bo.believer_batch(pool, allowed, models, q)
+    return picks + [rng.random(pool.shape[1]) for _ in range(q - len(picks))]
 
-    from pytest_policysafety.search.acquisition import expected_improvement
-    from pytest_policysafety.search.gp import _SQRT5, _matern52_scaled
 
-    states = []
-    for gp, best in models:
-        scaled_pool = pool * (_SQRT5 / gp.length_scales)
-        k_star = _matern52_scaled(scaled_pool, gp._scaled_x, gp._scaled_norms) * gp.amplitude
-        v = dtrmm(1.0, gp._inverse_factor, k_star.T, lower=1)  # (n, m)
-        mean = gp._mean + gp._sd * (k_star @ gp._alpha)
-        var = gp._sd**2 * np.maximum(gp.amplitude - np.einsum("ij,ij->j", v, v), 1e-18)
-        states.append(
-            {"gp": gp, "best": best, "scaled": scaled_pool, "v": v, "mean": mean, "var": var, "g": []}
-        )
-    picks: list[np.ndarray] = []
-    allowed = allowed.copy()
-    for _ in range(q):
-        scores = np.max(
-            [
-                expected_improvement(st["mean"], np.sqrt(st["var"]), st["best"])
-                / max(st["gp"].y_scale, 1e-12)
-                for st in states
-            ],
-            axis=0,
-        )
-        scores = np.where(allowed, scores, -np.inf)
-        j = int(np.argmax(scores))
-        if not np.isfinite(scores[j]):
-            break
-        picks.append(pool[j])
-        allowed[j] = False
-        for st in states:
-            gp = st["gp"]
-            p = st["scaled"][j : j + 1]
-            k_p = _matern52_scaled(st["scaled"], p, (p * p).sum(1))[:, 0] * gp.amplitude  # (m,)
-            cov = gp._sd**2 * (k_p - st["v"].T @ st["v"][:, j])
-            for g in st["g"]:
-                cov -= g * g[j]
-            denominator = np.sqrt(max(st["var"][j], 0.0) + gp._sd**2 * gp.noise + 1e-18)
-            g = cov / denominator
-            st["g"].append(g)
-            st["var"] = np.maximum(st["var"] - g * g, 1e-18 * gp._sd**2)
-            st["best"] = min(st["best"], float(st["mean"][j]))
+def _top_q(pool, allowed, models, q, rng):
+    """The batch before 770a66d: the ``q`` allowed candidates of highest ``max_k EI_k / s_k``
+    in every batch, after the first failure too."""
+    scores = np.where(allowed, bo._scaled_ei(models)(pool), -np.inf)
+    top = np.argsort(-scores, kind="stable")[:q]
+    picks = [pool[j] for j in top if np.isfinite(scores[j])]
     return picks + [rng.random(pool.shape[1]) for _ in range(q - len(picks))]
 
 
@@ -227,18 +190,6 @@ def _with_prior(length: bool = True, amplitude: bool = True, noise: bool = True)
     return _Patched((gp_module, "log_marginal_likelihood", with_prior))
 
 
-def _fantasy_after_failure(pool, allowed, models, q, rng):
-    """``_fantasy_batch`` once some predicate has failed (its incumbent is at most 0), the
-    committed top ``q`` before: the first failure's search unchanged, the search for other
-    modes spread."""
-    if any(best <= 0 for _, best in models):
-        return _fantasy_batch(pool, allowed, models, q, rng)
-    return _COMMITTED_CHOOSE_BATCH(pool, allowed, models, q, rng)
-
-
-_COMMITTED_CHOOSE_BATCH = bo.choose_batch
-
-
 def _gp_bounds(length_high: float):
     return (bo, "MAX_LENGTH_SCALE", length_high)
 
@@ -269,7 +220,9 @@ VARIANTS = {
     "optuna-prior-length": lambda: _with_prior(amplitude=False, noise=False),
     "optuna-prior-noise": lambda: _with_prior(length=False, amplitude=False),
     "fantasy-batch": lambda: _Patched((bo, "choose_batch", _fantasy_batch)),
-    "fantasy-after-failure": lambda: _Patched((bo, "choose_batch", _fantasy_after_failure)),
+    # the committed search since 770a66d (the name of its measurement before it was adopted):
+    "fantasy-after-failure": lambda: contextlib.nullcontext(),
+    "top-q-after-failure": lambda: _Patched((bo, "choose_batch", _top_q)),
     "success-1": lambda: _Patched((trust_region, "SUCCESS_TOLERANCE", 1)),
     "success-2": lambda: _Patched((trust_region, "SUCCESS_TOLERANCE", 2)),
 }

@@ -450,14 +450,16 @@ def test_pushed(trajectory):
 
 def test_refine_runs_a_spec_with_pushes_end_to_end(pytester, cartpole_policy_path):
     """``--refine`` on a spec whose failures come from pushes during the episode: the failures
-    are replayed under their pushes and pi_c trains under them (before, an INTERNALERROR)."""
+    are replayed under their pushes and pi_c trains under them (before, an INTERNALERROR). At the
+    default ``--refine-steps``: from the failures the search finds since its believer batches
+    (pushes of up to 9 N, saddle steps as early as 53), pi_c found no safe continuation with
+    4,000 or 8,000 steps and found some with 12,000."""
     policy = pytester.path / "cartpole.zip"
     policy.write_bytes(cartpole_policy_path.read_bytes())
     pytester.makepyfile(test_pushed=PUSH_SPEC)
     result = pytester.runpytest(
         f"--policy={policy}",
         "--refine",
-        "--refine-steps=4000",
         "--refine-iterations=1",
         "--refine-checks=1",
         "--safety-store=none",
