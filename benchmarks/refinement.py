@@ -41,11 +41,13 @@ def load_spec(env: str):
     return getattr(example_module(env), SPECS[env]).safety_spec
 
 
-def run(env: str, init: str, steps: int, beta: float, iterations: int, window: int = 25) -> dict:
+def run(
+    env: str, init: str, steps: int, beta: float, iterations: int, window: int = 25, retention: float = 1.0
+) -> dict:
     spec = load_spec(env)
     policy = load_policy(example_policy_path(env))
     before = find_counterexamples(spec, policy)
-    settings = RefineSettings(subpolicy_steps=steps, init=init, beta=beta, window=window)
+    settings = RefineSettings(subpolicy_steps=steps, init=init, beta=beta, window=window, retention=retention)
     outcome = refine_until_safe(
         policy, [SpecRun(env, spec, before, None, spec.budget, spec.seed)], settings, iterations
     )
@@ -102,17 +104,21 @@ def main() -> None:
     parser.add_argument("--beta", type=float, default=10.0)
     parser.add_argument("--iterations", type=int, default=3)
     parser.add_argument("--window", type=int, default=25, help="as --refine-window")
+    parser.add_argument(
+        "--retention", type=float, default=1.0, help="the correction's KL weight on pi_old's states (lambda)"
+    )
     parser.add_argument("--out", default="summary.json", help="file name in benchmarks/results/refinement/")
     args = parser.parse_args()
     rows = []
     for env in args.envs:
         for init in args.init:
-            rows.append(run(env, init, args.steps, args.beta, args.iterations, args.window))
+            rows.append(run(env, init, args.steps, args.beta, args.iterations, args.window, args.retention))
             print(json.dumps(rows[-1]), flush=True)
     out = {
         "date": date.today().isoformat(),
         "command": f"python benchmarks/refinement.py {' '.join(args.envs)} --init {' '.join(args.init)} "
-        f"--steps {args.steps} --beta {args.beta:g} --iterations {args.iterations} --window {args.window}",
+        f"--steps {args.steps} --beta {args.beta:g} --iterations {args.iterations} --window {args.window}"
+        + (f" --retention {args.retention:g}" if args.retention != 1.0 else ""),
         "recheck_seeds": RECHECK_SEEDS,
         "results": rows,
     }
