@@ -42,11 +42,22 @@ def load_spec(env: str):
 
 
 def run(
-    env: str, init: str, steps: int, beta: float, iterations: int, window: int = 25, retention: float = 1.0
+    env: str,
+    init: str,
+    steps: int,
+    beta: float,
+    iterations: int,
+    window: int = 25,
+    retention: float = 1.0,
+    first_searches: int = 1,
 ) -> dict:
     spec = load_spec(env)
     policy = load_policy(example_policy_path(env))
     before = find_counterexamples(spec, policy)
+    for extra in range(1, first_searches):  # more of pi_old's failures to refine on, same world
+        before.failures.extend(
+            find_counterexamples(spec, policy, seed=spec.seed + extra, episode_seed=spec.seed).failures
+        )
     settings = RefineSettings(subpolicy_steps=steps, init=init, beta=beta, window=window, retention=retention)
     outcome = refine_until_safe(
         policy, [SpecRun(env, spec, before, None, spec.budget, spec.seed)], settings, iterations
@@ -68,6 +79,7 @@ def run(
         "iterations_run": len(outcome.iterations),
         "best_iteration": outcome.best_iteration,
         "passed": outcome.passed,
+        "first_searches": first_searches,
         "failing_before": len(before.failures),
         "modes_before": len(before.failure_modes),
         "distinct_before": len(before.counterexamples),
@@ -105,6 +117,12 @@ def main() -> None:
     parser.add_argument("--iterations", type=int, default=3)
     parser.add_argument("--window", type=int, default=25, help="as --refine-window")
     parser.add_argument(
+        "--first-searches",
+        type=int,
+        default=1,
+        help="searches of pi_old whose failures round 1 refines on (seeds: the spec's, then +1, +2, ...)",
+    )
+    parser.add_argument(
         "--retention", type=float, default=1.0, help="the correction's KL weight on pi_old's states (lambda)"
     )
     parser.add_argument("--out", default="summary.json", help="file name in benchmarks/results/refinement/")
@@ -112,13 +130,25 @@ def main() -> None:
     rows = []
     for env in args.envs:
         for init in args.init:
-            rows.append(run(env, init, args.steps, args.beta, args.iterations, args.window, args.retention))
+            rows.append(
+                run(
+                    env,
+                    init,
+                    args.steps,
+                    args.beta,
+                    args.iterations,
+                    args.window,
+                    args.retention,
+                    args.first_searches,
+                )
+            )
             print(json.dumps(rows[-1]), flush=True)
     out = {
         "date": date.today().isoformat(),
         "command": f"python benchmarks/refinement.py {' '.join(args.envs)} --init {' '.join(args.init)} "
         f"--steps {args.steps} --beta {args.beta:g} --iterations {args.iterations} --window {args.window}"
-        + (f" --retention {args.retention:g}" if args.retention != 1.0 else ""),
+        + (f" --retention {args.retention:g}" if args.retention != 1.0 else "")
+        + (f" --first-searches {args.first_searches}" if args.first_searches != 1 else ""),
         "recheck_seeds": RECHECK_SEEDS,
         "results": rows,
     }

@@ -158,6 +158,48 @@ def _top_q(pool, allowed, models, q, rng):
     return picks + [rng.random(pool.shape[1]) for _ in range(q - len(picks))]
 
 
+_COMMITTED_CHOOSE_BATCH = bo.choose_batch  # before any variant patches it
+
+
+def _thompson(limit: int = 1024, after_failure: bool = True):
+    """A batch by Thompson sampling (TuRBO's default): ``q`` joint posterior draws of every GP
+    over at most ``limit`` allowed candidates (drawn at random among them), each draw's point of
+    lowest ``min_k f_k / s_k`` (distinct points). ``after_failure=False``: only before the first
+    failure, the believer batch after it (the committed search's)."""
+    from scipy.linalg import cholesky
+
+    from pytest_policysafety.search import gp as gp_module
+
+    def batch(pool, allowed, models, q, rng):
+        if not after_failure and any(best <= 0 for _, best in models):
+            return _COMMITTED_CHOOSE_BATCH(pool, allowed, models, q, rng)
+        index = np.flatnonzero(allowed)
+        if len(index) > limit:
+            index = np.sort(rng.choice(index, limit, replace=False))
+        if len(index) == 0:
+            return [rng.random(pool.shape[1]) for _ in range(q)]
+        points = pool[index]
+        draws = []
+        for gp, _ in models:
+            mean, v = gp._cross(points)
+            cov = gp.amplitude * gp_module.matern52(points, points, gp.length_scales) - v.T @ v
+            cov[np.diag_indices_from(cov)] += 1e-6 * gp.amplitude
+            factor = cholesky(cov, lower=True, check_finite=False)
+            z = rng.standard_normal((len(index), q))
+            draws.append((mean[:, None] + gp.y_scale * (factor @ z)) / max(gp.y_scale, 1e-12))
+        total = np.min(draws, axis=0)  # (m, q)
+        picks, taken = [], set()
+        for c in range(q):
+            for j in np.argsort(total[:, c], kind="stable"):
+                if j not in taken:
+                    taken.add(int(j))
+                    picks.append(points[j])
+                    break
+        return picks + [rng.random(pool.shape[1]) for _ in range(q - len(picks))]
+
+    return batch
+
+
 def _with_prior(length: bool = True, amplitude: bool = True, noise: bool = True):
     """``gp.log_marginal_likelihood`` plus the log prior of Optuna 5.1's GPSampler
     (``optuna/_gp/prior.py``; inputs in the unit cube and standardised outputs there too):
@@ -223,6 +265,9 @@ VARIANTS = {
     # the committed search since 770a66d (the name of its measurement before it was adopted):
     "fantasy-after-failure": lambda: contextlib.nullcontext(),
     "top-q-after-failure": lambda: _Patched((bo, "choose_batch", _top_q)),
+    "thompson": lambda: _Patched((bo, "choose_batch", _thompson())),
+    "thompson-before-failure": lambda: _Patched((bo, "choose_batch", _thompson(after_failure=False))),
+    "thompson-512": lambda: _Patched((bo, "choose_batch", _thompson(limit=512))),
     "success-1": lambda: _Patched((trust_region, "SUCCESS_TOLERANCE", 1)),
     "success-2": lambda: _Patched((trust_region, "SUCCESS_TOLERANCE", 2)),
 }
