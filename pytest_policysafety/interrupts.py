@@ -21,6 +21,7 @@ import signal
 import tempfile
 import threading
 import uuid
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -32,16 +33,21 @@ from .files import write_atomic
 SPOOL_KEY = "policysafety_spool"
 
 
-def sigterm_as_interrupt(config: pytest.Config, forward: Any = None) -> None:
-    """Make SIGTERM raise ``KeyboardInterrupt("SIGTERM")`` until ``config`` is unconfigured,
-    then restore the previous handler. Only from the main thread (the only one signals reach),
-    and only over the default handler: a handler someone else installed is theirs.
-    ``forward()`` runs first (passing the signal on to xdist workers)."""
+def sigterm_as_interrupt(config: pytest.Config, forward: Any = None) -> Callable[[], None]:
+    """Make SIGTERM raise ``KeyboardInterrupt("SIGTERM")`` until the returned function is called
+    or ``config`` is unconfigured, then restore the previous handler. Only from the main thread
+    (the only one signals reach), and only over the default handler: a handler someone else
+    installed is theirs. ``forward()`` runs first (passing the signal on to xdist workers).
+
+    Call the returned function once everything the session found is written (report, store):
+    a SIGTERM after that point has nothing left to keep, and raising it in pytest's own
+    teardown would only print pytest's frames; the default action ends the process at once.
+    """
     if threading.current_thread() is not threading.main_thread():
-        return
+        return lambda: None
     previous = signal.getsignal(signal.SIGTERM)
     if previous not in (signal.SIG_DFL, None):
-        return
+        return lambda: None
 
     def on_sigterm(signum: int, frame: Any) -> None:
         # pytest's summary then names the code the signal interrupted, as for Ctrl-C, not this line
@@ -50,8 +56,13 @@ def sigterm_as_interrupt(config: pytest.Config, forward: Any = None) -> None:
             forward()
         raise KeyboardInterrupt("SIGTERM")
 
+    def restore() -> None:
+        if signal.getsignal(signal.SIGTERM) is on_sigterm:
+            signal.signal(signal.SIGTERM, previous if previous is not None else signal.SIG_DFL)
+
     signal.signal(signal.SIGTERM, on_sigterm)
-    config.add_cleanup(lambda: signal.signal(signal.SIGTERM, previous))
+    config.add_cleanup(restore)
+    return restore
 
 
 class Spool:

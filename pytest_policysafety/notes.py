@@ -277,6 +277,21 @@ def fault_notes(result: SpecResult) -> list[str]:
     ]
 
 
+def record_summary(result: SpecResult) -> str:
+    """One line on what the run found, for the JSON report's ``summary``: the failure message
+    when something failed (a violation, a fault, a stored counterexample), else
+    :func:`passed_summary`; an interrupted run says where it stopped first."""
+    if result.passed:
+        text = passed_summary(result)
+    elif result.stored or result.fault is not None or result.shrunk or result.most_severe:
+        text = failure_message(result)
+    else:  # failing rollouts, and an interrupt before the most severe of them was chosen
+        text = f"{_failing(result)}{_in_modes(result)}"
+    if result.interrupted:
+        text = f"interrupted during {result.phase} after {len(result.evaluations)} rollouts: " + text
+    return text
+
+
 def passed_summary(result: SpecResult) -> str:
     """What a passing spec tried, and with ``--safety-certify`` what it certifies, for ``-v`` output."""
     lowest = result.lowest

@@ -29,7 +29,7 @@ def pytest_configure(config: pytest.Config) -> None:
 
     reporter = _Reporter(config, options, Spool())
     config.pluginmanager.register(reporter, "policysafety-reporter")
-    sigterm_as_interrupt(config, forward=reporter.spool.signal_workers)
+    reporter.release_sigterm = sigterm_as_interrupt(config, forward=reporter.spool.signal_workers)
     register_worker(config)
 
 
@@ -142,6 +142,7 @@ class _Reporter:
         self.spool = spool  # interrupted records of xdist workers (interrupts.Spool)
         self.records: list[dict[str, Any]] = []
         self.refinement: dict[str, Any] | None = None
+        self.release_sigterm: Any = lambda: None  # interrupts.sigterm_as_interrupt's restore
 
     @pytest.hookimpl(wrapper=True)
     def pytest_runtestloop(self, session: pytest.Session) -> Any:
@@ -205,6 +206,7 @@ class _Reporter:
             from .report import write_report
 
             write_report(Path(self.options.report), self.options, self.records, self.refinement)
+        self.release_sigterm()  # everything is written: a SIGTERM from here on just ends the process
 
     def pytest_terminal_summary(self, terminalreporter: Any) -> None:
         if not self.records or hasattr(self.config, "workerinput"):

@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from .files import write_atomic
-from .notes import passed_summary
+from .notes import record_summary
 from .result import SpecResult
 
 
@@ -43,7 +43,7 @@ def write_report(
 
 def spec_record(nodeid: str, result: SpecResult) -> dict[str, Any]:
     """The JSON record of one spec's test, as the report and the terminal summary use it."""
-    return {"nodeid": nodeid, **result.to_json(), "summary": passed_summary(result)}
+    return {"nodeid": nodeid, **result.to_json(), "summary": record_summary(result)}
 
 
 def spec_figures(record: dict[str, Any]) -> dict[str, str | int | float | None]:

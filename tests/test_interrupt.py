@@ -52,6 +52,7 @@ def test_ctrl_c_keeps_what_the_search_found_in_the_report(pytester, cartpole_pol
     assert spec["interrupted"] is True
     assert 39 <= spec["evaluations"] < 200
     assert spec["failing_evaluations"] > 0 and spec["counterexamples"]
+    assert spec["summary"].startswith(f"interrupted during search after {spec['evaluations']} rollouts: ")
     assert len(spec["history"]) == spec["evaluations"]
     stored = json.loads(
         (pytester.path / ".policysafety" / "test_specs" / "test_interrupted.json").read_text()
@@ -139,6 +140,43 @@ def _finish(process, children, seconds=60):
 def _record(report, name):
     specs = {s["nodeid"].split("::")[-1]: s for s in json.loads(report.read_text())["specs"]}
     return specs[name]
+
+
+def test_sigterm_after_the_report_is_written_ends_the_process_without_a_traceback(
+    pytester, cartpole_policy_path, tmp_path
+):
+    # the SIGTERM arrives in pytest's teardown, after the session's report and store are written
+    # (as when a CI job is cancelled while pytest exits): before, the plugin's handler raised
+    # KeyboardInterrupt there and Python printed pytest's frames
+    pytester.makeconftest(
+        """
+import os
+import signal
+import time
+
+def pytest_unconfigure(config):
+    os.kill(os.getpid(), signal.SIGTERM)
+    time.sleep(5)
+"""
+    )
+    pytester.makepyfile(
+        test_specs=ENV_SPECS
+        + """
+@safety_spec(env="CartPole-v1", bounds=BOUNDS, budget=12, horizon=200, shrink_budget=0)
+def test_heavy(trajectory):
+    return upright(trajectory)
+"""
+    )
+    report = tmp_path / "report.json"
+    process = _start(pytester, f"--policy={cartpole_policy_path}", f"--safety-report={report}")
+    status, out = _finish(process, [])
+    assert status == -signal.SIGTERM, out  # the default action: ended at once, by the signal
+    assert "Traceback" not in out and "KeyboardInterrupt" not in out, out
+    record = _record(report, "test_heavy")
+    assert record["outcome"] == "failed" and record["failing_evaluations"] > 0
+    # the record's one-line summary says what was found, not "no violation"
+    assert record["summary"].startswith("safety spec 'test_heavy' violated: "), record["summary"]
+    assert f"{record['failing_evaluations']} failing rollouts of 12" in record["summary"]
 
 
 def test_ctrl_c_while_shrinking_keeps_the_search_and_the_best_shrunk_point(
