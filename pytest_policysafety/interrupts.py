@@ -39,6 +39,10 @@ def sigterm_as_interrupt(config: pytest.Config, forward: Any = None) -> Callable
     (the only one signals reach), and only over the default handler: a handler someone else
     installed is theirs. ``forward()`` runs first (passing the signal on to xdist workers).
 
+    Only the first SIGTERM raises: the run is then stopping, and a second one (``timeout`` sends
+    one to the process and one to its process group) is ignored, so it cannot interrupt the
+    cleanup that keeps the record. SIGKILL remains the hard stop.
+
     Call the returned function once everything the session found is written (report, store):
     a SIGTERM after that point has nothing left to keep, and raising it in pytest's own
     teardown would only print pytest's frames; the default action ends the process at once.
@@ -49,9 +53,15 @@ def sigterm_as_interrupt(config: pytest.Config, forward: Any = None) -> Callable
     if previous not in (signal.SIG_DFL, None):
         return lambda: None
 
+    stopping = False
+
     def on_sigterm(signum: int, frame: Any) -> None:
         # pytest's summary then names the code the signal interrupted, as for Ctrl-C, not this line
         __tracebackhide__ = True
+        nonlocal stopping
+        if stopping:  # already stopping: `timeout` and CI runners signal the process and its group,
+            return  # and a second KeyboardInterrupt in the cleanup would lose what the first keeps
+        stopping = True
         if forward is not None:
             forward()
         raise KeyboardInterrupt("SIGTERM")

@@ -179,6 +179,26 @@ def test_heavy(trajectory):
     assert f"{record['failing_evaluations']} failing rollouts of 12" in record["summary"]
 
 
+def test_only_the_first_sigterm_interrupts_so_a_second_cannot_break_the_cleanup(pytestconfig):
+    # GNU timeout signals pytest and then its process group: the second SIGTERM reached pytest
+    # while it terminated its rollout workers, and the KeyboardInterrupt it raised there lost the
+    # spec's record (seen as "KeyboardInterrupt: SIGTERM" at selectors.py, no report entry)
+    from pytest_policysafety.interrupts import sigterm_as_interrupt
+
+    session_handler = signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    try:
+        restore = sigterm_as_interrupt(pytestconfig)
+        with pytest.raises(KeyboardInterrupt, match="SIGTERM"):
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(1)
+        os.kill(os.getpid(), signal.SIGTERM)  # ignored: the run is already stopping
+        time.sleep(0.2)
+        restore()
+        assert signal.getsignal(signal.SIGTERM) == signal.SIG_DFL
+    finally:
+        signal.signal(signal.SIGTERM, session_handler)
+
+
 def test_ctrl_c_while_shrinking_keeps_the_search_and_the_best_shrunk_point(
     pytester, cartpole_policy_path, tmp_path
 ):
