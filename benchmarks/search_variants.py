@@ -142,22 +142,6 @@ def _axis_moves(n: int, moved: int):
     return Region
 
 
-def _fantasy_batch(pool, allowed, models, q, rng):
-    """``bo.choose_batch`` with the believer batch (``bo.believer_batch``) in every batch, before
-    the first failure too."""
-    picks = bo.believer_batch(pool, allowed, models, q)
-    return picks + [rng.random(pool.shape[1]) for _ in range(q - len(picks))]
-
-
-def _top_q(pool, allowed, models, q, rng):
-    """The batch before 770a66d: the ``q`` allowed candidates of highest ``max_k EI_k / s_k``
-    in every batch, after the first failure too."""
-    scores = np.where(allowed, bo._scaled_ei(models)(pool), -np.inf)
-    top = np.argsort(-scores, kind="stable")[:q]
-    picks = [pool[j] for j in top if np.isfinite(scores[j])]
-    return picks + [rng.random(pool.shape[1]) for _ in range(q - len(picks))]
-
-
 _COMMITTED_CHOOSE_BATCH = bo.choose_batch  # before any variant patches it
 
 
@@ -261,10 +245,11 @@ VARIANTS = {
     "optuna-prior": lambda: _with_prior(),
     "optuna-prior-length": lambda: _with_prior(amplitude=False, noise=False),
     "optuna-prior-noise": lambda: _with_prior(length=False, amplitude=False),
-    "fantasy-batch": lambda: _Patched((bo, "choose_batch", _fantasy_batch)),
+    # the believer batch before the first failure too (the top q's place taken by it):
+    "fantasy-batch": lambda: _Patched((bo, "top_scored", bo.believer_batch)),
     # the committed search since 770a66d (the name of its measurement before it was adopted):
     "fantasy-after-failure": lambda: contextlib.nullcontext(),
-    "top-q-after-failure": lambda: _Patched((bo, "choose_batch", _top_q)),
+    "top-q-after-failure": lambda: _Patched((bo, "believer_batch", bo.top_scored)),
     "thompson": lambda: _Patched((bo, "choose_batch", _thompson())),
     "thompson-before-failure": lambda: _Patched((bo, "choose_batch", _thompson(after_failure=False))),
     "thompson-512": lambda: _Patched((bo, "choose_batch", _thompson(limit=512))),

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib.util
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -27,9 +28,9 @@ def pytest_configure(config: pytest.Config) -> None:
         raise pytest.UsageError("--refine runs in one process (it needs every failure trajectory): drop -n")
     from .interrupts import Spool, register_worker, sigterm_as_interrupt
 
-    reporter = _Reporter(config, options, Spool())
-    config.pluginmanager.register(reporter, "policysafety-reporter")
-    reporter.release_sigterm = sigterm_as_interrupt(config, forward=reporter.spool.signal_workers)
+    spool = Spool()
+    release_sigterm = sigterm_as_interrupt(config, forward=spool.signal_workers)
+    config.pluginmanager.register(_Reporter(config, options, spool, release_sigterm), "policysafety-reporter")
     register_worker(config)
 
 
@@ -136,13 +137,15 @@ def _junit_xml(config: pytest.Config) -> Any:
 class _Reporter:
     """Collects every spec's record (from workers too, under xdist) for the report and summary."""
 
-    def __init__(self, config: pytest.Config, options: Any, spool: Any) -> None:
+    def __init__(
+        self, config: pytest.Config, options: Any, spool: Any, release_sigterm: Callable[[], None]
+    ) -> None:
         self.config = config
         self.options = options
         self.spool = spool  # interrupted records of xdist workers (interrupts.Spool)
+        self.release_sigterm = release_sigterm  # interrupts.sigterm_as_interrupt's restore
         self.records: list[dict[str, Any]] = []
         self.refinement: dict[str, Any] | None = None
-        self.release_sigterm: Any = lambda: None  # interrupts.sigterm_as_interrupt's restore
 
     @pytest.hookimpl(wrapper=True)
     def pytest_runtestloop(self, session: pytest.Session) -> Any:

@@ -98,12 +98,18 @@ def axis_moves(centre: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarr
     return moves
 
 
+def _max_scaled_ei(posteriors: list[tuple[np.ndarray, np.ndarray, float, float]]) -> np.ndarray:
+    """(m,): the largest of the predicates' EI, each over its output scale; ``posteriors``: per
+    predicate its mean (m,), standard deviation (m,), incumbent and output scale ``s_k``."""
+    scores = [expected_improvement(mean, std, best) / max(s, 1e-12) for mean, std, best, s in posteriors]
+    return np.max(scores, axis=0)
+
+
 def _scaled_ei(models: list[tuple[PredicateGP, float]]) -> Callable[[np.ndarray], np.ndarray]:
     """``u`` (m, dim) -> (m,): the largest of the predicates' EI, each over its output scale."""
 
     def acquisition(u: np.ndarray) -> np.ndarray:
-        scores = [expected_improvement(*gp.predict(u), best) / max(gp.y_scale, 1e-12) for gp, best in models]
-        return np.max(scores, axis=0)
+        return _max_scaled_ei([(*gp.predict(u), best, gp.y_scale) for gp, best in models])
 
     return acquisition
 
@@ -126,10 +132,18 @@ def choose_batch(
     if q > 1 and any(best <= 0 for _, best in models):
         picks = believer_batch(pool, allowed, models, q)
     else:
-        scores = np.where(allowed, _scaled_ei(models)(pool), -np.inf)
-        top = np.argsort(-scores, kind="stable")[:q]
-        picks = [pool[j] for j in top if np.isfinite(scores[j])]
+        picks = top_scored(pool, allowed, models, q)
     return picks + [rng.random(pool.shape[1]) for _ in range(q - len(picks))]
+
+
+def top_scored(
+    pool: np.ndarray, allowed: np.ndarray, models: list[tuple[PredicateGP, float]], q: int
+) -> list[np.ndarray]:
+    """At most ``q`` allowed points of ``pool`` (m, dim), those of highest ``max_k EI_k / s_k``,
+    best first (fewer when fewer are allowed)."""
+    scores = np.where(allowed, _scaled_ei(models)(pool), -np.inf)
+    top = np.argsort(-scores, kind="stable")[:q]
+    return [pool[j] for j in top if np.isfinite(scores[j])]
 
 
 def believer_batch(
@@ -146,23 +160,22 @@ def believer_batch(
     with the plain top ``q``; before the first failure it made no difference that held
     (``benchmarks/search_variants.py``, docs/benchmarks.md), so the first failure's search keeps
     the plain top ``q``."""
-    believers = [(gp.believer(pool), gp.y_scale, best) for gp, best in models]
+    believers = [gp.believer(pool) for gp, _ in models]
+    scales = [gp.y_scale for gp, _ in models]
+    bests = [best for _, best in models]
     allowed = allowed.copy()
     picks: list[np.ndarray] = []
     for _ in range(q):
-        scores = np.max(
-            [expected_improvement(b.mean, b.std, best) / max(scale, 1e-12) for b, scale, best in believers],
-            axis=0,
-        )
-        scores = np.where(allowed, scores, -np.inf)
+        posteriors = [(b.mean, b.std, best, s) for b, best, s in zip(believers, bests, scales, strict=True)]
+        scores = np.where(allowed, _max_scaled_ei(posteriors), -np.inf)
         j = int(np.argmax(scores))
         if not np.isfinite(scores[j]):
             break
         picks.append(pool[j])
         allowed[j] = False
-        for i, (b, scale, best) in enumerate(believers):
+        for b in believers:
             b.observe(j)
-            believers[i] = (b, scale, min(best, float(b.mean[j])))
+        bests = [min(best, float(b.mean[j])) for b, best in zip(believers, bests, strict=True)]
     return picks
 
 

@@ -203,23 +203,24 @@ class PredicateGP:
 
     def predict(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Posterior mean (m,) and standard deviation (m,) at ``x`` (m, dim), in y's units."""
-        mean, v = self._cross(x)
-        var = np.maximum(self.amplitude - np.einsum("ij,ij->j", v, v), 1e-18)
+        mean, var, _ = self._posterior(x)
         return mean, self._sd * np.sqrt(var)
 
     def believer(self, x: np.ndarray) -> Believer:
         """The posterior at the fixed points ``x`` (m, dim), ready to be conditioned on
         fantasised observations at some of them (:class:`Believer`)."""
-        mean, v = self._cross(x)
-        return Believer(self, x * (_SQRT5 / self.length_scales), mean, v)
+        mean, var, v = self._posterior(x)
+        return Believer(self, x * (_SQRT5 / self.length_scales), mean, self._sd**2 * var, v)
 
-    def _cross(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Posterior mean (m,) at ``x`` (m, dim), in y's units, and ``L^-1 k(X, x)`` (n, m)."""
+    def _posterior(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """At ``x`` (m, dim): the posterior mean (m,) in y's units, the variance (m,) of the
+        standardised GP, and ``L^-1 k(X, x)`` (n, m)."""
         assert self._x is not None, "fit before predict"
         k_star = _matern52_scaled(x * (_SQRT5 / self.length_scales), self._scaled_x, self._scaled_norms)
         k_star *= self.amplitude
         v = dtrmm(1.0, self._inverse_factor, k_star.T, lower=1)
-        return self._mean + self._sd * (k_star @ self._alpha), v
+        var = np.maximum(self.amplitude - np.einsum("ij,ij->j", v, v), 1e-18)
+        return self._mean + self._sd * (k_star @ self._alpha), var, v
 
     def predict_mean(self, x: np.ndarray) -> np.ndarray:
         """Posterior mean (m,) at ``x`` (m, dim), in y's units: :meth:`predict`'s mean without the
@@ -302,12 +303,14 @@ class Believer:
     alone), up to rounding. Each observation costs O(m (n + t + dim)).
     """
 
-    def __init__(self, gp: PredicateGP, scaled: np.ndarray, mean: np.ndarray, v: np.ndarray) -> None:
+    def __init__(
+        self, gp: PredicateGP, scaled: np.ndarray, mean: np.ndarray, var: np.ndarray, v: np.ndarray
+    ) -> None:
         self._gp = gp
         self._scaled = scaled  # the points in the kernel's units (m, dim)
         self._v = v  # L^-1 k(X, points): (n, m)
         self.mean = mean
-        self._var = gp._sd**2 * np.maximum(gp.amplitude - np.einsum("ij,ij->j", v, v), 1e-18)
+        self._var = var  # in y's units squared
         self._updates: list[np.ndarray] = []  # one (m,) per observation: cov(., p) / sqrt(var(p) + noise)
 
     @property
