@@ -23,9 +23,11 @@ from pytest_policysafety import find_counterexamples, load_policy
 from pytest_policysafety.refine.algorithm import (
     RefineSettings,
     SpecRun,
+    _known_of,
     nominal_states_and_reward,
     paired_distance,
     refine_until_safe,
+    replay_known,
 )
 
 SPECS = {
@@ -50,6 +52,8 @@ def run(
     window: int = 25,
     retention: float = 1.0,
     first_searches: int = 1,
+    learning_rate: float = 1e-3,
+    clip: float = 0.2,
 ) -> dict:
     spec = load_spec(env)
     policy = load_policy(example_policy_path(env))
@@ -58,7 +62,15 @@ def run(
         before.failures.extend(
             find_counterexamples(spec, policy, seed=spec.seed + extra, episode_seed=spec.seed).failures
         )
-    settings = RefineSettings(subpolicy_steps=steps, init=init, beta=beta, window=window, retention=retention)
+    settings = RefineSettings(
+        subpolicy_steps=steps,
+        init=init,
+        beta=beta,
+        window=window,
+        retention=retention,
+        learning_rate=learning_rate,
+        clip=clip,
+    )
     outcome = refine_until_safe(
         policy, [SpecRun(env, spec, before, None, spec.budget, spec.seed)], settings, iterations
     )
@@ -68,6 +80,11 @@ def run(
     # failure rate, and only the same search of both policies compares them
     original = [find_counterexamples(spec, policy, seed=s, episode_seed=spec.seed) for s in RECHECK_SEEDS]
     after = outcome.after.get(env, {})
+    # which policy's failures are they: pi_new's further-search failures replayed on pi_old (how
+    # many the correction created, pi_old passing them) and pi_old's replayed on pi_new (how many
+    # it repaired)
+    new_failures = [_known_of(a.failures) for a in final]
+    old_failures = [_known_of(a.failures) for a in original]
     return {
         "env": env,
         "spec": spec.name,
@@ -75,6 +92,8 @@ def run(
         "subpolicy_steps": steps,
         "beta": beta,
         "window": window,
+        "learning_rate": learning_rate,
+        "clip": clip,
         "budget": spec.budget,
         "iterations_run": len(outcome.iterations),
         "best_iteration": outcome.best_iteration,
@@ -90,6 +109,8 @@ def run(
         "failing_old_same_seeds": [len(a.failures) for a in original],
         "modes_old_same_seeds": [len(a.failure_modes) for a in original],
         "modes_after": [len(a.failure_modes) for a in final],
+        "after_failures_old_passes": [len(k) - sum(replay_known(spec, policy, k)) for k in new_failures],
+        "old_failures_new_passes": [len(k) - sum(replay_known(spec, refined, k)) for k in old_failures],
         "evaluations_after": [len(a.evaluations) for a in final],
         "distinct_after": [len(a.counterexamples) for a in final],
         "reward_before": nominal_states_and_reward(spec, policy, 20, 0)[1],
@@ -125,6 +146,8 @@ def main() -> None:
     parser.add_argument(
         "--retention", type=float, default=1.0, help="the correction's KL weight on pi_old's states (lambda)"
     )
+    parser.add_argument("--lr", type=float, default=1e-3, help="the correction's learning rate")
+    parser.add_argument("--clip", type=float, default=0.2, help="the correction's clip range (epsilon)")
     parser.add_argument("--out", default="summary.json", help="file name in benchmarks/results/refinement/")
     args = parser.parse_args()
     rows = []
@@ -140,6 +163,8 @@ def main() -> None:
                     args.window,
                     args.retention,
                     args.first_searches,
+                    args.lr,
+                    args.clip,
                 )
             )
             print(json.dumps(rows[-1]), flush=True)
@@ -148,7 +173,9 @@ def main() -> None:
         "command": f"python benchmarks/refinement.py {' '.join(args.envs)} --init {' '.join(args.init)} "
         f"--steps {args.steps} --beta {args.beta:g} --iterations {args.iterations} --window {args.window}"
         + (f" --retention {args.retention:g}" if args.retention != 1.0 else "")
-        + (f" --first-searches {args.first_searches}" if args.first_searches != 1 else ""),
+        + (f" --first-searches {args.first_searches}" if args.first_searches != 1 else "")
+        + (f" --lr {args.lr:g}" if args.lr != 1e-3 else "")
+        + (f" --clip {args.clip:g}" if args.clip != 0.2 else ""),
         "recheck_seeds": RECHECK_SEEDS,
         "results": rows,
     }
