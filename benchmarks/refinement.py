@@ -54,6 +54,7 @@ def run(
     first_searches: int = 1,
     learning_rate: float = 1e-3,
     clip: float = 0.2,
+    refine_seed: int = 0,
 ) -> dict:
     spec = load_spec(env)
     policy = load_policy(example_policy_path(env))
@@ -70,6 +71,7 @@ def run(
         retention=retention,
         learning_rate=learning_rate,
         clip=clip,
+        seed=refine_seed,
     )
     outcome = refine_until_safe(
         policy, [SpecRun(env, spec, before, None, spec.budget, spec.seed)], settings, iterations
@@ -94,6 +96,7 @@ def run(
         "window": window,
         "learning_rate": learning_rate,
         "clip": clip,
+        "refine_seed": refine_seed,
         "budget": spec.budget,
         "iterations_run": len(outcome.iterations),
         "best_iteration": outcome.best_iteration,
@@ -148,6 +151,12 @@ def main() -> None:
     )
     parser.add_argument("--lr", type=float, default=1e-3, help="the correction's learning rate")
     parser.add_argument("--clip", type=float, default=0.2, help="the correction's clip range (epsilon)")
+    parser.add_argument(
+        "--refine-seed",
+        type=int,
+        default=0,
+        help="the refinement's seed: pi_c's PPO and the correction (pytest --refine uses 0)",
+    )
     parser.add_argument("--out", default="summary.json", help="file name in benchmarks/results/refinement/")
     args = parser.parse_args()
     rows = []
@@ -165,6 +174,7 @@ def main() -> None:
                     args.first_searches,
                     args.lr,
                     args.clip,
+                    args.refine_seed,
                 )
             )
             print(json.dumps(rows[-1]), flush=True)
@@ -175,7 +185,8 @@ def main() -> None:
         + (f" --retention {args.retention:g}" if args.retention != 1.0 else "")
         + (f" --first-searches {args.first_searches}" if args.first_searches != 1 else "")
         + (f" --lr {args.lr:g}" if args.lr != 1e-3 else "")
-        + (f" --clip {args.clip:g}" if args.clip != 0.2 else ""),
+        + (f" --clip {args.clip:g}" if args.clip != 0.2 else "")
+        + (f" --refine-seed {args.refine_seed}" if args.refine_seed else ""),
         "recheck_seeds": RECHECK_SEEDS,
         "results": rows,
     }
