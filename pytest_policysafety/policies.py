@@ -135,9 +135,6 @@ class MlpPolicy:
     ``log_std``: (act_dim,) for Gaussian policies, None for categorical ones.
     ``squash``: Box actions are ``tanh`` of the output scaled to the action space's bounds (SAC,
     TD3), instead of the output clipped to them.
-    ``value_layers``: PPO/A2C's critic, [(W, b), ...] of ``mlp_extractor.value_net`` then
-    ``value_net`` (output (1,)), same activation; never used to act: ``--refine`` starts pi_c's
-    critic from it.
     """
 
     path: str
@@ -146,7 +143,6 @@ class MlpPolicy:
     activation: str
     log_std: np.ndarray | None = None
     squash: bool = False
-    value_layers: list[tuple[np.ndarray, np.ndarray]] | None = None
 
     @property
     def obs_dim(self) -> int:
@@ -517,15 +513,7 @@ def _sb3_actor(path: Path, data: dict[str, Any], state: dict[str, Any]) -> MlpPo
     if "action_net.weight" in state:  # ActorCriticPolicy: PPO, A2C
         layers = _linear_layers(what, state, sb3_actor_layers(state))
         log_std = _to_numpy(what, "log_std", state["log_std"]) if "log_std" in state else None
-        critic = _numbered(state, "mlp_extractor.value_net") + ["value_net"]
-        value_layers = _linear_layers(what, state, critic) if "value_net.weight" in state else None
-        if value_layers is not None and (
-            value_layers[0][0].shape[1] != layers[0][0].shape[1] or value_layers[-1][0].shape[0] != 1
-        ):
-            value_layers = None  # not a critic of these observations: pi_c's starts fresh
-        return MlpPolicy(
-            str(path), "sb3", layers, _readable_activation(data, "Tanh"), log_std, value_layers=value_layers
-        )
+        return MlpPolicy(str(path), "sb3", layers, _readable_activation(data, "Tanh"), log_std)
     if "actor.mu.weight" in state:  # SAC: latent_pi (activation after each layer), then mu
         names = _numbered(state, "actor.latent_pi") + ["actor.mu"]
         squash = True

@@ -28,12 +28,7 @@ from pytest_policysafety.refine.distance import trajectory_distance, variation_d
 from pytest_policysafety.refine.network import export, save, to_network
 from pytest_policysafety.refine.replay import ReplayMismatch, replay_to
 from pytest_policysafety.refine.session import stored_known
-from pytest_policysafety.refine.subpolicy import (
-    Start,
-    StartsBeforeSaddle,
-    deterministic_actor,
-    train_subpolicy,
-)
+from pytest_policysafety.refine.subpolicy import Start, StartsBeforeSaddle, deterministic_actor
 from pytest_policysafety.rollout import Simulator
 from pytest_policysafety.store import spec_file
 
@@ -156,37 +151,6 @@ def test_the_sub_policy_s_numpy_actor_acts_as_sb3_s_deterministic_predict(env_id
         np.testing.assert_allclose(
             np.asarray(actor(obs), dtype=float), np.asarray(expected, dtype=float), atol=1e-5
         )
-
-
-def test_the_sub_policy_starts_from_pi_old_s_actor_and_critic(
-    failures, cartpole_policy_path, pendulum_sb3_path
-):
-    """pi_c's PPO starts with pi_old's actor and value network (any hidden sizes): its first
-    advantages are pi_old's, not those of a random critic."""
-    from stable_baselines3 import PPO
-
-    cartpole = load_policy(cartpole_policy_path)
-    env = StartsBeforeSaddle(
-        [Start(upright.safety_spec, c.trajectory, c.saddle_step) for c in failures], 1.0, 5
-    )
-    init = to_network(cartpole, env.action_space)
-    model = train_subpolicy([env], 0, seed=0, init=init, critic=cartpole.value_layers)
-    original = PPO.load(cartpole_policy_path, device="cpu")
-    states = torch.as_tensor(np.random.default_rng(0).uniform(-1, 1, (64, 4)), dtype=torch.float32)
-    with torch.no_grad():
-        torch.testing.assert_close(
-            model.policy.predict_values(states), original.policy.predict_values(states)
-        )
-        torch.testing.assert_close(
-            model.policy.get_distribution(states).distribution.logits,
-            original.policy.get_distribution(states).distribution.logits,
-        )
-    pendulum = load_policy(pendulum_sb3_path)  # a 32-32 critic
-    assert [w.shape for w, _ in pendulum.value_layers] == [(32, 3), (32, 32), (1, 32)]
-    # without pi_old's critic (a TorchScript pi_old, say) pi_c's is a fresh 64-64 one
-    fresh = train_subpolicy([env], 0, seed=0, init=init)
-    with torch.no_grad():
-        assert not torch.allclose(fresh.policy.predict_values(states), original.policy.predict_values(states))
 
 
 def test_sub_policy_episodes_carry_their_real_flags(failures):

@@ -170,8 +170,7 @@ def refine_policy(
         if settings.init == "old" and isinstance(policy, MlpPolicy)
         else None
     )
-    critic = policy.value_layers if init is not None and isinstance(policy, MlpPolicy) else None
-    model = train_subpolicy(envs, settings.subpolicy_steps, settings.seed, init=init, critic=critic)
+    model = train_subpolicy(envs, settings.subpolicy_steps, settings.seed, init=init)
     network = init if init is not None else to_network(policy, env.action_space)  # pi_c only read init
     data, kept = _corrected_data(env, model, settings, network)
     subpolicy_s = time.perf_counter() - started

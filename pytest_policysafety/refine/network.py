@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import io
 import stat
 import zipfile
@@ -113,7 +112,7 @@ def export(network: PolicyNetwork, original: Policy) -> Policy:
             )
             for m in linears
         ]
-        return dataclasses.replace(original, layers=layers)
+        return MlpPolicy(original.path, original.format, layers, original.activation, original.log_std)
     return TorchScriptPolicy(original.path, network.body)
 
 

@@ -176,23 +176,13 @@ SUBPOLICY_ENVS = 8
 SUBPOLICY_ROLLOUT = 512
 
 
-def train_subpolicy(
-    envs: Sequence[StartsBeforeSaddle],
-    steps: int,
-    seed: int,
-    *,
-    init: Any = None,
-    critic: Sequence[tuple[np.ndarray, np.ndarray]] | None = None,
-) -> Any:
+def train_subpolicy(envs: Sequence[StartsBeforeSaddle], steps: int, seed: int, *, init: Any = None) -> Any:
     """Train pi_c with Stable-Baselines3 PPO on ``envs`` (copies of one
     :class:`StartsBeforeSaddle`, stepped together) for ``steps`` environment steps in all.
 
     ``init``: a ``PolicyNetwork`` of pi_old whose weights (hidden layers, head, log std) start
-    pi_c's actor, or None for a fresh network of the same default shape. ``critic`` (with
-    ``init``): pi_old's value network, [(W (out, in), b (out,)), ...] ending in one output, which
-    starts pi_c's critic (else a fresh 64-64 one): PPO's first advantages are then pi_old's, not
-    a random network's, and do not push pi_c's actor away from pi_old at random. Returns the SB3
-    model. Deterministic for a given ``seed`` and number of environments.
+    pi_c's actor, or None for a fresh network of the same default shape. Returns the SB3 model.
+    Deterministic for a given ``seed`` and number of environments.
     """
     import torch
     from stable_baselines3 import PPO
@@ -203,8 +193,7 @@ def train_subpolicy(
     if init is not None:
         hidden = [m.out_features for m in init.body if isinstance(m, torch.nn.Linear)][:-1]
         activation = next((type(m) for m in init.body if not isinstance(m, torch.nn.Linear)), torch.nn.Tanh)
-        vf = [w.shape[0] for w, _ in critic[:-1]] if critic else [64, 64]
-        kwargs["policy_kwargs"] = {"net_arch": {"pi": hidden, "vf": vf}, "activation_fn": activation}
+        kwargs["policy_kwargs"] = {"net_arch": {"pi": hidden, "vf": [64, 64]}, "activation_fn": activation}
     vector = DummyVecEnv([(lambda e=e: e) for e in envs])
     model = PPO(
         "MlpPolicy",
@@ -219,8 +208,6 @@ def train_subpolicy(
     )
     if init is not None:
         _copy_actor(init, model.policy)
-        if critic:
-            _copy_critic(critic, model.policy)
     model.learn(total_timesteps=steps)
     return model
 
@@ -256,14 +243,3 @@ def _copy_actor(network: Any, policy: Any) -> None:
             t.bias.copy_(s.bias)
         if hasattr(policy, "log_std") and network.log_std.numel():
             policy.log_std.copy_(network.log_std)
-
-
-def _copy_critic(critic: Sequence[tuple[np.ndarray, np.ndarray]], policy: Any) -> None:
-    import torch
-
-    hidden = [m for m in policy.mlp_extractor.value_net if isinstance(m, torch.nn.Linear)]
-    target = [*hidden, policy.value_net]
-    with torch.no_grad():
-        for (w, b), t in zip(critic, target, strict=True):
-            t.weight.copy_(torch.from_numpy(w))
-            t.bias.copy_(torch.from_numpy(b))
