@@ -17,6 +17,7 @@ import argparse
 import json
 from datetime import date
 
+import numpy as np
 from examples import example_module, example_policy_path, result_path
 
 from pytest_policysafety import find_counterexamples, load_policy
@@ -50,6 +51,20 @@ def robustness_of(spec, policy, known) -> list[float]:
     scores = [round(min(spec.robustness(simulator.rollout(actor, p, s)).values()), 4) for p, s in known]
     simulator.close()
     return scores
+
+
+UNIFORM_DRAWS = 500
+
+
+def uniform_failing(spec, policy, draws: int = UNIFORM_DRAWS, seed: int = 0) -> int:
+    """How many of ``draws`` uniform parameter draws from the spec's box ``policy`` fails (the
+    world of the spec's seed): the share of the box it fails, which a BO search's count is not."""
+    rng = np.random.default_rng([seed, 0x0F])
+    known = [
+        (spec.space.to_params(spec.space.from_unit(rng.random(spec.space.dim))), spec.seed)
+        for _ in range(draws)
+    ]
+    return sum(replay_known(spec, policy, known))
 
 
 def run(
@@ -127,6 +142,9 @@ def run(
         "old_failures_new_passes": [len(k) - sum(replay_known(spec, refined, k)) for k in old_failures],
         "evaluations_after": [len(a.evaluations) for a in final],
         "distinct_after": [len(a.counterexamples) for a in final],
+        "uniform_draws": UNIFORM_DRAWS,
+        "uniform_failing_before": uniform_failing(spec, policy),
+        "uniform_failing_after": uniform_failing(spec, refined),
         "reward_before": nominal_states_and_reward(spec, policy, 20, 0)[1],
         "reward_after": nominal_states_and_reward(spec, refined, 20, 0)[1],
         "variation_distance": paired_distance(spec, policy, refined, before.failures, 100, 0),
