@@ -54,9 +54,7 @@ def parse_variant(text: str) -> dict:
         if not hasattr(defaults, name):
             raise SystemExit(f"unknown RefineSettings field {name!r}")
         default = getattr(defaults, name)
-        out[name] = (
-            value if isinstance(default, str) else (int if default is None else type(default))(float(value))
-        )
+        out[name] = value if isinstance(default, str) else type(default)(float(value))
     return out
 
 
@@ -93,8 +91,6 @@ def main() -> None:
                 "corrected_states": refined.corrected_states,
                 "correction_epochs": refined.stats.get("epochs"),
                 "correction_kept_epoch": refined.stats.get("best_epoch"),
-                "correction_updates": refined.stats.get("updates"),
-                "correction_failing": refined.stats.get("failing"),
                 "refine_s": time.perf_counter() - started,
                 "known_failing": sum(replay_known(spec, refined.policy, known)),
                 "uniform_failing": uniform_failing(spec, refined.policy, args.draws),

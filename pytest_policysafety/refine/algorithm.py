@@ -215,7 +215,6 @@ def refine_policy(
             seed=settings.seed,
             failing=still_failing if settings.early_stop else None,
             patience=settings.patience,
-            check_every=settings.check_every,
         )
     wall_s = time.perf_counter() - started
     return Refinement(

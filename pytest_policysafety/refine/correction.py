@@ -94,7 +94,6 @@ def correct(
     seed: int = 0,
     failing: Callable[[PolicyNetwork], int] | None = None,
     patience: int = RefineSettings.patience,
-    check_every: int | None = None,
 ) -> dict[str, Any]:
     """Update ``network`` (starting at pi_old) in place; returns the final objective values,
     ``epochs`` (passes run) and, with ``failing``, ``best_epoch`` and ``failing`` (per pass).
@@ -106,9 +105,6 @@ def correct(
     first pass with none, or after ``patience`` passes in a row without a new lowest count, and
     ``network`` is left at the earliest pass with the lowest count (the fewest updates from pi_old
     among the best), not the last. Without ``failing`` every pass runs and the last is kept.
-    With ``check_every``, ``failing`` is asked every ``check_every`` updates (minibatches)
-    instead of after each pass, and ``best_epoch`` and ``patience`` count those checks: the
-    smallest change the rule can keep is then that many updates, whatever the data's size.
     Deterministic for a given ``seed`` (and ``failing``).
     """
     generator = torch.Generator().manual_seed(seed)
@@ -121,20 +117,9 @@ def correct(
     optimiser = torch.optim.Adam(network.parameters(), lr=learning_rate)
     n, m = states.shape[0], kept.shape[0]
     objective = kl = torch.tensor(0.0)
-    done = updates = 0
+    done = 0
     counts: list[int] = []
-    best: tuple[int, int, dict[str, torch.Tensor]] | None = None  # (count, check, weights)
-
-    def stop_here() -> bool:
-        """Check pi_theta (``failing``); whether the correction ends now."""
-        nonlocal best
-        assert failing is not None
-        counts.append(int(failing(network)))
-        if best is None or counts[-1] < best[0]:
-            best = (counts[-1], len(counts), copy.deepcopy(network.state_dict()))
-        return best[0] == 0 or len(counts) - best[1] >= patience
-
-    stopped = False
+    best: tuple[int, int, dict[str, torch.Tensor]] | None = None  # (count, pass, weights)
     for _ in range(epochs):
         order = torch.randperm(n, generator=generator)
         for i in range(0, n, batch_size):
@@ -151,18 +136,18 @@ def correct(
             optimiser.zero_grad()
             loss.backward()
             optimiser.step()
-            updates += 1
-            if failing is not None and check_every and updates % check_every == 0 and stop_here():
-                stopped = True
-                break
         done += 1
-        if stopped or (failing is not None and not check_every and stop_here()):
+        if failing is None:
+            continue
+        counts.append(int(failing(network)))
+        if best is None or counts[-1] < best[0]:
+            best = (counts[-1], done, copy.deepcopy(network.state_dict()))
+        if best[0] == 0 or done - best[1] >= patience:
             break
     figures: dict[str, Any] = {
         "clip_objective": float(objective.detach()),
         "retention_kl": float(kl.detach()),
         "epochs": done,
-        "updates": updates,
     }
     if best is not None:
         network.load_state_dict(best[2])

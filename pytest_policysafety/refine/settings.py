@@ -24,8 +24,6 @@ class RefineSettings:
     early_stop: end the correction after the first pass at which pi_theta passes every failure
         it is corrected on, replayed, or after ``patience`` passes in a row without fewer of them
         failing, and keep the earliest pass with the fewest failing.
-    check_every: with ``early_stop``, check after every this many updates (minibatches)
-        instead of after each pass (None).
     samples: actions drawn from pi_c per corrected state.
     starts_per_failure: corrected rollouts per failure, from evenly spaced pre-saddle states.
     paired_rollouts, nominal_rollouts: rollouts for the variation distance and the reward.
@@ -46,7 +44,6 @@ class RefineSettings:
     retention: float = 1.0
     early_stop: bool = True
     patience: int = 5
-    check_every: int | None = None
     samples: int = 4
     starts_per_failure: int = 3
     paired_rollouts: int = 20
