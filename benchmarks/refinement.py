@@ -79,7 +79,6 @@ def run(
     learning_rate: float = 1e-3,
     clip: float = 0.2,
     refine_seed: int = 0,
-    margin: float = 0.0,
 ) -> dict:
     spec = load_spec(env)
     policy = load_policy(example_policy_path(env))
@@ -97,7 +96,6 @@ def run(
         learning_rate=learning_rate,
         clip=clip,
         seed=refine_seed,
-        margin=margin,
     )
     outcome = refine_until_safe(
         policy, [SpecRun(env, spec, before, None, spec.budget, spec.seed)], settings, iterations
@@ -123,7 +121,6 @@ def run(
         "learning_rate": learning_rate,
         "clip": clip,
         "refine_seed": refine_seed,
-        "margin": margin,
         "budget": spec.budget,
         "iterations_run": len(outcome.iterations),
         "best_iteration": outcome.best_iteration,
@@ -189,12 +186,6 @@ def main() -> None:
         default=0,
         help="the refinement's seed: pi_c's PPO and the correction (pytest --refine uses 0)",
     )
-    parser.add_argument(
-        "--margin",
-        type=float,
-        default=0.0,
-        help="robustness pi_c must reach, in units of the failures' median violation",
-    )
     parser.add_argument("--out", default="summary.json", help="file name in benchmarks/results/refinement/")
     args = parser.parse_args()
     rows = []
@@ -213,7 +204,6 @@ def main() -> None:
                     args.lr,
                     args.clip,
                     args.refine_seed,
-                    args.margin,
                 )
             )
             print(json.dumps(rows[-1]), flush=True)
@@ -225,8 +215,7 @@ def main() -> None:
         + (f" --first-searches {args.first_searches}" if args.first_searches != 1 else "")
         + (f" --lr {args.lr:g}" if args.lr != 1e-3 else "")
         + (f" --clip {args.clip:g}" if args.clip != 0.2 else "")
-        + (f" --refine-seed {args.refine_seed}" if args.refine_seed else "")
-        + (f" --margin {args.margin:g}" if args.margin else ""),
+        + (f" --refine-seed {args.refine_seed}" if args.refine_seed else ""),
         "recheck_seeds": RECHECK_SEEDS,
         "results": rows,
     }

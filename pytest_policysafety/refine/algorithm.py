@@ -112,10 +112,7 @@ def _corrected_data(
                 visited.append(np.asarray(obs, dtype=np.float32))
                 obs, _, terminated, truncated, _ = env.step(actor(obs))
                 done = terminated or truncated
-            if (
-                min(start.spec.robustness(env.episode(), start.fixtures).values())
-                < settings.margin * start.scale
-            ):
+            if min(start.spec.robustness(env.episode(), start.fixtures).values()) < 0:
                 continue
             kept += 1
             batch = torch.as_tensor(np.stack(visited))
@@ -166,10 +163,7 @@ def refine_policy(
     starts = _starts(groups)
     if not starts:  # every failure violates the spec in its initial state: nothing to learn
         return Refinement(policy, 0, 0, 0, 0, time.perf_counter() - started)
-    envs = [
-        StartsBeforeSaddle(starts, settings.beta, settings.window, settings.margin)
-        for _ in range(SUBPOLICY_ENVS)
-    ]
+    envs = [StartsBeforeSaddle(starts, settings.beta, settings.window) for _ in range(SUBPOLICY_ENVS)]
     env = envs[0]
     init = (
         to_network(policy, env.action_space)

@@ -16,8 +16,6 @@ class RefineSettings:
     beta: weight of the spec penalty in pi_c's reward, per typical violation.
     window: states before each saddle point that pi_c may start from.
     subpolicy_steps: PPO environment steps for pi_c.
-    margin: pi_c is shaped towards, and its corrected rollouts must reach, a robustness of at
-        least ``margin`` times the start's violation scale (0: just satisfying the spec).
     init: "old" starts pi_c from pi_old's actor weights (SB3 policies), "fresh" from scratch.
     clip, learning_rate, epochs, retention: the correction (see ``correction``); ``epochs`` is
         at most how many passes it makes.
@@ -35,7 +33,6 @@ class RefineSettings:
 
     beta: float = 10.0
     window: int = 25
-    margin: float = 0.0
     subpolicy_steps: int = 20_000
     init: str = "old"
     clip: float = 0.2

@@ -105,13 +105,12 @@ class StartsBeforeSaddle(gym.Env):
 
     metadata: dict[str, Any] = {"render_modes": []}
 
-    def __init__(self, starts: Sequence[Start], beta: float, window: int, margin: float = 0.0) -> None:
+    def __init__(self, starts: Sequence[Start], beta: float, window: int) -> None:
         if not starts:
             raise ValueError("no failures to start from")
         self.starts = list(starts)
         self.beta = float(beta)
         self.window = int(window)
-        self.margin = float(margin)
         self._simulators: dict[int, Simulator] = {}
         first = self._simulator(self.starts[0])
         self.observation_space = first.env.observation_space
@@ -137,11 +136,10 @@ class StartsBeforeSaddle(gym.Env):
         return self._run.view(self._run.observation)
 
     def _violation(self, trajectory: Trajectory) -> float:
-        """``min(0, rho - margin * s) / s`` of the current start's spec on ``trajectory``."""
+        """``min(0, rho) / s`` of the current start's spec on ``trajectory``."""
         start = self._start
         assert start is not None
-        rho = start.spec.prefix_robustness(trajectory, start.fixtures)
-        return min(0.0, rho - self.margin * start.scale) / start.scale
+        return min(0.0, start.spec.prefix_robustness(trajectory, start.fixtures)) / start.scale
 
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
         super().reset(seed=seed)
