@@ -76,7 +76,7 @@ def run(
     window: int = 25,
     retention: float = 1.0,
     first_searches: int = 1,
-    learning_rate: float = 1e-3,
+    learning_rate: float = RefineSettings.learning_rate,
     clip: float = 0.2,
     refine_seed: int = 0,
 ) -> dict:
@@ -178,7 +178,9 @@ def main() -> None:
     parser.add_argument(
         "--retention", type=float, default=1.0, help="the correction's KL weight on pi_old's states (lambda)"
     )
-    parser.add_argument("--lr", type=float, default=1e-3, help="the correction's learning rate")
+    parser.add_argument(
+        "--lr", type=float, default=RefineSettings.learning_rate, help="the correction's learning rate"
+    )
     parser.add_argument("--clip", type=float, default=0.2, help="the correction's clip range (epsilon)")
     parser.add_argument(
         "--refine-seed",
@@ -213,7 +215,7 @@ def main() -> None:
         f"--steps {args.steps} --beta {args.beta:g} --iterations {args.iterations} --window {args.window}"
         + (f" --retention {args.retention:g}" if args.retention != 1.0 else "")
         + (f" --first-searches {args.first_searches}" if args.first_searches != 1 else "")
-        + (f" --lr {args.lr:g}" if args.lr != 1e-3 else "")
+        + (f" --lr {args.lr:g}" if args.lr != RefineSettings.learning_rate else "")
         + (f" --clip {args.clip:g}" if args.clip != 0.2 else "")
         + (f" --refine-seed {args.refine_seed}" if args.refine_seed else ""),
         "recheck_seeds": RECHECK_SEEDS,

@@ -328,9 +328,9 @@ def test_refine_removes_a_real_failure_and_the_refined_policy_fails_less_on_its_
     policy.write_bytes(cartpole_policy_path.read_bytes())
     digest = hashlib.sha256(policy.read_bytes()).hexdigest()
     pytester.makepyfile(test_lander=REFINE_SPEC)
-    result = pytester.runpytest(
-        f"--policy={policy}", "--refine", "--refine-steps=8000", "--safety-report=r.json"
-    )
+    # the default --refine-steps: with 8,000, pi_c finds a safe continuation for 8 of the 12
+    # failures and the correction (which moves pi_old little) leaves one of the others failing
+    result = pytester.runpytest(f"--policy={policy}", "--refine", "--safety-report=r.json")
     result.stdout.fnmatch_lines(
         [
             "*policysafety refinement*",

@@ -87,7 +87,7 @@ def correct(
     retention_states: np.ndarray,
     *,
     clip: float = 0.2,
-    learning_rate: float = 1e-3,
+    learning_rate: float = RefineSettings.learning_rate,
     epochs: int = 30,
     batch_size: int = 256,
     retention: float = 1.0,

@@ -36,7 +36,7 @@ class RefineSettings:
     subpolicy_steps: int = 20_000
     init: str = "old"
     clip: float = 0.2
-    learning_rate: float = 1e-3
+    learning_rate: float = 3e-5
     epochs: int = 30
     retention: float = 1.0
     early_stop: bool = True
