@@ -183,7 +183,7 @@ def main() -> None:
     )
     parser.add_argument("--clip", type=float, default=0.2, help="the correction's clip range (epsilon)")
     parser.add_argument(
-        "--refine-seed",
+        "--seed",
         type=int,
         default=0,
         help="the refinement's seed: pi_c's PPO and the correction (pytest --refine uses 0)",
@@ -205,7 +205,7 @@ def main() -> None:
                     args.first_searches,
                     args.lr,
                     args.clip,
-                    args.refine_seed,
+                    args.seed,
                 )
             )
             print(json.dumps(rows[-1]), flush=True)
@@ -217,7 +217,7 @@ def main() -> None:
         + (f" --first-searches {args.first_searches}" if args.first_searches != 1 else "")
         + (f" --lr {args.lr:g}" if args.lr != RefineSettings.learning_rate else "")
         + (f" --clip {args.clip:g}" if args.clip != 0.2 else "")
-        + (f" --refine-seed {args.refine_seed}" if args.refine_seed else ""),
+        + (f" --seed {args.seed}" if args.seed else ""),
         "recheck_seeds": RECHECK_SEEDS,
         "results": rows,
     }
