@@ -150,10 +150,7 @@ def nominal_states_and_reward(
 
 
 def refine_policy(
-    policy: Policy,
-    groups: Sequence[SpecFailures],
-    settings: RefineSettings | None = None,
-    anchor: Policy | None = None,
+    policy: Policy, groups: Sequence[SpecFailures], settings: RefineSettings | None = None
 ) -> Refinement:
     """Train pi_c on every failure of every spec in ``groups``, then correct pi_old towards it.
 
@@ -197,9 +194,7 @@ def refine_policy(
     if kept:
         retention_states = np.concatenate(
             [
-                nominal_states_and_reward(g.spec, anchor or policy, settings.nominal_rollouts, settings.seed)[
-                    0
-                ]
+                nominal_states_and_reward(g.spec, policy, settings.nominal_rollouts, settings.seed)[0]
                 for g in groups
             ]
         )
@@ -214,7 +209,6 @@ def refine_policy(
             seed=settings.seed,
             failing=still_failing if settings.early_stop else None,
             patience=settings.patience,
-            anchor=to_network(anchor, env.action_space) if anchor is not None else None,
         )
     wall_s = time.perf_counter() - started
     return Refinement(
@@ -407,7 +401,6 @@ def refine_until_safe(
             current,
             groups,
             dataclasses.replace(settings, seed=settings.seed + iteration, subpolicy_steps=steps),
-            anchor=original if current is not original else None,
         )
         record: dict[str, Any] = {
             "iteration": iteration,

@@ -94,7 +94,6 @@ def correct(
     seed: int = 0,
     failing: Callable[[PolicyNetwork], int] | None = None,
     patience: int = RefineSettings.patience,
-    anchor: PolicyNetwork | None = None,
 ) -> dict[str, Any]:
     """Update ``network`` (starting at pi_old) in place; returns the final objective values,
     ``epochs`` (passes run) and, with ``failing``, ``best_epoch`` and ``failing`` (per pass).
@@ -114,7 +113,7 @@ def correct(
     reference_log_prob = torch.as_tensor(data.log_prob, dtype=torch.float32)
     kept = torch.as_tensor(retention_states, dtype=torch.float32)
     with torch.no_grad():
-        kept_reference = network(kept) if anchor is None else anchor(kept)
+        kept_reference = network(kept)
     optimiser = torch.optim.Adam(network.parameters(), lr=learning_rate)
     n, m = states.shape[0], kept.shape[0]
     objective = kl = torch.tensor(0.0)
