@@ -61,3 +61,11 @@ def example_specs(env: str) -> list:
 
 def example_policy_path(env: str) -> Path:
     return ROOT / "example_project" / "policies" / f"{env}.zip"
+
+
+def parse_seeds(text: str) -> list[int]:
+    """``"0-5"`` -> [0, 1, ..., 5] (both ends included); ``"0,3,7"`` -> [0, 3, 7]."""
+    if "-" in text:
+        low, high = text.split("-")
+        return list(range(int(low), int(high) + 1))
+    return [int(s) for s in text.split(",")]

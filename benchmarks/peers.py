@@ -50,7 +50,7 @@ from importlib import metadata
 from pathlib import Path
 
 import numpy as np
-from examples import result_path, save_json
+from examples import parse_seeds, result_path, save_json
 from failure_modes import problem as planted_problem
 from first_failure import analytic_problem, cartpole_problem
 from high_dim_search import synthetic_problem
@@ -267,13 +267,6 @@ def run_one(tool: str, p: dict, seed: int, budget: int) -> dict:
             str(b): balls_found(counter, p["modes"], b) for b in (50, 100, 200) if b <= budget
         }
     return out
-
-
-def parse_seeds(text: str) -> list[int]:
-    if "-" in text:
-        a, b = text.split("-")
-        return list(range(int(a), int(b) + 1))
-    return [int(s) for s in text.split(",")]
 
 
 def version(dist: str | None) -> str:

@@ -23,7 +23,7 @@ import statistics
 import time
 from datetime import date
 
-from examples import example_policy_path, result_path
+from examples import example_policy_path, parse_seeds, result_path
 from refinement import load_spec, uniform_failing
 
 from pytest_policysafety import find_counterexamples, load_policy
@@ -35,13 +35,6 @@ from pytest_policysafety.refine.algorithm import (
     refine_policy,
     replay_known,
 )
-
-
-def parse_seeds(text: str) -> list[int]:
-    if "-" in text:
-        low, high = text.split("-")
-        return list(range(int(low), int(high) + 1))
-    return [int(s) for s in text.split(",")]
 
 
 def parse_variant(text: str) -> dict:
