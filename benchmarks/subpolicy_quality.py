@@ -22,7 +22,6 @@ from examples import example_policy_path, result_path
 from refinement import load_spec, uniform_failing
 
 from pytest_policysafety import find_counterexamples, load_policy
-from pytest_policysafety.policies import MlpPolicy, sb3_actor_layers
 from pytest_policysafety.refine.algorithm import (
     RefineSettings,
     SpecFailures,
@@ -31,7 +30,12 @@ from pytest_policysafety.refine.algorithm import (
     nominal_states_and_reward,
 )
 from pytest_policysafety.refine.network import to_network
-from pytest_policysafety.refine.subpolicy import SUBPOLICY_ENVS, StartsBeforeSaddle, train_subpolicy
+from pytest_policysafety.refine.subpolicy import (
+    SUBPOLICY_ENVS,
+    StartsBeforeSaddle,
+    subpolicy_as_policy,
+    train_subpolicy,
+)
 
 
 def main() -> None:
@@ -61,12 +65,7 @@ def main() -> None:
             model = train_subpolicy(
                 envs, settings.subpolicy_steps, seed, init=to_network(old, envs[0].action_space)
             )
-        state = model.policy.state_dict()
-        layers = [
-            (state[f"{n}.weight"].numpy().copy(), state[f"{n}.bias"].numpy().copy())
-            for n in sb3_actor_layers(state)
-        ]
-        pi_c = MlpPolicy("pi_c", "sb3", layers, old.activation, old.log_std)
+        pi_c = subpolicy_as_policy(model)
         rows.append(
             {
                 "policy": "pi_c",

@@ -212,10 +212,10 @@ def train_subpolicy(envs: Sequence[StartsBeforeSaddle], steps: int, seed: int, *
     return model
 
 
-def deterministic_actor(model: Any, env: gym.Env) -> Any:
-    """pi_c's deterministic action for one observation, as SB3's ``predict(obs,
-    deterministic=True)`` gives it (the most probable action, or the mean clipped to the action
-    space), computed by a numpy copy of its actor: SB3's ``predict`` costs about a millisecond a call."""
+def subpolicy_as_policy(model: Any) -> Any:
+    """pi_c's actor as a numpy :class:`~..policies.MlpPolicy` (a copy of its weights), acting as
+    SB3's ``predict(obs, deterministic=True)`` does: SB3's ``predict`` costs about a millisecond
+    a call."""
     import torch
 
     from ..policies import MlpPolicy, sb3_actor_layers
@@ -227,7 +227,14 @@ def deterministic_actor(model: Any, env: gym.Env) -> Any:
     ]
     hidden = model.policy.mlp_extractor.policy_net
     activation = next((type(m).__name__ for m in hidden if not isinstance(m, torch.nn.Linear)), "Identity")
-    return MlpPolicy("pi_c", "sb3", layers, activation).bind(env.observation_space, env.action_space)
+    return MlpPolicy("pi_c", "sb3", layers, activation)
+
+
+def deterministic_actor(model: Any, env: gym.Env) -> Any:
+    """pi_c's deterministic action for one observation, as SB3's ``predict(obs,
+    deterministic=True)`` gives it (the most probable action, or the mean clipped to the action
+    space), computed by :func:`subpolicy_as_policy`'s numpy copy of its actor."""
+    return subpolicy_as_policy(model).bind(env.observation_space, env.action_space)
 
 
 def _copy_actor(network: Any, policy: Any) -> None:
