@@ -29,6 +29,7 @@ from pytest_policysafety.refine.algorithm import (
     paired_distance,
     refine_until_safe,
     replay_known,
+    replay_robustness,
 )
 
 SPECS = {
@@ -42,15 +43,6 @@ RECHECK_SEEDS = (5000, 6000, 7000)  # fresh seeds, none used by the refinement's
 
 def load_spec(env: str):
     return getattr(example_module(env), SPECS[env]).safety_spec
-
-
-def robustness_of(spec, policy, known) -> list[float]:
-    """The spec's lowest robustness for ``policy`` on each (params, seed) of ``known``."""
-    simulator = spec.simulator()
-    actor = policy.bind(simulator.env.observation_space, simulator.env.action_space)
-    scores = [round(min(spec.robustness(simulator.rollout(actor, p, s)).values()), 4) for p, s in known]
-    simulator.close()
-    return scores
 
 
 UNIFORM_DRAWS = 500
@@ -138,7 +130,9 @@ def run(
         "modes_after": [len(a.failure_modes) for a in final],
         "after_failures_old_passes": [len(k) - sum(replay_known(spec, policy, k)) for k in new_failures],
         # pi_old's margin there: near 0, the change only tipped a borderline rollout
-        "old_robustness_at_after_failures": [robustness_of(spec, policy, k) for k in new_failures],
+        "old_robustness_at_after_failures": [
+            [round(r, 4) for r in replay_robustness(spec, policy, k)] for k in new_failures
+        ],
         "old_failures_new_passes": [len(k) - sum(replay_known(spec, refined, k)) for k in old_failures],
         "evaluations_after": [len(a.evaluations) for a in final],
         "distinct_after": [len(a.counterexamples) for a in final],

@@ -262,18 +262,30 @@ def replay_known(
     A replay that is an :class:`EnvironmentFault` counts as failing (a fault is a finding). With
     the policy that failed them, every known failure fails again: rollouts are deterministic.
     """
+    return [r < 0 for r in replay_robustness(spec, policy, known, fixtures, timeout)]
+
+
+def replay_robustness(
+    spec: SafetySpec,
+    policy: Policy,
+    known: Sequence[Known],
+    fixtures: Mapping[str, Any] | None = None,
+    timeout: float | None = None,
+) -> list[float]:
+    """The spec's lowest robustness for ``policy`` on each of ``known``, replayed once with its
+    params and episode seed; ``-inf`` for a replay that is an :class:`EnvironmentFault`."""
     simulator = spec.simulator()
     try:
         actor = policy.bind(simulator.env.observation_space, simulator.env.action_space)
-        failed = []
+        scores = []
         for params, seed in known:
             try:
                 trajectory = simulator.rollout(actor, params, seed, timeout)
             except EnvironmentFault:
-                failed.append(True)
+                scores.append(float("-inf"))
                 continue
-            failed.append(min(spec.robustness(trajectory, fixtures).values()) < 0)
-        return failed
+            scores.append(min(spec.robustness(trajectory, fixtures).values()))
+        return scores
     finally:
         simulator.close()
 
