@@ -7,7 +7,7 @@ judged by a measure with less spread than a BO search's count: the number of ``-
 uniform draws of the spec's box (the world of the spec's seed) that pi_new fails, against
 pi_old's on the same draws, with the known failures replayed and the nominal reward.
 
-    python benchmarks/refine_replicates.py lunarlander --seeds 0-5 --variants default lr=3e-5
+    python benchmarks/refine_replicates.py lunarlander --seeds 0-5 --variants learning_rate=1e-3 default
 
 Each variant is ``name`` or ``field=value[,field=value]`` over :class:`RefineSettings` fields
 (``default``: the library's defaults). pi_old's first search (the spec's seed and budget) is

@@ -69,7 +69,7 @@ def run(
     retention: float = 1.0,
     first_searches: int = 1,
     learning_rate: float = RefineSettings.learning_rate,
-    clip: float = 0.2,
+    clip: float = RefineSettings.clip,
     refine_seed: int = 0,
 ) -> dict:
     spec = load_spec(env)
@@ -175,7 +175,9 @@ def main() -> None:
     parser.add_argument(
         "--lr", type=float, default=RefineSettings.learning_rate, help="the correction's learning rate"
     )
-    parser.add_argument("--clip", type=float, default=0.2, help="the correction's clip range (epsilon)")
+    parser.add_argument(
+        "--clip", type=float, default=RefineSettings.clip, help="the correction's clip range (epsilon)"
+    )
     parser.add_argument(
         "--seed",
         type=int,
@@ -210,7 +212,7 @@ def main() -> None:
         + (f" --retention {args.retention:g}" if args.retention != 1.0 else "")
         + (f" --first-searches {args.first_searches}" if args.first_searches != 1 else "")
         + (f" --lr {args.lr:g}" if args.lr != RefineSettings.learning_rate else "")
-        + (f" --clip {args.clip:g}" if args.clip != 0.2 else "")
+        + (f" --clip {args.clip:g}" if args.clip != RefineSettings.clip else "")
         + (f" --seed {args.seed}" if args.seed else ""),
         "recheck_seeds": RECHECK_SEEDS,
         "results": rows,
