@@ -33,7 +33,8 @@ as budget + 1. Wall time is the run's, rollouts included.
     python benchmarks/peers.py --problems cartpole --seeds 0-19 --out cartpole
 
 Writes ``benchmarks/results/peers/<out>.json`` (every run) and prints a Markdown table. Peers are
-benchmark-only dependencies: ``pip install -r benchmarks/requirements-peers.txt``.
+benchmark-only dependencies: ``pip install -r benchmarks/requirements-peers.txt``, then
+``-r benchmarks/requirements-peers-verifai.txt`` (two steps: their attrs pins conflict).
 """
 
 from __future__ import annotations
