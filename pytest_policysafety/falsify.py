@@ -17,7 +17,7 @@ from .known import KnownCounterexamples, replay_stored, result_from_replays
 from .modes import group_into_modes, represent_by
 from .policies import Policy
 from .result import Counterexample, SpecResult
-from .search import SEARCH_NAMES
+from .search import DEFAULT_BATCH, SEARCH_NAMES
 from .search.bo import BayesianSearch, RandomSearch
 from .search.hypothesis_search import HypothesisSearch
 from .search.regions import FailureRegions
@@ -78,7 +78,7 @@ def find_counterexamples(
     progress: Callable[[int, int, float], None] | None = None,
     workers: int = 1,
     executor: Executor | None = None,
-    batch: int = 4,
+    batch: int = DEFAULT_BATCH,
     certify: float | None = None,
     confidence: float = 0.95,
     rollout_timeout: float | None = None,
@@ -148,6 +148,7 @@ def find_counterexamples(
                 simulator.horizon,
                 spec.distinct_radius,
                 episode_seed=episode_seed,
+                batch=batch,
             )
 
         result = new_result()

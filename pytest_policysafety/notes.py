@@ -11,6 +11,7 @@ from typing import TYPE_CHECKING, Any
 
 from .errors import EnvironmentFault
 from .result import Counterexample, SpecResult, format_params
+from .search import DEFAULT_BATCH
 from .store import provenance
 
 if TYPE_CHECKING:
@@ -159,8 +160,9 @@ def failure_notes(result: SpecResult, reproduce: str | None, explain: Explain | 
         )
         notes.append(f"Most severe counterexample ({where}):\n" + "\n".join(_describe(severe, explain)))
     first = result.first_failure_at
+    batch = f", batch {result.batch}" if result.search == "bo" and result.batch != DEFAULT_BATCH else ""
     notes.append(
-        f"{_failing(result)} ({result.search} search, seed {result.seed}){_in_modes(result)}"
+        f"{_failing(result)} ({result.search} search{batch}, seed {result.seed}){_in_modes(result)}"
         + (f"; first failure at rollout {first}" if first is not None else "")
     )
     notes.extend(_mode_note(result, i) for i in range(len(result.failure_modes)))

@@ -14,7 +14,7 @@ from typing import Any
 import pytest
 
 from .refine.settings import RECHECK_SEED_STRIDE, RefineSettings
-from .search import SEARCH_NAMES
+from .search import DEFAULT_BATCH, SEARCH_NAMES
 
 #: The refinement's defaults, which the ``--refine-*`` options take.
 _REFINE = RefineSettings()
@@ -91,6 +91,10 @@ OPTIONS: tuple[Option, ...] = (
            "seed for every spec, overriding the specs' own", minimum=0, metavar="N"),
     Option("--safety-search", "safety_search", "search", "choice",
            f"falsifier: {', '.join(SEARCH_NAMES)}", default="bo", choices=SEARCH_NAMES),
+    Option("--safety-batch", "safety_batch", "batch", "int",
+           "points BO proposes at a time: 1 spends the fewest rollouts, more run side by side on "
+           "--safety-workers (the batch changes the points, the workers do not)",
+           default=DEFAULT_BATCH, minimum=1, metavar="N"),
     Option("--safety-report", "safety_report", "report", "report",
            "write a JSON report of every spec to this path", metavar="PATH"),
     Option("--safety-store", "safety_store", "store", "store",
@@ -191,6 +195,8 @@ class Options:
     seed: int | None
     search: str
     report: str | None
+    #: Points BO proposes at a time.
+    batch: int = DEFAULT_BATCH
     #: The refine settings when ``--refine`` is on, else None.
     refine: RefineOptions | None = None
     #: Counterexample store directory; None when off (``--safety-store none``).

@@ -15,7 +15,7 @@ from .result import SpecResult
 def write_report(
     path: Path, options: Any, records: Iterable[dict[str, Any]], refinement: dict[str, Any] | None = None
 ) -> None:
-    """Write ``{"policy", "seed", "search", "specs": [...]}`` to ``path`` atomically, with a
+    """Write ``{"policy", "seed", "search", "batch", "specs": [...]}`` to ``path`` atomically, with a
     ``refinement`` section under ``--refine``. ``policy`` is the ``--policy`` path, or
     ``{"fixture": "<file>::safety_policy"}`` when every spec ran that fixture override's policy
     (each spec's ``policy`` says which it ran: null for ``--policy``).
@@ -34,6 +34,7 @@ def write_report(
         "policy": policy,
         "seed": options.seed,
         "search": options.search,
+        "batch": options.batch if options.search == "bo" else None,
         "specs": sorted(records, key=lambda r: r["nodeid"]),
     }
     if refinement is not None:

@@ -6,6 +6,7 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 from .errors import EnvironmentFault
+from .search import DEFAULT_BATCH
 from .space import Params
 from .trajectory import Trajectory
 
@@ -131,6 +132,8 @@ class SpecResult:
     shrunk: Counterexample | None = None
     shrink_tries: int = 0
     episode_seed: int | None = None
+    #: Points BO proposed at a time (part of the search: another batch, other points).
+    batch: int = DEFAULT_BATCH
     #: Rollouts whose worker process died (each retried once): params, seed, error, retried.
     worker_faults: list[dict[str, Any]] = field(default_factory=list)
     #: True when Ctrl-C (or SIGTERM) stopped the run: what is here is what was found before it.
@@ -197,6 +200,7 @@ class SpecResult:
         return {
             "outcome": "passed" if self.passed else "failed",
             "search": self.search,
+            "batch": self.batch if self.search == "bo" else None,
             "seed": self.seed,
             "episode_seed": self.seed if self.episode_seed is None else self.episode_seed,
             "budget": self.budget,

@@ -22,6 +22,7 @@ from .policy_fixture import POLICY_FIXTURE, policy_origin, provenance
 from .progress import live_progress
 from .report import spec_record
 from .result import SpecResult
+from .search import DEFAULT_BATCH
 from .spec import SafetySpec
 from .store import CounterexampleStore
 
@@ -89,6 +90,7 @@ def run_spec_item(
                 budget=budget,
                 seed=seed,
                 search=options.search,
+                batch=options.batch,
                 fixtures=fixtures,
                 workers=options.workers,
                 executor=executor,
@@ -150,6 +152,8 @@ def reproduce_command(
     given = {"policy": policy_arg if origin is None else None, "seed": seed}
     if options.search != "bo":
         given["search"] = options.search
+    elif options.batch != DEFAULT_BATCH:
+        given["batch"] = options.batch
     if options.budget is not None:
         given["budget"] = options.budget
     if result.certificate is not None:

@@ -160,6 +160,37 @@ def test_options_override_budget_seed_and_search(specs, cartpole_policy_path, tm
     assert spec["evaluations"] == 12 and spec["seed"] == 5 and spec["search"] == "random"
 
 
+def test_the_batch_size_is_part_of_the_search_and_of_its_reproduce_command(
+    specs, cartpole_policy_path, tmp_path
+):
+    runs = {}
+    for batch in ("1", "1", "4"):
+        report_path = tmp_path / f"batch-{batch}.json"
+        result = specs.runpytest(
+            f"--policy={cartpole_policy_path}",
+            f"--safety-batch={batch}",
+            f"--safety-report={report_path}",
+            "--safety-store=none",
+            "-k",
+            "heavy",
+        )
+        result.assert_outcomes(failed=1)
+        report = json.loads(report_path.read_text())
+        spec = report["specs"][0]
+        assert report["batch"] == spec["batch"] == int(batch)
+        runs.setdefault(batch, []).append([e["params"] for e in spec["history"]])
+        if batch == "1":  # the non-default batch is named in the failure and in its Reproduce line
+            result.stdout.fnmatch_lines(["* failing rollouts of 30 (bo search, batch 1, seed 0)*"])
+            result.stdout.fnmatch_lines(
+                ["*Reproduce: pytest *--safety-batch=1 'test_specs.py::test_heavy_pole'"]
+            )
+        else:
+            assert "--safety-batch" not in result.stdout.str()
+    assert runs["1"][0] == runs["1"][1]  # the same batch, the same points
+    one, four = runs["1"][0], runs["4"][0]
+    assert one[:8] == four[:8] and one[8:] != four[8:]  # the same initial design, then other points
+
+
 def test_ini_keys_mirror_the_options(specs, cartpole_policy_path, tmp_path):
     specs.makeini(f"""
         [pytest]

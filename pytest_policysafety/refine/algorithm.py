@@ -446,6 +446,7 @@ def refine_until_safe(
                     refined.policy,
                     budget=run.budget,
                     search=run.result.search,
+                    batch=run.result.batch,
                     seed=run.seed + RECHECK_SEED_STRIDE * iteration + check,
                     fixtures=run.fixtures,
                     episode_seed=run.seed,

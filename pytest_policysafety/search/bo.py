@@ -45,6 +45,7 @@ from collections.abc import Callable
 import numpy as np
 from scipy.stats import qmc
 
+from . import DEFAULT_BATCH
 from .acquisition import expected_improvement
 from .gp import PredicateGP
 from .regions import REMOVAL_MARGIN, FailureRegions, FoundModes
@@ -193,7 +194,7 @@ class BayesianSearch:
         self,
         candidates: int = CANDIDATES,
         refit_every: int = 10,
-        batch: int = 4,
+        batch: int = DEFAULT_BATCH,
         *,
         design: int = DESIGN_POINTS,
         corners: int = DESIGN_CORNERS,
