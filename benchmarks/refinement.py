@@ -17,6 +17,7 @@ import argparse
 import json
 from datetime import date
 
+import numpy as np
 from examples import example_module, example_policy_path, result_path
 
 from pytest_policysafety import find_counterexamples, load_policy
@@ -24,7 +25,6 @@ from pytest_policysafety.refine.algorithm import (
     RefineSettings,
     SpecRun,
     _known_of,
-    failing_draws,
     nominal_states_and_reward,
     paired_distance,
     refine_until_safe,
@@ -51,7 +51,12 @@ UNIFORM_DRAWS = 500
 def uniform_failing(spec, policy, draws: int = UNIFORM_DRAWS, seed: int = 0) -> int:
     """How many of ``draws`` uniform parameter draws from the spec's box ``policy`` fails (the
     world of the spec's seed): the share of the box it fails, which a BO search's count is not."""
-    return failing_draws(spec, policy, draws, seed, spec.seed)
+    rng = np.random.default_rng([seed, 0x0F])
+    known = [
+        (spec.space.to_params(spec.space.from_unit(rng.random(spec.space.dim))), spec.seed)
+        for _ in range(draws)
+    ]
+    return sum(replay_known(spec, policy, known))
 
 
 def run(
@@ -66,7 +71,6 @@ def run(
     learning_rate: float = RefineSettings.learning_rate,
     clip: float = RefineSettings.clip,
     refine_seed: int = 0,
-    candidates: int = 1,
 ) -> dict:
     spec = load_spec(env)
     policy = load_policy(example_policy_path(env))
@@ -84,7 +88,6 @@ def run(
         learning_rate=learning_rate,
         clip=clip,
         seed=refine_seed,
-        candidates=candidates,
     )
     outcome = refine_until_safe(
         policy, [SpecRun(env, spec, before, None, spec.budget, spec.seed)], settings, iterations
@@ -110,8 +113,6 @@ def run(
         "learning_rate": learning_rate,
         "clip": clip,
         "refine_seed": refine_seed,
-        "candidates": candidates,
-        "candidates_per_iteration": [r.get("candidates") for r in outcome.iterations],
         "budget": spec.budget,
         "iterations_run": len(outcome.iterations),
         "best_iteration": outcome.best_iteration,
@@ -183,12 +184,6 @@ def main() -> None:
         default=0,
         help="the refinement's seed: pi_c's PPO and the correction (pytest --refine uses 0)",
     )
-    parser.add_argument(
-        "--candidates",
-        type=int,
-        default=1,
-        help="pi_new candidates per round (RefineSettings.candidates), the best kept by uniform draws",
-    )
     parser.add_argument("--out", default="summary.json", help="file name in benchmarks/results/refinement/")
     args = parser.parse_args()
     rows = []
@@ -207,7 +202,6 @@ def main() -> None:
                     args.lr,
                     args.clip,
                     args.seed,
-                    args.candidates,
                 )
             )
             print(json.dumps(rows[-1]), flush=True)
@@ -219,8 +213,7 @@ def main() -> None:
         + (f" --first-searches {args.first_searches}" if args.first_searches != 1 else "")
         + (f" --lr {args.lr:g}" if args.lr != RefineSettings.learning_rate else "")
         + (f" --clip {args.clip:g}" if args.clip != RefineSettings.clip else "")
-        + (f" --seed {args.seed}" if args.seed else "")
-        + (f" --candidates {args.candidates}" if args.candidates != 1 else ""),
+        + (f" --seed {args.seed}" if args.seed else ""),
         "recheck_seeds": RECHECK_SEEDS,
         "results": rows,
     }

@@ -23,7 +23,7 @@ from ..spec import SafetySpec
 from .correction import CorrectionData, correct, reference_samples
 from .distance import variation_distance
 from .network import PolicyNetwork, export, to_network
-from .settings import CANDIDATE_SEED_STRIDE, RECHECK_SEED_STRIDE, RefineSettings
+from .settings import RECHECK_SEED_STRIDE, RefineSettings
 from .subpolicy import SUBPOLICY_ENVS, Start, StartsBeforeSaddle, deterministic_actor, train_subpolicy
 
 
@@ -360,96 +360,6 @@ def _unchanged_reason(refined: Refinement, settings: RefineSettings) -> str:
     )
 
 
-def failing_draws(
-    spec: SafetySpec,
-    policy: Policy,
-    draws: int,
-    seed: int,
-    episode_seed: int,
-    fixtures: Mapping[str, Any] | None = None,
-    timeout: float | None = None,
-) -> int:
-    """How many of ``draws`` uniform draws of the spec's box ``policy`` fails, each episode reset
-    with ``episode_seed`` (the world the search ran in); the draws are a function of ``seed``."""
-    rng = np.random.default_rng([seed, 0x0F])
-    cases = [
-        (spec.space.to_params(spec.space.from_unit(rng.random(spec.space.dim))), episode_seed)
-        for _ in range(draws)
-    ]
-    return sum(replay_known(spec, policy, cases, fixtures, timeout))
-
-
-def _best_candidate(
-    current: Policy,
-    groups: Sequence[SpecFailures],
-    runs: Sequence[SpecRun],
-    known: Mapping[str, Sequence[Known]],
-    settings: RefineSettings,
-    iteration: int,
-    steps: int,
-) -> tuple[Refinement, list[dict[str, Any]]]:
-    """A round's pi_new and a record of every candidate tried (its seed, cost and, with more than
-    one candidate, ``selection_failing``).
-
-    Candidate ``c`` refines ``current`` from seed ``settings.seed + iteration + c *
-    CANDIDATE_SEED_STRIDE``. With ``settings.candidates`` above 1 each candidate that changed
-    the policy is scored by its failing known failures plus its failing draws of
-    :func:`failing_draws` (``settings.selection_draws`` per spec, the same draws for every
-    candidate of the round and none of the fresh searches' points); the lowest score wins (the
-    earliest on a tie), and a score of 0 ends the trying. A candidate that corrected nothing is
-    no candidate; when none did, the first is returned (its policy is ``current``).
-    """
-    tried: list[dict[str, Any]] = []
-    scored: list[tuple[int, int, Refinement]] = []
-    first: Refinement | None = None
-    for c in range(settings.candidates):
-        seed = settings.seed + iteration + CANDIDATE_SEED_STRIDE * c
-        refined = refine_policy(
-            current, groups, dataclasses.replace(settings, seed=seed, subpolicy_steps=steps)
-        )
-        first = first or refined
-        entry: dict[str, Any] = {
-            "seed": seed,
-            "corrected_trajectories": refined.corrected_trajectories,
-            "subpolicy_s": refined.subpolicy_s,
-            "correction_s": refined.correction_s,
-            "wall_s": refined.wall_s,
-        }
-        tried.append(entry)
-        if not refined.corrected_trajectories:
-            continue
-        if settings.candidates == 1:
-            return refined, tried
-        selecting = time.perf_counter()
-        score = 0
-        for run in runs:
-            score += sum(
-                replay_known(
-                    run.spec, refined.policy, known[run.nodeid], run.fixtures, settings.rollout_timeout
-                )
-            )
-            score += failing_draws(
-                run.spec,
-                refined.policy,
-                settings.selection_draws,
-                seed=settings.seed + RECHECK_SEED_STRIDE * iteration,
-                episode_seed=run.seed,
-                fixtures=run.fixtures,
-                timeout=settings.rollout_timeout,
-            )
-        entry["selection_failing"] = score
-        entry["wall_s"] += time.perf_counter() - selecting
-        scored.append((score, c, refined))
-        if score == 0:
-            break
-    if not scored:
-        assert first is not None
-        return first, tried
-    _, chosen, refined = min(scored, key=lambda t: (t[0], t[1]))
-    tried[chosen]["chosen"] = True
-    return refined, tried
-
-
 #: After rounds that corrected nothing, pi_c's steps double up to this many times the setting's.
 MAX_STEP_GROWTH = 8
 
@@ -499,7 +409,11 @@ def refine_until_safe(
         groups = [
             SpecFailures(run.spec, failures[run.nodeid], run.fixtures) for run in runs if failures[run.nodeid]
         ]
-        refined, tried = _best_candidate(current, groups, runs, known, settings, iteration, steps)
+        refined = refine_policy(
+            current,
+            groups,
+            dataclasses.replace(settings, seed=settings.seed + iteration, subpolicy_steps=steps),
+        )
         record: dict[str, Any] = {
             "iteration": iteration,
             "subpolicy_steps": refined.subpolicy_steps,
@@ -508,12 +422,10 @@ def refine_until_safe(
             "correction_epochs": int(refined.stats.get("epochs", 0)),
             "correction_kept_epoch": refined.stats.get("best_epoch"),
             "correction_failing": refined.stats.get("failing"),
-            "subpolicy_s": sum(c["subpolicy_s"] for c in tried),
-            "correction_s": sum(c["correction_s"] for c in tried),
-            "wall_s": sum(c["wall_s"] for c in tried),
+            "subpolicy_s": refined.subpolicy_s,
+            "correction_s": refined.correction_s,
+            "wall_s": refined.wall_s,
         }
-        if settings.candidates > 1:
-            record["candidates"] = tried
         if not refined.corrected_trajectories:  # pi_new is pi_old: nothing to re-check
             reasons.append(_unchanged_reason(refined, settings))
             record.update(passed=False, unchanged=reasons[-1])
@@ -567,7 +479,7 @@ def refine_until_safe(
             specs=after,
             recheck_s=time.perf_counter() - checking,
         )
-        record["wall_s"] += record["recheck_s"]
+        record["wall_s"] = refined.wall_s + record["recheck_s"]
         records.append(record)
         if best is None or (not passed, failing, -mean_reward) < (not best[0], best[1], -best[2]):
             best = (passed, failing, mean_reward, iteration, refined.policy, after)

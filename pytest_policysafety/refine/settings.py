@@ -7,8 +7,6 @@ from dataclasses import dataclass
 #: A round's fresh searches use seeds run seed + this x iteration + 0, 1, ..., checks - 1, so
 #: ``checks`` may be at most this many without two rounds sharing a seed.
 RECHECK_SEED_STRIDE = 1000
-#: A round's candidate ``c`` trains pi_c from seed ``seed + iteration + this x c``.
-CANDIDATE_SEED_STRIDE = 1000
 
 
 @dataclass(frozen=True)
@@ -28,10 +26,6 @@ class RefineSettings:
     starts_per_failure: corrected rollouts per failure, from evenly spaced pre-saddle states.
     paired_rollouts, nominal_rollouts: rollouts for the variation distance and the reward.
     checks: fresh BO searches per spec that a round's pi_new must pass, each with its own seed.
-    candidates: pi_new candidates per round, each from its own pi_c seed; with more than one,
-        the round keeps the candidate that fails fewest of its known failures and of
-        ``selection_draws`` uniform draws of each spec's box (drawn apart from the fresh
-        searches), and stops trying once one fails none.
     workers: processes for the re-checks' rollouts (results do not depend on it).
     rollout_timeout: seconds one re-check rollout may take (None: no limit); a slower one is a
         fault of that re-check, as in any search.
@@ -53,7 +47,5 @@ class RefineSettings:
     nominal_rollouts: int = 10
     seed: int = 0
     checks: int = 2
-    candidates: int = 1
-    selection_draws: int = 200
     workers: int = 1
     rollout_timeout: float | None = None
