@@ -65,9 +65,6 @@ def reference_samples(
         mean = subpolicy.mean
         std = torch.exp(old.log_std).expand_as(mean)
         reference = torch.distributions.Independent(torch.distributions.Normal(mean, std), 1)
-    if samples == 0:  # pi_c's own action: its mean (continuous) or its most likely action
-        action = reference.mean if not old.discrete else subpolicy.probs.argmax(-1)
-        return [(action, reference.log_prob(action))]
     draws = []
     for _ in range(samples):
         action = reference.sample()
