@@ -148,7 +148,7 @@ def find_counterexamples(
                 simulator.horizon,
                 spec.distinct_radius,
                 episode_seed=episode_seed,
-                batch=batch,
+                batch=batch if search == "bo" else None,
             )
 
         result = new_result()
@@ -160,6 +160,7 @@ def find_counterexamples(
                 if known.findings:  # the spec fails on what is known: no search
                     replays = new_result()  # built whole, then kept: Ctrl-C while building loses nothing
                     result_from_replays(known, spec, replays, fixtures)
+                    replays.batch = None  # no search ran
                     result = replays
                     result.phase = "done"
             if not result.stored:

@@ -160,7 +160,7 @@ def failure_notes(result: SpecResult, reproduce: str | None, explain: Explain | 
         )
         notes.append(f"Most severe counterexample ({where}):\n" + "\n".join(_describe(severe, explain)))
     first = result.first_failure_at
-    batch = f", batch {result.batch}" if result.search == "bo" and result.batch != DEFAULT_BATCH else ""
+    batch = f", batch {result.batch}" if result.batch not in (None, DEFAULT_BATCH) else ""
     notes.append(
         f"{_failing(result)} ({result.search} search{batch}, seed {result.seed}){_in_modes(result)}"
         + (f"; first failure at rollout {first}" if first is not None else "")

@@ -14,7 +14,7 @@ from typing import Any
 import pytest
 
 from .refine.settings import RECHECK_SEED_STRIDE, RefineSettings
-from .search import DEFAULT_BATCH, SEARCH_NAMES
+from .search import DEFAULT_BATCH, MAX_BATCH, SEARCH_NAMES
 
 #: The refinement's defaults, which the ``--refine-*`` options take.
 _REFINE = RefineSettings()
@@ -92,9 +92,10 @@ OPTIONS: tuple[Option, ...] = (
     Option("--safety-search", "safety_search", "search", "choice",
            f"falsifier: {', '.join(SEARCH_NAMES)}", default="bo", choices=SEARCH_NAMES),
     Option("--safety-batch", "safety_batch", "batch", "int",
-           "points BO proposes at a time: 1 spends the fewest rollouts, more run side by side on "
-           "--safety-workers (the batch changes the points, the workers do not)",
-           default=DEFAULT_BATCH, minimum=1, metavar="N"),
+           "points BO proposes at a time: 1 usually spends fewer rollouts, more run side by side on "
+           "--safety-workers (the batch changes BO's points, the workers do not; the random search "
+           "hands the workers its points in chunks of this size)",
+           default=DEFAULT_BATCH, minimum=1, maximum=MAX_BATCH, metavar="N"),
     Option("--safety-report", "safety_report", "report", "report",
            "write a JSON report of every spec to this path", metavar="PATH"),
     Option("--safety-store", "safety_store", "store", "store",
@@ -219,6 +220,11 @@ class Options:
     policy_max_members: int = 10_000
     policy_max_member_mb: float = 512.0
 
+    @property
+    def bo_batch(self) -> int | None:
+        """The batch of BO's search; None for the other searches, which the batch does not change."""
+        return self.batch if self.search == "bo" else None
+
     def policy_load_kwargs(self) -> dict[str, Any]:
         """The keyword arguments of ``load_policy`` these options ask for (besides the path)."""
         from .archives import MIB, ArchiveLimits
@@ -249,7 +255,7 @@ def _number(
     except ValueError:
         what = "a whole number" if kind is int else "a number"
         raise pytest.UsageError(f"{option} takes {what}, got {value!r}") from None
-    if not math.isfinite(number):
+    if isinstance(number, float) and not math.isfinite(number):
         raise pytest.UsageError(f"{option} takes a finite number, got {value!r}")
     if number < minimum:
         raise pytest.UsageError(f"{option} must be at least {minimum}, got {number}")

@@ -34,7 +34,7 @@ def write_report(
         "policy": policy,
         "seed": options.seed,
         "search": options.search,
-        "batch": options.batch if options.search == "bo" else None,
+        "batch": options.bo_batch,
         "specs": sorted(records, key=lambda r: r["nodeid"]),
     }
     if refinement is not None:

@@ -132,8 +132,9 @@ class SpecResult:
     shrunk: Counterexample | None = None
     shrink_tries: int = 0
     episode_seed: int | None = None
-    #: Points BO proposed at a time (part of the search: another batch, other points).
-    batch: int = DEFAULT_BATCH
+    #: Points BO proposed at a time (part of the search: another batch, other points); None when
+    #: no BO search ran (another search, or the store's replays failed and no search ran).
+    batch: int | None = DEFAULT_BATCH
     #: Rollouts whose worker process died (each retried once): params, seed, error, retried.
     worker_faults: list[dict[str, Any]] = field(default_factory=list)
     #: True when Ctrl-C (or SIGTERM) stopped the run: what is here is what was found before it.
@@ -200,7 +201,7 @@ class SpecResult:
         return {
             "outcome": "passed" if self.passed else "failed",
             "search": self.search,
-            "batch": self.batch if self.search == "bo" else None,
+            "batch": self.batch,
             "seed": self.seed,
             "episode_seed": self.seed if self.episode_seed is None else self.episode_seed,
             "budget": self.budget,

@@ -152,8 +152,8 @@ def reproduce_command(
     given = {"policy": policy_arg if origin is None else None, "seed": seed}
     if options.search != "bo":
         given["search"] = options.search
-    elif options.batch != DEFAULT_BATCH:
-        given["batch"] = options.batch
+    if options.bo_batch not in (None, DEFAULT_BATCH):
+        given["batch"] = options.bo_batch
     if options.budget is not None:
         given["budget"] = options.budget
     if result.certificate is not None:

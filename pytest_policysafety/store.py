@@ -41,6 +41,7 @@ from typing import TYPE_CHECKING, Any
 from .errors import SpecError
 from .files import write_atomic
 from .result import Counterexample, SpecResult
+from .search import DEFAULT_BATCH
 from .spec import SafetySpec
 
 if TYPE_CHECKING:
@@ -101,7 +102,9 @@ def provenance(entry: Mapping[str, Any]) -> str:
     return (
         f"first seen {entry.get('first_seen')}, "
         + (f"last seen {entry['last_seen']}, " if "last_seen" in entry else "")
-        + f"found by {found.get('search')} search with seed {found.get('seed')} on policy {source}"
+        + f"found by {found.get('search')} search"
+        + (f" (batch {found['batch']})" if "batch" in found else "")
+        + f" with seed {found.get('seed')} on policy {source}"
     )
 
 
@@ -252,7 +255,8 @@ def _entry(
         "saddle_step": c.saddle_step,
         "kind": kind,
         "mode": c.region,
-        "found_by": {"search": result.search, "seed": result.seed},
+        "found_by": {"search": result.search, "seed": result.seed}
+        | ({"batch": result.batch} if result.batch not in (None, DEFAULT_BATCH) else {}),
         "policy": policy,
         "bounds": _bounds(spec),
         "first_seen": now,

@@ -164,11 +164,12 @@ def test_the_batch_size_is_part_of_the_search_and_of_its_reproduce_command(
     specs, cartpole_policy_path, tmp_path
 ):
     runs = {}
-    for batch in ("1", "1", "4"):
-        report_path = tmp_path / f"batch-{batch}.json"
+    # the flag, its ini key, and neither (the default, 4)
+    for name, args in [("1", ["--safety-batch=1"]), ("1", ["-o", "safety_batch=1"]), ("4", [])]:
+        report_path = tmp_path / f"batch-{name}.json"
         result = specs.runpytest(
             f"--policy={cartpole_policy_path}",
-            f"--safety-batch={batch}",
+            *args,
             f"--safety-report={report_path}",
             "--safety-store=none",
             "-k",
@@ -177,15 +178,15 @@ def test_the_batch_size_is_part_of_the_search_and_of_its_reproduce_command(
         result.assert_outcomes(failed=1)
         report = json.loads(report_path.read_text())
         spec = report["specs"][0]
-        assert report["batch"] == spec["batch"] == int(batch)
-        runs.setdefault(batch, []).append([e["params"] for e in spec["history"]])
-        if batch == "1":  # the non-default batch is named in the failure and in its Reproduce line
+        assert report["batch"] == spec["batch"] == int(name)
+        runs.setdefault(name, []).append([e["params"] for e in spec["history"]])
+        if name == "1":  # the non-default batch is named in the failure and in its Reproduce line
             result.stdout.fnmatch_lines(["* failing rollouts of 30 (bo search, batch 1, seed 0)*"])
             result.stdout.fnmatch_lines(
                 ["*Reproduce: pytest *--safety-batch=1 'test_specs.py::test_heavy_pole'"]
             )
         else:
-            assert "--safety-batch" not in result.stdout.str()
+            assert ", batch " not in result.stdout.str() and "--safety-batch" not in result.stdout.str()
     assert runs["1"][0] == runs["1"][1]  # the same batch, the same points
     one, four = runs["1"][0], runs["4"][0]
     assert one[:8] == four[:8] and one[8:] != four[8:]  # the same initial design, then other points
@@ -211,7 +212,9 @@ def test_without_a_policy_the_session_stops_with_a_usage_error_naming_the_option
     result.stderr.fnmatch_lines(["ERROR: no policy to test (no --policy, *): 2 safety specs need one*"])
 
 
-@pytest.mark.parametrize("option", ["--safety-budget=0", "--safety-budget=many", "--safety-seed=-1"])
+@pytest.mark.parametrize(
+    "option", ["--safety-budget=0", "--safety-budget=many", "--safety-seed=-1", "--safety-batch=" + "9" * 400]
+)
 def test_bad_option_values_stop_the_session_with_a_usage_error(specs, option):
     result = specs.runpytest(option)
     assert result.ret == pytest.ExitCode.USAGE_ERROR

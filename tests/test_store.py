@@ -156,6 +156,7 @@ def test_entries_survive_editing_the_body_and_out_of_bounds_ones_are_reported_no
     result.assert_outcomes(failed=1)
     result.stdout.fnmatch_lines(["*violated by a KNOWN counterexample from the store*no search was run"])
     assert record["evaluations"] == len(entries) and record["store"]["still_failing"] == len(entries)
+    assert record["batch"] is None  # no search ran, so no batch chose these points
     assert path.read_bytes() == found  # a replay that adds nothing writes nothing, no timestamps
 
     # narrower bounds: the entries outside them are named in the failure, and stay in the file

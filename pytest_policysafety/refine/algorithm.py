@@ -18,6 +18,7 @@ from ..falsify import find_counterexamples
 from ..policies import MlpPolicy, Policy
 from ..result import Counterexample, SpecResult
 from ..rollout import Simulator
+from ..search import DEFAULT_BATCH
 from ..space import Params
 from ..spec import SafetySpec
 from .correction import CorrectionData, correct, reference_samples
@@ -310,7 +311,8 @@ def _merge_known(known: list[Known], more: Sequence[Known]) -> None:
 @dataclass(frozen=True)
 class SpecRun:
     """A spec's first run against pi_old: its result, fixtures, budget and seed; ``stored``:
-    the counterexample store's entries for it (params, episode seed) that fit its bounds."""
+    the counterexample store's entries for it (params, episode seed) that fit its bounds;
+    ``batch``: BO's batch, which the re-check searches use too."""
 
     nodeid: str
     spec: SafetySpec
@@ -319,6 +321,7 @@ class SpecRun:
     budget: int
     seed: int
     stored: Sequence[Known] = ()
+    batch: int = DEFAULT_BATCH
 
 
 @dataclass
@@ -345,6 +348,7 @@ class Outcome:
 def _search_figures(result: SpecResult) -> dict[str, Any]:
     return {
         "seed": result.seed,
+        "batch": result.batch,
         "evaluations": len(result.evaluations),
         "failing_evaluations": len(result.failures),
         "failure_modes": len(result.failure_modes),
@@ -446,7 +450,7 @@ def refine_until_safe(
                     refined.policy,
                     budget=run.budget,
                     search=run.result.search,
-                    batch=run.result.batch,
+                    batch=run.batch,
                     seed=run.seed + RECHECK_SEED_STRIDE * iteration + check,
                     fixtures=run.fixtures,
                     episode_seed=run.seed,

@@ -50,7 +50,14 @@ def refine_session(session: pytest.Session, options: Options) -> dict[str, Any] 
             stored = stored_known(options.store, item.nodeid, run.spec)
             runs.append(
                 SpecRun(
-                    item.nodeid, run.spec, item.stash[RESULT_KEY], run.fixtures, run.budget, run.seed, stored
+                    item.nodeid,
+                    run.spec,
+                    item.stash[RESULT_KEY],
+                    run.fixtures,
+                    run.budget,
+                    run.seed,
+                    stored,
+                    options.batch,
                 )
             )
     if not runs or options.policy is None:

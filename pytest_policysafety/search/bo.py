@@ -45,7 +45,7 @@ from collections.abc import Callable
 import numpy as np
 from scipy.stats import qmc
 
-from . import DEFAULT_BATCH
+from . import DEFAULT_BATCH, MAX_BATCH
 from .acquisition import expected_improvement
 from .gp import PredicateGP
 from .regions import REMOVAL_MARGIN, FailureRegions, FoundModes
@@ -61,6 +61,7 @@ DESIGN_POINTS = 8
 DESIGN_CORNERS = 4
 #: Candidates scored per batch.
 CANDIDATES = 1024
+assert CANDIDATES >= MAX_BATCH  # a batch is picked among them
 #: Before the first failure, the search has stalled when the last ``max(STALL_ROLLOUTS, d)``
 #: rollouts since the region's last restart did not lower the best value by ``STALL_DROP`` of it.
 STALL_ROLLOUTS = 40
