@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import contextlib
-import copy
 import dataclasses
 import random
 import time
@@ -129,54 +128,6 @@ def _corrected_data(
     return CorrectionData(np.concatenate(states), np.concatenate(actions), np.concatenate(log_probs)), kept
 
 
-def _own_failing_states(
-    correctable: Mapping[int, tuple[SafetySpec, Mapping[str, Any] | None, list[Known]]],
-    policy: Policy,
-    window: int,
-    timeout: float | None,
-) -> list[np.ndarray]:
-    """What ``policy`` sees (n, obs_dim) in each corrected failure it still fails, replayed from
-    reset: from ``window`` steps before its own saddle step to the episode's end."""
-    out = []
-    for spec, fixtures, known in correctable.values():
-        simulator = spec.simulator()
-        try:
-            actor = policy.bind(simulator.env.observation_space, simulator.env.action_space)
-            for params, seed in known:
-                seen: list[np.ndarray] = []
-
-                def recording(obs: Any, actor: Any = actor, seen: list[np.ndarray] = seen) -> Any:
-                    seen.append(np.asarray(obs, dtype=np.float32))
-                    return actor(obs)
-
-                try:
-                    trajectory = simulator.rollout(recording, params, seed, timeout)
-                except EnvironmentFault:
-                    continue
-                if min(spec.robustness(trajectory, fixtures).values()) >= 0:
-                    continue
-                saddle = spec.saddle_step(trajectory, fixtures) or 0
-                states = seen[max(0, saddle - window) :]
-                if states:
-                    out.append(np.stack(states))
-        finally:
-            simulator.close()
-    return out
-
-
-def _labelled(states: np.ndarray, model: Any, old: PolicyNetwork, samples: int) -> CorrectionData:
-    """``states`` (N, obs_dim) with actions of the ratio's reference at them (pi_c's)."""
-    batch = torch.as_tensor(states)
-    with torch.no_grad():
-        subpolicy = model.policy.get_distribution(batch).distribution
-        draws = reference_samples(subpolicy, old, samples)
-    return CorrectionData(
-        np.concatenate([states] * len(draws)),
-        np.concatenate([a.numpy() for a, _ in draws]),
-        np.concatenate([lp.numpy() for _, lp in draws]),
-    )
-
-
 def _nominal_params(spec: SafetySpec, simulator: Simulator) -> dict[str, Any]:
     """Parameters of a nominal rollout: the environment's own values for what the adapter sets
     at reset (so reset's own randomness stays), the spec's nominal values for the rest; a
@@ -260,43 +211,6 @@ def refine_policy(
             failing=still_failing if settings.early_stop else None,
             patience=settings.patience,
         )
-        left = still_failing(network) if settings.dagger else 0
-        dagger_counts: list[int] = []
-        for _ in range(settings.dagger):
-            if not left:
-                break
-            own = _own_failing_states(
-                correctable, export(network, policy), settings.window, settings.rollout_timeout
-            )
-            if not own:
-                break
-            extra = _labelled(np.concatenate(own), model, network, settings.samples)
-            data = CorrectionData(
-                np.concatenate([data.states, extra.states]),
-                np.concatenate([data.actions, extra.actions]),
-                np.concatenate([data.log_prob, extra.log_prob]),
-            )
-            kept_weights = copy.deepcopy(network.state_dict())
-            stats = correct(
-                network,
-                data,
-                retention_states,
-                clip=settings.clip,
-                learning_rate=settings.learning_rate,
-                epochs=settings.epochs,
-                retention=settings.retention,
-                seed=settings.seed,
-                failing=still_failing if settings.early_stop else None,
-                patience=settings.patience,
-            )
-            now = still_failing(network)
-            dagger_counts.append(now)
-            if now >= left:
-                network.load_state_dict(kept_weights)
-                break
-            left = now
-        if dagger_counts:
-            stats["dagger"] = dagger_counts
     wall_s = time.perf_counter() - started
     return Refinement(
         export(network, policy),

@@ -42,7 +42,6 @@ class RefineSettings:
     early_stop: bool = True
     patience: int = 5
     samples: int = 4
-    dagger: int = 0
     starts_per_failure: int = 3
     paired_rollouts: int = 20
     nominal_rollouts: int = 10
