@@ -199,7 +199,8 @@ class SpecResult:
 
     def to_json(self) -> dict[str, Any]:
         return {
-            "outcome": "passed" if self.passed else "failed",
+            # a run stopped before its budget without a finding has not passed: no verdict yet
+            "outcome": "failed" if not self.passed else "interrupted" if self.interrupted else "passed",
             "search": self.search,
             "batch": self.batch,
             "seed": self.seed,

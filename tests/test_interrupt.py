@@ -303,6 +303,7 @@ def test_hangs(trajectory):
     assert status == 2, out
     record = _record(report, "test_hangs")
     assert record["interrupted"] is True and record["evaluations"] >= 4
+    assert record["outcome"] == ("failed" if record["failing_evaluations"] else "interrupted")
 
 
 def test_sigterm_during_certification_keeps_the_search(pytester, cartpole_policy_path, tmp_path):
@@ -328,6 +329,8 @@ def test_certified(trajectory):
     assert "interrupted by SIGTERM during certification after 6 rollouts" in out
     record = _record(report, "test_certified")
     assert record["interrupted_phase"] == "certification" and record["evaluations"] == 6
+    # no failure, but no verdict either: the certification it asked for never finished
+    assert record["outcome"] == "interrupted" and record["failing_evaluations"] == 0
 
 
 def test_ctrl_c_during_store_replay_keeps_the_store_and_reports_the_replays(
