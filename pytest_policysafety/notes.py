@@ -11,7 +11,6 @@ from typing import TYPE_CHECKING, Any
 
 from .errors import EnvironmentFault
 from .result import Counterexample, SpecResult, format_params
-from .search import DEFAULT_BATCH
 from .store import provenance
 
 if TYPE_CHECKING:
@@ -160,7 +159,7 @@ def failure_notes(result: SpecResult, reproduce: str | None, explain: Explain | 
         )
         notes.append(f"Most severe counterexample ({where}):\n" + "\n".join(_describe(severe, explain)))
     first = result.first_failure_at
-    batch = f", batch {result.batch}" if result.batch not in (None, DEFAULT_BATCH) else ""
+    batch = f", batch {result.named_batch}" if result.named_batch is not None else ""
     notes.append(
         f"{_failing(result)} ({result.search} search{batch}, seed {result.seed}){_in_modes(result)}"
         + (f"; first failure at rollout {first}" if first is not None else "")

@@ -158,6 +158,11 @@ class SpecResult:
         return self.known is not None and self.known.findings
 
     @property
+    def named_batch(self) -> int | None:
+        """BO's batch when messages and the store must name it (not the default), else None."""
+        return None if self.batch in (None, DEFAULT_BATCH) else self.batch
+
+    @property
     def passed(self) -> bool:
         return (
             not self.failures and self.fault is None and (self.certificate is None or self.certificate.holds)

@@ -41,7 +41,6 @@ from typing import TYPE_CHECKING, Any
 from .errors import SpecError
 from .files import write_atomic
 from .result import Counterexample, SpecResult
-from .search import DEFAULT_BATCH
 from .spec import SafetySpec
 
 if TYPE_CHECKING:
@@ -256,7 +255,7 @@ def _entry(
         "kind": kind,
         "mode": c.region,
         "found_by": {"search": result.search, "seed": result.seed}
-        | ({"batch": result.batch} if result.batch not in (None, DEFAULT_BATCH) else {}),
+        | ({"batch": result.named_batch} if result.named_batch is not None else {}),
         "policy": policy,
         "bounds": _bounds(spec),
         "first_seen": now,

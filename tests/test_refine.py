@@ -436,10 +436,8 @@ def test_a_refinement_that_cannot_remove_the_failures_says_so_keeps_its_best_and
     after = section["specs"][0]["after"]
     assert section["iterations"][0]["corrected_trajectories"] > 0
     assert after["known_failures"] > 0 and not after["passed"] and not section["passed"]
-    assert [s["batch"] for s in after["fresh_searches"]] == [
-        2,
-        2,
-    ]  # the re-checks search as the first run did
+    # the re-checks search with the first run's batch
+    assert [s["batch"] for s in after["fresh_searches"]] == [2, 2]
 
 
 PUSH_SPEC = """
