@@ -28,7 +28,13 @@ from pytest_policysafety.refine.distance import trajectory_distance, variation_d
 from pytest_policysafety.refine.network import export, save, to_network
 from pytest_policysafety.refine.replay import ReplayMismatch, replay_to
 from pytest_policysafety.refine.session import stored_known
-from pytest_policysafety.refine.subpolicy import Start, StartsBeforeSaddle, deterministic_actor
+from pytest_policysafety.refine.subpolicy import (
+    SUBPOLICY_ENVS,
+    Start,
+    StartsBeforeSaddle,
+    deterministic_actor,
+    train_subpolicy,
+)
 from pytest_policysafety.rollout import Simulator
 from pytest_policysafety.store import spec_file
 
@@ -166,6 +172,27 @@ def test_sub_policy_episodes_carry_their_real_flags(failures):
     episode = env.episode()
     assert np.array_equal(episode.observations, record.observations)
     assert (episode.terminated, episode.truncated) == flags[-1] == (True, False)
+
+
+def test_the_critic_warm_up_holds_pi_c_s_actor_at_pi_old_while_its_value_function_learns(
+    failures, cartpole_policy
+):
+    starts = [Start(upright.safety_spec, c.trajectory, c.saddle_step) for c in failures]
+    envs = [StartsBeforeSaddle(starts, beta=1.0, window=5) for _ in range(SUBPOLICY_ENVS)]
+    init = to_network(cartpole_policy, envs[0].action_space)
+
+    def weights(model):
+        return {k: v.clone() for k, v in model.policy.state_dict().items()}
+
+    untrained = weights(train_subpolicy(envs, 0, 0, init=init))
+    warmed = weights(train_subpolicy(envs, 1024, 0, init=init, critic_warmup=1024))
+    moved = weights(train_subpolicy(envs, 1024, 0, init=init, critic_warmup=512))
+    actor = [k for k in untrained if k.startswith(("mlp_extractor.policy_net", "action_net"))]
+    critic = [k for k in untrained if k.startswith(("mlp_extractor.value_net", "value_net"))]
+    assert actor and critic
+    assert all(torch.equal(warmed[k], untrained[k]) for k in actor)  # pi_old's weights, held
+    assert not all(torch.equal(warmed[k], untrained[k]) for k in critic)
+    assert not all(torch.equal(moved[k], untrained[k]) for k in actor)  # after the warm-up it learns
 
 
 @safety_spec(

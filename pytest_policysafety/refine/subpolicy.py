@@ -176,12 +176,26 @@ SUBPOLICY_ENVS = 8
 SUBPOLICY_ROLLOUT = 512
 
 
-def train_subpolicy(envs: Sequence[StartsBeforeSaddle], steps: int, seed: int, *, init: Any = None) -> Any:
+def train_subpolicy(
+    envs: Sequence[StartsBeforeSaddle],
+    steps: int,
+    seed: int,
+    *,
+    init: Any = None,
+    rollout: int = SUBPOLICY_ROLLOUT,
+    critic_warmup: int = 0,
+    **ppo: Any,
+) -> Any:
     """Train pi_c with Stable-Baselines3 PPO on ``envs`` (copies of one
     :class:`StartsBeforeSaddle`, stepped together) for ``steps`` environment steps in all.
 
     ``init``: a ``PolicyNetwork`` of pi_old whose weights (hidden layers, head, log std) start
-    pi_c's actor, or None for a fresh network of the same default shape. Returns the SB3 model.
+    pi_c's actor, or None for a fresh network of the same default shape. ``rollout``: PPO steps
+    between updates, over all environments; ``ppo``: other arguments of SB3's ``PPO`` (its
+    defaults but ``batch_size=64, n_epochs=10`` otherwise). ``critic_warmup``: steps
+    (counted in ``steps``) during which only pi_c's value function learns, the actor held at
+    pi_old's weights, so the first actor updates follow advantages of a fitted critic rather
+    than of a fresh one. Returns the SB3 model.
     Deterministic for a given ``seed`` and number of environments.
     """
     import torch
@@ -201,15 +215,32 @@ def train_subpolicy(envs: Sequence[StartsBeforeSaddle], steps: int, seed: int, *
         seed=seed,
         device="cpu",
         verbose=0,
-        n_steps=max(1, SUBPOLICY_ROLLOUT // len(envs)),
-        batch_size=64,
-        n_epochs=10,
-        **kwargs,
+        n_steps=max(1, rollout // len(envs)),
+        **{"batch_size": 64, "n_epochs": 10, **kwargs, **ppo},
     )
     if init is not None:
         _copy_actor(init, model.policy)
-    model.learn(total_timesteps=steps)
+    warmup = min(critic_warmup, steps)
+    if warmup:
+        actor = _actor_parameters(model.policy)
+        for p in actor:
+            p.requires_grad_(False)
+        model.learn(total_timesteps=warmup)
+        for p in actor:
+            p.requires_grad_(True)
+    if steps > warmup:
+        model.learn(total_timesteps=steps - warmup, reset_num_timesteps=not warmup)
     return model
+
+
+def _actor_parameters(policy: Any) -> list[Any]:
+    """The parameters of an SB3 actor-critic policy that set its action distribution."""
+    import torch
+
+    params = [*policy.mlp_extractor.policy_net.parameters(), *policy.action_net.parameters()]
+    if isinstance(getattr(policy, "log_std", None), torch.nn.Parameter):
+        params.append(policy.log_std)
+    return params
 
 
 def subpolicy_as_policy(model: Any) -> Any:

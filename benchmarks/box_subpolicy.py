@@ -1,0 +1,160 @@
+"""Is the spec satisfiable near pi_old? pi_c trained over the whole box, judged on its own.
+
+Refinement trains pi_c only from the states before each failure's saddle step. This benchmark
+asks what a pi_c can reach when it is trained on the spec's whole box: PPO from pi_old's actor
+weights (as ``--refine`` starts pi_c), reward ``R + beta * phi``, on episodes that start half at
+step 0 of uniform draws of the box (the world of the spec's seed) and half in the windows before
+pi_old's failures (the first search's). The trained pi_c itself is then judged as
+``refine_replicates.py`` judges pi_new: the failing share of ``--draws`` other uniform draws,
+pi_old's known failures replayed, and the nominal reward.
+
+    python benchmarks/box_subpolicy.py bipedalwalker --steps 200000 400000 --out bipedalwalker.json
+
+Several ``--steps`` checkpoints of one training run are judged (each the model after that many
+steps in all). Writes ``benchmarks/results/box_subpolicy/<--out>``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from datetime import date
+
+import numpy as np
+from examples import example_policy_path, result_path
+from refinement import load_spec, uniform_failing
+
+from pytest_policysafety import find_counterexamples, load_policy
+from pytest_policysafety.policies import MlpPolicy
+from pytest_policysafety.refine import algorithm
+from pytest_policysafety.refine.algorithm import (
+    RefineSettings,
+    SpecFailures,
+    _known_of,
+    nominal_states_and_reward,
+    replay_known,
+)
+from pytest_policysafety.refine.network import to_network
+from pytest_policysafety.refine.subpolicy import (
+    SUBPOLICY_ENVS,
+    Start,
+    StartsBeforeSaddle,
+    subpolicy_as_policy,
+    train_subpolicy,
+)
+from pytest_policysafety.trajectory import Trajectory
+
+TRAIN_DRAWS = 2000  # box starts pi_c trains from (draw seed 1; the judge's draws use seed 0)
+
+
+def box_starts(spec, count: int, scale: float) -> list[Start]:
+    """``count`` starts at step 0 of uniform draws of the spec's box, reset with the spec's seed.
+
+    A start with saddle step 1 has one pre-saddle state, its initial one, so
+    ``StartsBeforeSaddle`` begins an ordinary episode of the box there.
+    """
+    rng = np.random.default_rng([1, 0x0F])
+    simulator = spec.simulator()
+    space = simulator.env.action_space
+    adapter = simulator.adapter
+    starts = []
+    for _ in range(count):
+        params = spec.space.to_params(spec.space.from_unit(rng.random(spec.space.dim)))
+        obs = simulator.reset(params, spec.seed)
+        extras = adapter.extras(simulator.env) if adapter else {}
+        record = Trajectory(
+            observations=np.array(obs)[None],
+            actions=np.empty((0, *(space.shape or ())), dtype=space.dtype),
+            rewards=np.empty(0),
+            params=params,
+            terminated=False,
+            truncated=False,
+            seed=spec.seed,
+            extras={k: np.array([v]) for k, v in extras.items()},
+            channels=simulator.channels,
+        )
+        starts.append(Start(spec, record, 1, None, scale))
+    simulator.close()
+    return starts
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("env", choices=["cartpole", "pendulum", "lunarlander", "bipedalwalker"])
+    parser.add_argument("--steps", type=int, nargs="+", default=[200_000])
+    parser.add_argument("--draws", type=int, default=500)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--lr", type=float, default=3e-4, help="pi_c's PPO learning rate")
+    parser.add_argument("--rollout", type=int, default=512, help="pi_c's PPO steps between updates")
+    parser.add_argument("--gamma", type=float, default=0.99, help="pi_c's PPO discount")
+    parser.add_argument("--warmup", type=int, default=0, help="pi_c's critic warm-up steps")
+    parser.add_argument("--out", default="box_subpolicy.json")
+    args = parser.parse_args()
+    spec = load_spec(args.env)
+    policy = load_policy(example_policy_path(args.env))
+    assert isinstance(policy, MlpPolicy)
+    before = find_counterexamples(spec, policy)
+    known = _known_of(before.failures)
+    settings = RefineSettings()
+    failure_starts = algorithm._starts([SpecFailures(spec, before.failures)])
+    scale = failure_starts[0].scale
+    box = box_starts(spec, TRAIN_DRAWS, scale)
+    mixed = box + failure_starts * max(1, round(len(box) / len(failure_starts)))
+    old = {
+        "first_search_failing": len(before.failures),
+        "uniform_failing": uniform_failing(spec, policy, args.draws),
+        "reward": nominal_states_and_reward(spec, policy, 20, 0)[1],
+    }
+    print(json.dumps({"pi_old": old}), flush=True)
+    rows: list[dict] = []
+    started = time.perf_counter()
+
+    def save() -> None:
+        out = {
+            "date": date.today().isoformat(),
+            "command": f"python benchmarks/box_subpolicy.py {args.env} --steps "
+            f"{' '.join(map(str, args.steps))} --draws {args.draws} --seed {args.seed} --lr {args.lr} "
+            f"--rollout {args.rollout} --gamma {args.gamma} --warmup {args.warmup}",
+            "box_starts": len(box),
+            "failure_starts": len(failure_starts),
+            "pi_old": old,
+            "rows": rows,
+        }
+        result_path(__file__, args.out).write_text(json.dumps(out, indent=1) + "\n")
+
+    def judge(steps: int, model) -> None:
+        pi_c = subpolicy_as_policy(model)
+        row = {
+            "steps": steps,
+            "train_s": time.perf_counter() - started,
+            "uniform_failing": uniform_failing(spec, pi_c, args.draws),
+            "known_failing": sum(replay_known(spec, pi_c, known)),
+            "known": len(known),
+            "reward": nominal_states_and_reward(spec, pi_c, 20, 0)[1],
+        }
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+        save()
+
+    envs = [StartsBeforeSaddle(mixed, settings.beta, settings.window) for _ in range(SUBPOLICY_ENVS)]
+    init = to_network(policy, envs[0].action_space)
+    steps = sorted(args.steps)
+    model = train_subpolicy(
+        envs,
+        steps[0],
+        args.seed,
+        init=init,
+        learning_rate=args.lr,
+        gamma=args.gamma,
+        rollout=args.rollout,
+        critic_warmup=args.warmup,
+    )
+    judge(steps[0], model)
+    for done, more in zip(steps, steps[1:], strict=False):  # the same run, trained on to the next checkpoint
+        model.learn(total_timesteps=more - done, reset_num_timesteps=False)
+        judge(more, model)
+
+
+if __name__ == "__main__":
+    main()
