@@ -116,7 +116,7 @@ def _corrected_data(
             if min(start.spec.robustness(env.episode(), start.fixtures).values()) < 0:
                 continue
             kept += 1
-            batch = torch.as_tensor(np.stack(visited[: settings.label_steps or None]))
+            batch = torch.as_tensor(np.stack(visited))
             with torch.no_grad():
                 subpolicy = model.policy.get_distribution(batch).distribution
                 for action, log_prob in reference_samples(subpolicy, old, settings.samples):
@@ -171,9 +171,7 @@ def refine_policy(
         if settings.init == "old" and isinstance(policy, MlpPolicy)
         else None
     )
-    model = train_subpolicy(
-        envs, settings.subpolicy_steps, settings.seed, init=init, critic_warmup=settings.subpolicy_warmup
-    )
+    model = train_subpolicy(envs, settings.subpolicy_steps, settings.seed, init=init)
     network = init if init is not None else to_network(policy, env.action_space)  # pi_c only read init
     data, kept = _corrected_data(env, model, settings, network)
     subpolicy_s = time.perf_counter() - started

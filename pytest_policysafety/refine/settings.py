@@ -16,7 +16,6 @@ class RefineSettings:
     beta: weight of the spec penalty in pi_c's reward, per typical violation.
     window: states before each saddle point that pi_c may start from.
     subpolicy_steps: PPO environment steps for pi_c.
-    subpolicy_warmup: of those, the first steps in which only pi_c's value function learns.
     init: "old" starts pi_c from pi_old's actor weights (SB3 policies), "fresh" from scratch.
     clip, learning_rate, epochs, retention: the correction (see ``correction``); ``epochs`` is
         at most how many passes it makes.
@@ -25,8 +24,6 @@ class RefineSettings:
         failing, and keep the earliest pass with the fewest failing.
     samples: actions drawn from pi_c per corrected state.
     starts_per_failure: corrected rollouts per failure, from evenly spaced pre-saddle states.
-    label_steps: states of each kept corrected rollout that the correction uses, from its start
-        (0: all of them, to the end of the episode).
     paired_rollouts, nominal_rollouts: rollouts for the variation distance and the reward.
     checks: fresh BO searches per spec that a round's pi_new must pass, each with its own seed.
     workers: processes for the re-checks' rollouts (results do not depend on it).
@@ -37,7 +34,6 @@ class RefineSettings:
     beta: float = 10.0
     window: int = 25
     subpolicy_steps: int = 20_000
-    subpolicy_warmup: int = 0
     init: str = "old"
     clip: float = 0.2
     learning_rate: float = 3e-5
@@ -47,7 +43,6 @@ class RefineSettings:
     patience: int = 5
     samples: int = 4
     starts_per_failure: int = 3
-    label_steps: int = 0
     paired_rollouts: int = 20
     nominal_rollouts: int = 10
     seed: int = 0
