@@ -35,7 +35,8 @@ from pytest_policysafety.refine.algorithm import (
     nominal_states_and_reward,
     replay_known,
 )
-from pytest_policysafety.refine.network import to_network
+from pytest_policysafety.refine.correction import correct
+from pytest_policysafety.refine.network import export, to_network
 from pytest_policysafety.refine.subpolicy import (
     SUBPOLICY_ENVS,
     Start,
@@ -48,13 +49,13 @@ from pytest_policysafety.trajectory import Trajectory
 TRAIN_DRAWS = 2000  # box starts pi_c trains from (draw seed 1; the judge's draws use seed 0)
 
 
-def box_starts(spec, count: int, scale: float) -> list[Start]:
+def box_starts(spec, count: int, scale: float, draw_seed: int = 1) -> list[Start]:
     """``count`` starts at step 0 of uniform draws of the spec's box, reset with the spec's seed.
 
     A start with saddle step 1 has one pre-saddle state, its initial one, so
     ``StartsBeforeSaddle`` begins an ordinary episode of the box there.
     """
-    rng = np.random.default_rng([1, 0x0F])
+    rng = np.random.default_rng([draw_seed, 0x0F])
     simulator = spec.simulator()
     space = simulator.env.action_space
     adapter = simulator.adapter
@@ -89,6 +90,14 @@ def main() -> None:
     parser.add_argument("--rollout", type=int, default=512, help="pi_c's PPO steps between updates")
     parser.add_argument("--gamma", type=float, default=0.99, help="pi_c's PPO discount")
     parser.add_argument("--warmup", type=int, default=0, help="pi_c's critic warm-up steps")
+    parser.add_argument(
+        "--correct",
+        type=int,
+        default=None,
+        metavar="N",
+        help="also correct pi_old towards each checkpoint's pi_c (the refinement's correction) on "
+        "pi_c's safe rollouts from the failures' windows and from N more box draws (draw seed 2)",
+    )
     parser.add_argument("--out", default="box_subpolicy.json")
     args = parser.parse_args()
     spec = load_spec(args.env)
@@ -115,7 +124,8 @@ def main() -> None:
             "date": date.today().isoformat(),
             "command": f"python benchmarks/box_subpolicy.py {args.env} --steps "
             f"{' '.join(map(str, args.steps))} --draws {args.draws} --seed {args.seed} --lr {args.lr} "
-            f"--rollout {args.rollout} --gamma {args.gamma} --warmup {args.warmup}",
+            f"--rollout {args.rollout} --gamma {args.gamma} --warmup {args.warmup}"
+            + (f" --correct {args.correct}" if args.correct is not None else ""),
             "box_starts": len(box),
             "failure_starts": len(failure_starts),
             "pi_old": old,
@@ -133,9 +143,42 @@ def main() -> None:
             "known": len(known),
             "reward": nominal_states_and_reward(spec, pi_c, 20, 0)[1],
         }
+        if args.correct is not None:
+            row["corrected"] = corrected(model)
         rows.append(row)
         print(json.dumps(row), flush=True)
         save()
+
+    def corrected(model) -> dict:
+        """pi_old corrected towards ``model`` as ``refine_policy`` corrects it, judged alike."""
+        extra = box_starts(spec, args.correct, scale, draw_seed=2) if args.correct else []
+        env = StartsBeforeSaddle(failure_starts + extra, settings.beta, settings.window)
+        network = to_network(policy, env.action_space)
+        clock = time.perf_counter()
+        data, kept = algorithm._corrected_data(env, model, settings, network)
+        stats = correct(
+            network,
+            data,
+            nominal_states_and_reward(spec, policy, settings.nominal_rollouts, settings.seed)[0],
+            learning_rate=settings.learning_rate,
+            epochs=settings.epochs,
+            seed=settings.seed,
+            failing=lambda candidate: sum(replay_known(spec, export(candidate, policy), known)),
+            patience=settings.patience,
+        )
+        pi_new = export(network, policy)
+        return {
+            "kept_rollouts": kept,
+            "of_rollouts": len(failure_starts) * settings.starts_per_failure + len(extra),
+            "samples": int(data.states.shape[0]),
+            "epochs": stats.get("epochs"),
+            "kept_epoch": stats.get("best_epoch"),
+            "failing_per_epoch": stats.get("failing"),
+            "correct_s": time.perf_counter() - clock,
+            "uniform_failing": uniform_failing(spec, pi_new, args.draws),
+            "known_failing": sum(replay_known(spec, pi_new, known)),
+            "reward": nominal_states_and_reward(spec, pi_new, 20, 0)[1],
+        }
 
     envs = [StartsBeforeSaddle(mixed, settings.beta, settings.window) for _ in range(SUBPOLICY_ENVS)]
     init = to_network(policy, envs[0].action_space)
