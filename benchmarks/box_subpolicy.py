@@ -24,6 +24,7 @@ from datetime import date
 import numpy as np
 from examples import example_policy_path, result_path
 from refinement import load_spec, uniform_failing
+from table2 import episode_starts
 
 from pytest_policysafety import find_counterexamples, load_policy
 from pytest_policysafety.policies import MlpPolicy
@@ -44,40 +45,20 @@ from pytest_policysafety.refine.subpolicy import (
     subpolicy_as_policy,
     train_subpolicy,
 )
-from pytest_policysafety.trajectory import Trajectory
 
 TRAIN_DRAWS = 2000  # box starts pi_c trains from (draw seed 1; the judge's draws use seed 0)
 
 
 def box_starts(spec, count: int, scale: float, draw_seed: int = 1) -> list[Start]:
-    """``count`` starts at step 0 of uniform draws of the spec's box, reset with the spec's seed.
-
-    A start with saddle step 1 has one pre-saddle state, its initial one, so
-    ``StartsBeforeSaddle`` begins an ordinary episode of the box there.
-    """
+    """``count`` starts at step 0 of uniform draws of the spec's box, reset with the spec's seed:
+    ordinary episodes of the box (``table2.episode_starts``)."""
     rng = np.random.default_rng([draw_seed, 0x0F])
-    simulator = spec.simulator()
-    space = simulator.env.action_space
-    adapter = simulator.adapter
-    starts = []
-    for _ in range(count):
-        params = spec.space.to_params(spec.space.from_unit(rng.random(spec.space.dim)))
-        obs = simulator.reset(params, spec.seed)
-        extras = adapter.extras(simulator.env) if adapter else {}
-        record = Trajectory(
-            observations=np.array(obs)[None],
-            actions=np.empty((0, *(space.shape or ())), dtype=space.dtype),
-            rewards=np.empty(0),
-            params=params,
-            terminated=False,
-            truncated=False,
-            seed=spec.seed,
-            extras={k: np.array([v]) for k, v in extras.items()},
-            channels=simulator.channels,
-        )
-        starts.append(Start(spec, record, 1, None, scale))
-    simulator.close()
-    return starts
+
+    def episodes(simulator):
+        for _ in range(count):
+            yield spec.space.to_params(spec.space.from_unit(rng.random(spec.space.dim))), spec.seed
+
+    return episode_starts(spec, scale, episodes)
 
 
 def main() -> None:

@@ -41,7 +41,7 @@ import json
 import statistics
 import tempfile
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -78,21 +78,21 @@ def train_recipes() -> dict[str, dict[str, Any]]:
     return module.RECIPES
 
 
-def nominal_starts(spec: SafetySpec, count: int, scale: float) -> list[Start]:
-    """``count`` starts at step 0 of nominal episodes (reset seeds ``NOMINAL_SEED + i``).
+def episode_starts(
+    spec: SafetySpec, scale: float, episodes: Callable[[Any], Iterable[tuple[dict[str, Any], int]]]
+) -> list[Start]:
+    """Starts at step 0 of the episodes ``episodes(simulator)`` yields, as (params, reset seed).
 
     A start's pre-saddle states are ``range(0, saddle_step)``; with ``saddle_step = 1`` its only
-    state is the initial one, so ``StartsBeforeSaddle`` begins an ordinary episode there: the
-    environment's own physics and reset distribution (the parameters nominal rollouts use), with
+    state is the initial one, so ``StartsBeforeSaddle`` begins an ordinary episode there, with
     the spec's penalty in units of ``scale``.
     """
     simulator = spec.simulator()
-    params = algorithm._nominal_params(spec, simulator)
     space = simulator.env.action_space
     adapter = simulator.adapter
     starts = []
-    for i in range(count):
-        obs = simulator.reset(params, NOMINAL_SEED + i)
+    for params, seed in episodes(simulator):
+        obs = simulator.reset(params, seed)
         extras = adapter.extras(simulator.env) if adapter else {}
         record = Trajectory(
             observations=np.array(obs)[None],
@@ -101,13 +101,24 @@ def nominal_starts(spec: SafetySpec, count: int, scale: float) -> list[Start]:
             params=params,
             terminated=False,
             truncated=False,
-            seed=NOMINAL_SEED + i,
+            seed=seed,
             extras={k: np.array([v]) for k, v in extras.items()},
             channels=simulator.channels,
         )
         starts.append(Start(spec, record, 1, None, scale))
     simulator.close()
     return starts
+
+
+def nominal_starts(spec: SafetySpec, count: int, scale: float) -> list[Start]:
+    """``count`` starts at step 0 of nominal episodes (reset seeds ``NOMINAL_SEED + i``): the
+    environment's own physics and reset distribution (the parameters nominal rollouts use)."""
+
+    def episodes(simulator):
+        params = algorithm._nominal_params(spec, simulator)
+        return ((params, NOMINAL_SEED + i) for i in range(count))
+
+    return episode_starts(spec, scale, episodes)
 
 
 def train_recipe_ppo(recipe: dict[str, Any], starts: Sequence[Start], settings: RefineSettings, seed: int):
