@@ -79,6 +79,13 @@ def main() -> None:
         help="also correct pi_old towards each checkpoint's pi_c (the refinement's correction) on "
         "pi_c's safe rollouts from the failures' windows and from N more box draws (draw seed 2)",
     )
+    parser.add_argument(
+        "--correct-lr",
+        type=float,
+        nargs="+",
+        default=[RefineSettings.learning_rate],
+        help="the correction's learning rates, one correction each",
+    )
     parser.add_argument("--out", default="box_subpolicy.json")
     args = parser.parse_args()
     spec = load_spec(args.env)
@@ -106,7 +113,11 @@ def main() -> None:
             "command": f"python benchmarks/box_subpolicy.py {args.env} --steps "
             f"{' '.join(map(str, args.steps))} --draws {args.draws} --seed {args.seed} --lr {args.lr} "
             f"--rollout {args.rollout} --gamma {args.gamma} --warmup {args.warmup}"
-            + (f" --correct {args.correct}" if args.correct is not None else ""),
+            + (
+                f" --correct {args.correct} --correct-lr {' '.join(map(str, args.correct_lr))}"
+                if args.correct is not None
+                else ""
+            ),
             "box_starts": len(box),
             "failure_starts": len(failure_starts),
             "pi_old": old,
@@ -125,12 +136,12 @@ def main() -> None:
             "reward": nominal_states_and_reward(spec, pi_c, 20, 0)[1],
         }
         if args.correct is not None:
-            row["corrected"] = corrected(model)
+            row["corrected"] = [corrected(model, lr) for lr in args.correct_lr]
         rows.append(row)
         print(json.dumps(row), flush=True)
         save()
 
-    def corrected(model) -> dict:
+    def corrected(model, learning_rate: float) -> dict:
         """pi_old corrected towards ``model`` as ``refine_policy`` corrects it, judged alike."""
         extra = box_starts(spec, args.correct, scale, draw_seed=2) if args.correct else []
         env = StartsBeforeSaddle(failure_starts + extra, settings.beta, settings.window)
@@ -141,7 +152,7 @@ def main() -> None:
             network,
             data,
             nominal_states_and_reward(spec, policy, settings.nominal_rollouts, settings.seed)[0],
-            learning_rate=settings.learning_rate,
+            learning_rate=learning_rate,
             epochs=settings.epochs,
             seed=settings.seed,
             failing=lambda candidate: sum(replay_known(spec, export(candidate, policy), known)),
@@ -149,6 +160,7 @@ def main() -> None:
         )
         pi_new = export(network, policy)
         return {
+            "learning_rate": learning_rate,
             "kept_rollouts": kept,
             "of_rollouts": len(failure_starts) * settings.starts_per_failure + len(extra),
             "samples": int(data.states.shape[0]),
