@@ -125,33 +125,39 @@ def main() -> None:
         }
         result_path(__file__, args.out).write_text(json.dumps(out, indent=1) + "\n")
 
-    def judge(steps: int, model) -> None:
-        pi_c = subpolicy_as_policy(model)
-        row = {
-            "steps": steps,
-            "train_s": time.perf_counter() - started,
-            "uniform_failing": uniform_failing(spec, pi_c, args.draws),
-            "known_failing": sum(replay_known(spec, pi_c, known)),
-            "known": len(known),
-            "reward": nominal_states_and_reward(spec, pi_c, 20, 0)[1],
+    def judged(candidate) -> dict:
+        """What the replicates judge: failing uniform draws, known failures failing, reward."""
+        return {
+            "uniform_failing": uniform_failing(spec, candidate, args.draws),
+            "known_failing": sum(replay_known(spec, candidate, known)),
+            "reward": nominal_states_and_reward(spec, candidate, 20, 0)[1],
         }
+
+    def judge(steps: int, model) -> None:
+        row = {"steps": steps, "train_s": time.perf_counter() - started, "known": len(known)}
+        row |= judged(subpolicy_as_policy(model))
         if args.correct is not None:
             row["corrected"] = [corrected(model, lr) for lr in args.correct_lr]
         rows.append(row)
         print(json.dumps(row), flush=True)
         save()
 
+    if args.correct is not None:  # the same for every checkpoint and learning rate
+        extra = box_starts(spec, args.correct, scale, draw_seed=2) if args.correct else []
+        correct_env = StartsBeforeSaddle(failure_starts + extra, settings.beta, settings.window)
+        retention_states = nominal_states_and_reward(spec, policy, settings.nominal_rollouts, settings.seed)[
+            0
+        ]
+
     def corrected(model, learning_rate: float) -> dict:
         """pi_old corrected towards ``model`` as ``refine_policy`` corrects it, judged alike."""
-        extra = box_starts(spec, args.correct, scale, draw_seed=2) if args.correct else []
-        env = StartsBeforeSaddle(failure_starts + extra, settings.beta, settings.window)
-        network = to_network(policy, env.action_space)
+        network = to_network(policy, correct_env.action_space)
         clock = time.perf_counter()
-        data, kept = algorithm._corrected_data(env, model, settings, network)
+        data, kept = algorithm._corrected_data(correct_env, model, settings, network)
         stats = correct(
             network,
             data,
-            nominal_states_and_reward(spec, policy, settings.nominal_rollouts, settings.seed)[0],
+            retention_states,
             learning_rate=learning_rate,
             epochs=settings.epochs,
             seed=settings.seed,
@@ -168,9 +174,7 @@ def main() -> None:
             "kept_epoch": stats.get("best_epoch"),
             "failing_per_epoch": stats.get("failing"),
             "correct_s": time.perf_counter() - clock,
-            "uniform_failing": uniform_failing(spec, pi_new, args.draws),
-            "known_failing": sum(replay_known(spec, pi_new, known)),
-            "reward": nominal_states_and_reward(spec, pi_new, 20, 0)[1],
+            **judged(pi_new),
         }
 
     envs = [StartsBeforeSaddle(mixed, settings.beta, settings.window) for _ in range(SUBPOLICY_ENVS)]
