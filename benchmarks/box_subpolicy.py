@@ -17,14 +17,14 @@ steps in all). Writes ``benchmarks/results/box_subpolicy/<--out>``.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 from datetime import date
 
 import numpy as np
 from examples import example_policy_path, result_path
-from refinement import load_spec, uniform_failing
-from table2 import episode_starts
+from refinement import RECHECK_SEEDS, load_spec, uniform_failing
 
 from pytest_policysafety import find_counterexamples, load_policy
 from pytest_policysafety.policies import MlpPolicy
@@ -34,14 +34,16 @@ from pytest_policysafety.refine.algorithm import (
     SpecFailures,
     _known_of,
     nominal_states_and_reward,
+    refine_policy,
     replay_known,
 )
-from pytest_policysafety.refine.correction import correct
-from pytest_policysafety.refine.network import export, to_network
+from pytest_policysafety.refine.network import save as save_policy
+from pytest_policysafety.refine.network import to_network
 from pytest_policysafety.refine.subpolicy import (
     SUBPOLICY_ENVS,
     Start,
     StartsBeforeSaddle,
+    box_starts,
     subpolicy_as_policy,
     train_subpolicy,
 )
@@ -49,16 +51,10 @@ from pytest_policysafety.refine.subpolicy import (
 TRAIN_DRAWS = 2000  # box starts pi_c trains from (draw seed 1; the judge's draws use seed 0)
 
 
-def box_starts(spec, count: int, scale: float, draw_seed: int = 1) -> list[Start]:
-    """``count`` starts at step 0 of uniform draws of the spec's box, reset with the spec's seed:
-    ordinary episodes of the box (``table2.episode_starts``)."""
-    rng = np.random.default_rng([draw_seed, 0x0F])
-
-    def episodes(simulator):
-        for _ in range(count):
-            yield spec.space.to_params(spec.space.from_unit(rng.random(spec.space.dim))), spec.seed
-
-    return episode_starts(spec, scale, episodes)
+def train_draws(spec, count: int, scale: float) -> list[Start]:
+    """pi_c's ``count`` box starts: uniform draws (draw seed 1; the judge's use seed 0), reset
+    with the spec's seed."""
+    return box_starts(spec, count, scale, spec.seed, np.random.default_rng([1, 0x0F]))
 
 
 def main() -> None:
@@ -76,8 +72,9 @@ def main() -> None:
         type=int,
         default=None,
         metavar="N",
-        help="also correct pi_old towards each checkpoint's pi_c (the refinement's correction) on "
-        "pi_c's safe rollouts from the failures' windows and from N more box draws (draw seed 2)",
+        help="also correct pi_old towards each checkpoint's pi_c as refine_policy does with "
+        "subpolicy='box' (pi_c's safe rollouts from the failures' windows and from N box draws; its "
+        "stop rule counts both)",
     )
     parser.add_argument(
         "--correct-lr",
@@ -86,6 +83,13 @@ def main() -> None:
         default=[RefineSettings.learning_rate],
         help="the correction's learning rates, one correction each",
     )
+    parser.add_argument(
+        "--searches",
+        action="store_true",
+        help="also run the further BO searches of refinement.py (seeds 5000, 6000, 7000, the spec's "
+        "budget, the world of the spec's seed) on the last checkpoint's pi_c",
+    )
+    parser.add_argument("--save", default=None, metavar="PATH", help="write the last checkpoint's pi_c there")
     parser.add_argument("--out", default="box_subpolicy.json")
     args = parser.parse_args()
     spec = load_spec(args.env)
@@ -96,7 +100,7 @@ def main() -> None:
     settings = RefineSettings()
     failure_starts = algorithm._starts([SpecFailures(spec, before.failures)])
     scale = failure_starts[0].scale
-    box = box_starts(spec, TRAIN_DRAWS, scale)
+    box = train_draws(spec, TRAIN_DRAWS, scale)
     mixed = box + failure_starts * max(1, round(len(box) / len(failure_starts)))
     old = {
         "first_search_failing": len(before.failures),
@@ -117,7 +121,8 @@ def main() -> None:
                 f" --correct {args.correct} --correct-lr {' '.join(map(str, args.correct_lr))}"
                 if args.correct is not None
                 else ""
-            ),
+            )
+            + (" --searches" if args.searches else ""),
             "box_starts": len(box),
             "failure_starts": len(failure_starts),
             "pi_old": old,
@@ -142,39 +147,30 @@ def main() -> None:
         print(json.dumps(row), flush=True)
         save()
 
-    if args.correct is not None:  # the same for every checkpoint and learning rate
-        extra = box_starts(spec, args.correct, scale, draw_seed=2) if args.correct else []
-        correct_env = StartsBeforeSaddle(failure_starts + extra, settings.beta, settings.window)
-        retention_states = nominal_states_and_reward(spec, policy, settings.nominal_rollouts, settings.seed)[
-            0
-        ]
-
     def corrected(model, learning_rate: float) -> dict:
-        """pi_old corrected towards ``model`` as ``refine_policy`` corrects it, judged alike."""
-        network = to_network(policy, correct_env.action_space)
+        """pi_old corrected towards ``model`` by ``refine_policy`` with ``subpolicy="box"``
+        (pi_c's safe rollouts from the failures' windows and from ``--correct`` box draws, the
+        stop rule counting both), judged alike."""
         clock = time.perf_counter()
-        data, kept = algorithm._corrected_data(correct_env, model, settings, network)
-        stats = correct(
-            network,
-            data,
-            retention_states,
-            learning_rate=learning_rate,
-            epochs=settings.epochs,
-            seed=settings.seed,
-            failing=lambda candidate: sum(replay_known(spec, export(candidate, policy), known)),
-            patience=settings.patience,
+        refined = refine_policy(
+            policy,
+            [SpecFailures(spec, before.failures)],
+            dataclasses.replace(
+                settings, subpolicy="box", box_corrected=args.correct, learning_rate=learning_rate
+            ),
+            subpolicy=model,
         )
-        pi_new = export(network, policy)
+        stats = refined.stats
         return {
             "learning_rate": learning_rate,
-            "kept_rollouts": kept,
-            "of_rollouts": len(failure_starts) * settings.starts_per_failure + len(extra),
-            "samples": int(data.states.shape[0]),
+            "kept_rollouts": refined.corrected_trajectories,
+            "of_rollouts": len(failure_starts) * settings.starts_per_failure + args.correct,
+            "samples": refined.corrected_states,
             "epochs": stats.get("epochs"),
             "kept_epoch": stats.get("best_epoch"),
             "failing_per_epoch": stats.get("failing"),
             "correct_s": time.perf_counter() - clock,
-            **judged(pi_new),
+            **judged(refined.policy),
         }
 
     envs = [StartsBeforeSaddle(mixed, settings.beta, settings.window) for _ in range(SUBPOLICY_ENVS)]
@@ -194,6 +190,18 @@ def main() -> None:
     for done, more in zip(steps, steps[1:], strict=False):  # the same run, trained on to the next checkpoint
         model.learn(total_timesteps=more - done, reset_num_timesteps=False)
         judge(more, model)
+    last = subpolicy_as_policy(model)
+    if args.searches:
+        rows[-1]["searches"] = [
+            len(find_counterexamples(spec, last, seed=seed, episode_seed=spec.seed).failures)
+            for seed in RECHECK_SEEDS
+        ]
+        rows[-1]["searches_of_budget"] = spec.budget
+        print(json.dumps({"searches": rows[-1]["searches"]}), flush=True)
+        save()
+    if args.save:
+        kept = MlpPolicy(policy.path, policy.format, last.layers, policy.activation, policy.log_std)
+        save_policy(kept, example_policy_path(args.env), args.save)
 
 
 if __name__ == "__main__":

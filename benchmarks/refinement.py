@@ -71,6 +71,7 @@ def run(
     learning_rate: float = RefineSettings.learning_rate,
     clip: float = RefineSettings.clip,
     refine_seed: int = 0,
+    subpolicy: str = RefineSettings.subpolicy,
 ) -> dict:
     spec = load_spec(env)
     policy = load_policy(example_policy_path(env))
@@ -88,6 +89,7 @@ def run(
         learning_rate=learning_rate,
         clip=clip,
         seed=refine_seed,
+        subpolicy=subpolicy,
     )
     outcome = refine_until_safe(
         policy, [SpecRun(env, spec, before, None, spec.budget, spec.seed)], settings, iterations
@@ -113,6 +115,7 @@ def run(
         "learning_rate": learning_rate,
         "clip": clip,
         "refine_seed": refine_seed,
+        "subpolicy": subpolicy,
         "budget": spec.budget,
         "iterations_run": len(outcome.iterations),
         "best_iteration": outcome.best_iteration,
@@ -184,6 +187,12 @@ def main() -> None:
         default=0,
         help="the refinement's seed: pi_c's PPO and the correction (pytest --refine uses 0)",
     )
+    parser.add_argument(
+        "--subpolicy",
+        default=RefineSettings.subpolicy,
+        choices=["windows", "box"],
+        help="as --refine-subpolicy: where pi_c learns",
+    )
     parser.add_argument("--out", default="summary.json", help="file name in benchmarks/results/refinement/")
     args = parser.parse_args()
     rows = []
@@ -202,6 +211,7 @@ def main() -> None:
                     args.lr,
                     args.clip,
                     args.seed,
+                    args.subpolicy,
                 )
             )
             print(json.dumps(rows[-1]), flush=True)
@@ -213,7 +223,8 @@ def main() -> None:
         + (f" --first-searches {args.first_searches}" if args.first_searches != 1 else "")
         + (f" --lr {args.lr:g}" if args.lr != RefineSettings.learning_rate else "")
         + (f" --clip {args.clip:g}" if args.clip != RefineSettings.clip else "")
-        + (f" --seed {args.seed}" if args.seed else ""),
+        + (f" --seed {args.seed}" if args.seed else "")
+        + (f" --subpolicy {args.subpolicy}" if args.subpolicy != RefineSettings.subpolicy else ""),
         "recheck_seeds": RECHECK_SEEDS,
         "results": rows,
     }

@@ -41,19 +41,18 @@ import json
 import statistics
 import tempfile
 import time
-from collections.abc import Callable, Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 from examples import ROOT, example_policy_path, load_json, result_path, save_json
 from refinement import SPECS, load_spec
 from stable_baselines3 import PPO
 from stable_baselines3.common.env_util import make_vec_env
 
-from pytest_policysafety import SafetySpec, Trajectory, find_counterexamples, load_policy
+from pytest_policysafety import SafetySpec, find_counterexamples, load_policy
 from pytest_policysafety.policies import Policy
 from pytest_policysafety.refine import algorithm
 from pytest_policysafety.refine.algorithm import (
@@ -63,7 +62,13 @@ from pytest_policysafety.refine.algorithm import (
     nominal_states_and_reward,
     refine_until_safe,
 )
-from pytest_policysafety.refine.subpolicy import SUBPOLICY_ENVS, Start, StartsBeforeSaddle, train_subpolicy
+from pytest_policysafety.refine.subpolicy import (
+    SUBPOLICY_ENVS,
+    Start,
+    StartsBeforeSaddle,
+    episode_starts,
+    train_subpolicy,
+)
 
 NOMINAL_SEED = 100_000  # reset seeds of the nominal starts: NOMINAL_SEED + i
 NOMINAL_STARTS = 10_000
@@ -78,47 +83,14 @@ def train_recipes() -> dict[str, dict[str, Any]]:
     return module.RECIPES
 
 
-def episode_starts(
-    spec: SafetySpec, scale: float, episodes: Callable[[Any], Iterable[tuple[dict[str, Any], int]]]
-) -> list[Start]:
-    """Starts at step 0 of the episodes ``episodes(simulator)`` yields, as (params, reset seed).
-
-    A start's pre-saddle states are ``range(0, saddle_step)``; with ``saddle_step = 1`` its only
-    state is the initial one, so ``StartsBeforeSaddle`` begins an ordinary episode there, with
-    the spec's penalty in units of ``scale``.
-    """
-    simulator = spec.simulator()
-    space = simulator.env.action_space
-    adapter = simulator.adapter
-    starts = []
-    for params, seed in episodes(simulator):
-        obs = simulator.reset(params, seed)
-        extras = adapter.extras(simulator.env) if adapter else {}
-        record = Trajectory(
-            observations=np.array(obs)[None],
-            actions=np.empty((0, *(space.shape or ())), dtype=space.dtype),
-            rewards=np.empty(0),
-            params=params,
-            terminated=False,
-            truncated=False,
-            seed=seed,
-            extras={k: np.array([v]) for k, v in extras.items()},
-            channels=simulator.channels,
-        )
-        starts.append(Start(spec, record, 1, None, scale))
-    simulator.close()
-    return starts
-
-
 def nominal_starts(spec: SafetySpec, count: int, scale: float) -> list[Start]:
     """``count`` starts at step 0 of nominal episodes (reset seeds ``NOMINAL_SEED + i``): the
     environment's own physics and reset distribution (the parameters nominal rollouts use)."""
 
-    def episodes(simulator):
-        params = algorithm._nominal_params(spec, simulator)
-        return ((params, NOMINAL_SEED + i) for i in range(count))
-
-    return episode_starts(spec, scale, episodes)
+    simulator = spec.simulator()
+    params = algorithm._nominal_params(spec, simulator)
+    simulator.close()
+    return episode_starts(spec, scale, ((params, NOMINAL_SEED + i) for i in range(count)))
 
 
 def train_recipe_ppo(recipe: dict[str, Any], starts: Sequence[Start], settings: RefineSettings, seed: int):

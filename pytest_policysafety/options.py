@@ -129,6 +129,11 @@ OPTIONS: tuple[Option, ...] = (
     Option("--refine-steps", "refine_steps", "refine.steps", "int",
            "PPO steps for the sub-policy pi_c per iteration (doubled after one that corrected nothing)",
            default=_REFINE.subpolicy_steps, minimum=1, metavar="N"),
+    Option("--refine-subpolicy", "refine_subpolicy", "refine.subpolicy", "choice",
+           "where pi_c learns: 'windows', the states before each failure's saddle step; 'box', also "
+           "uniform draws of the spec's box, with the PPO settings pi_old's SB3 archive records "
+           "(give it hundreds of thousands of --refine-steps)",
+           default=_REFINE.subpolicy, choices=("windows", "box")),
     Option("--refine-window", "refine_window", "refine.window", "int",
            "states before each failure's saddle step that pi_c may start from", default=_REFINE.window,
            minimum=1, metavar="N"),
@@ -185,6 +190,7 @@ class RefineOptions:
     clip: float
     lr: float
     epochs: int
+    subpolicy: str = _REFINE.subpolicy
 
 
 @dataclass(frozen=True)

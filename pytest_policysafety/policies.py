@@ -28,12 +28,13 @@ from __future__ import annotations
 import inspect
 import io
 import json
+import math
 import pickle
 import re
 import warnings
 import zipfile
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -135,6 +136,9 @@ class MlpPolicy:
     ``log_std``: (act_dim,) for Gaussian policies, None for categorical ones.
     ``squash``: Box actions are ``tanh`` of the output scaled to the action space's bounds (SAC,
     TD3), instead of the output clipped to them.
+    ``trained_with``: the PPO settings an SB3 PPO archive records in its readable ``data``
+    (:data:`PPO_SETTINGS`, those within their bounds), which ``--refine-subpolicy box`` trains
+    pi_c with; empty for every other file.
     """
 
     path: str
@@ -143,6 +147,7 @@ class MlpPolicy:
     activation: str
     log_std: np.ndarray | None = None
     squash: bool = False
+    trained_with: Mapping[str, float] = field(default_factory=dict)
 
     @property
     def obs_dim(self) -> int:
@@ -500,6 +505,36 @@ def _algorithm(data: dict[str, Any]) -> str | None:
     return name
 
 
+#: PPO settings read from an SB3 PPO archive's ``data`` and the bounds a value must lie within
+#: (inclusive; the learning rate only when it was a constant): a value out of its bounds, or
+#: not a number, is left out, so a crafted file cannot make pi_c's rollouts fill the memory.
+PPO_SETTINGS: dict[str, tuple[float, float]] = {
+    "learning_rate": (1e-8, 1.0),
+    "gamma": (0.0, 1.0),
+    "gae_lambda": (0.0, 1.0),
+    "n_steps": (1, 65_536),
+    "batch_size": (1, 65_536),
+    "n_epochs": (1, 100),
+    "ent_coef": (0.0, 1.0),
+    "vf_coef": (0.0, 10.0),
+    "max_grad_norm": (1e-6, 1e6),
+}
+
+
+def _ppo_settings(data: dict[str, Any]) -> dict[str, float]:
+    """The :data:`PPO_SETTINGS` of ``data`` that are numbers within their bounds (integers for
+    the counts)."""
+    kept: dict[str, float] = {}
+    for key, (low, high) in PPO_SETTINGS.items():
+        value = data.get(key)
+        counted = key in ("n_steps", "batch_size", "n_epochs")
+        if isinstance(value, bool) or not isinstance(value, int if counted else (int, float)):
+            continue
+        if math.isfinite(value) and low <= value <= high:
+            kept[key] = value
+    return kept
+
+
 def _sb3_actor(path: Path, data: dict[str, Any], state: dict[str, Any]) -> MlpPolicy:
     """The deterministic actor of an SB3 archive, by the layers its ``policy.pth`` holds; raises
     :class:`_NeedsSB3Loader` for one only SB3's own loader can rebuild."""
@@ -513,7 +548,10 @@ def _sb3_actor(path: Path, data: dict[str, Any], state: dict[str, Any]) -> MlpPo
     if "action_net.weight" in state:  # ActorCriticPolicy: PPO, A2C
         layers = _linear_layers(what, state, sb3_actor_layers(state))
         log_std = _to_numpy(what, "log_std", state["log_std"]) if "log_std" in state else None
-        return MlpPolicy(str(path), "sb3", layers, _readable_activation(data, "Tanh"), log_std)
+        trained_with = _ppo_settings(data) if name == "PPO" else {}
+        return MlpPolicy(
+            str(path), "sb3", layers, _readable_activation(data, "Tanh"), log_std, trained_with=trained_with
+        )
     if "actor.mu.weight" in state:  # SAC: latent_pi (activation after each layer), then mu
         names = _numbered(state, "actor.latent_pi") + ["actor.mu"]
         squash = True

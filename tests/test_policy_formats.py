@@ -119,6 +119,23 @@ def test_a2c_relu_activation_is_read_from_the_readable_json(a2c_zip):
     assert load_policy(a2c_zip).activation == "ReLU"
 
 
+def test_a_ppo_archive_s_training_settings_are_read_from_its_json_and_a_crafted_value_is_left_out(
+    cartpole_policy_path, a2c_zip, tmp_path
+):
+    settings = load_policy(cartpole_policy_path).trained_with  # what train.py's recipe gave PPO
+    assert settings["gamma"] == 0.98 and settings["n_steps"] == 32 and settings["n_epochs"] == 20
+    assert "learning_rate" not in settings  # a schedule (pickled), not a readable constant
+    assert load_policy(a2c_zip).trained_with == {}  # only PPO's settings are PPO's
+    with zipfile.ZipFile(cartpole_policy_path) as archive:
+        data = json.loads(archive.read("data"))
+    data.update(n_steps=10**12, batch_size=True, gamma="0.9", ent_coef=float("nan"), n_epochs=2.5)
+    data.update(learning_rate=1e-3)
+    crafted = rewrite(cartpole_policy_path, tmp_path / "crafted.zip", {"data": json.dumps(data).encode()})
+    settings = load_policy(crafted).trained_with
+    assert settings["learning_rate"] == 1e-3 and settings["gae_lambda"] == 0.8
+    assert not {"n_steps", "batch_size", "gamma", "ent_coef", "n_epochs"} & set(settings)
+
+
 def test_every_activation_option_names_an_activation_the_loader_has():
     from pytest_policysafety.options import ACTIVATIONS
     from pytest_policysafety.policies import _ACTIVATIONS

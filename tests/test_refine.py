@@ -17,7 +17,13 @@ from pytest_policysafety import (
     piecewise_constant,
     safety_spec,
 )
-from pytest_policysafety.refine.algorithm import nominal_states_and_reward, replay_known
+from pytest_policysafety.refine.algorithm import (
+    RefineSettings,
+    SpecFailures,
+    nominal_states_and_reward,
+    refine_policy,
+    replay_known,
+)
 from pytest_policysafety.refine.correction import (
     CorrectionData,
     clipped_objective,
@@ -193,6 +199,49 @@ def test_the_critic_warm_up_holds_pi_c_s_actor_at_pi_old_while_its_value_functio
     assert all(torch.equal(warmed[k], untrained[k]) for k in actor)  # pi_old's weights, held
     assert not all(torch.equal(warmed[k], untrained[k]) for k in critic)
     assert not all(torch.equal(moved[k], untrained[k]) for k in actor)  # after the warm-up it learns
+
+
+def test_box_mode_trains_pi_c_with_pi_old_s_ppo_settings_and_corrects_on_box_draws_too(
+    failures, cartpole_policy
+):
+    settings = RefineSettings(subpolicy="box", subpolicy_steps=1024, box_draws=50, box_corrected=40, epochs=2)
+    refined = refine_policy(cartpole_policy, [SpecFailures(upright.safety_spec, failures)], settings)
+    recorded = dict(cartpole_policy.trained_with)  # train.py's recipe: 32 steps per environment
+    rollout = recorded.pop("n_steps") * SUBPOLICY_ENVS
+    assert refined.subpolicy_ppo == {"rollout": rollout, "critic_warmup": rollout, **recorded}
+    # at most 3 rollouts start in each failure's window: the rest started at box draws
+    assert refined.corrected_trajectories > 3 * len(failures)
+    windows = refine_policy(
+        cartpole_policy, [SpecFailures(upright.safety_spec, failures)], RefineSettings(subpolicy_steps=1024)
+    )
+    assert windows.subpolicy_ppo == {} and windows.corrected_trajectories <= 3 * len(failures)
+
+
+def test_refine_policy_corrects_towards_a_given_pi_c_deterministically_and_leaves_it_unchanged(
+    failures, cartpole_policy
+):
+    starts = [Start(upright.safety_spec, c.trajectory, c.saddle_step) for c in failures]
+    envs = [StartsBeforeSaddle(starts, beta=1.0, window=5) for _ in range(SUBPOLICY_ENVS)]
+    init = to_network(cartpole_policy, envs[0].action_space)
+    pi_c, other = (train_subpolicy(envs, 1024, seed, init=init) for seed in (0, 1))
+    held = {k: v.clone() for k, v in pi_c.policy.state_dict().items()}
+    groups = [SpecFailures(upright.safety_spec, failures)]
+    settings = RefineSettings(subpolicy="box", box_draws=10, box_corrected=20, epochs=2)
+    first, again, towards_other = (
+        refine_policy(cartpole_policy, groups, settings, subpolicy=model) for model in (pi_c, pi_c, other)
+    )
+    assert first.subpolicy_steps == pi_c.num_timesteps == 1024 and first.corrected_trajectories
+    assert all(torch.equal(v, held[k]) for k, v in pi_c.policy.state_dict().items())
+
+    def same(a, b):
+        return all(
+            np.array_equal(x, y)
+            for p, q in zip(a.layers, b.layers, strict=True)
+            for x, y in zip(p, q, strict=True)
+        )
+
+    assert same(first.policy, again.policy)
+    assert not same(first.policy, cartpole_policy) and not same(first.policy, towards_other.policy)
 
 
 @safety_spec(

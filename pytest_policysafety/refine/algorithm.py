@@ -25,7 +25,15 @@ from .correction import CorrectionData, correct, reference_samples
 from .distance import variation_distance
 from .network import PolicyNetwork, export, to_network
 from .settings import RECHECK_SEED_STRIDE, RefineSettings
-from .subpolicy import SUBPOLICY_ENVS, Start, StartsBeforeSaddle, deterministic_actor, train_subpolicy
+from .subpolicy import (
+    SUBPOLICY_ENVS,
+    SUBPOLICY_ROLLOUT,
+    Start,
+    StartsBeforeSaddle,
+    box_starts,
+    deterministic_actor,
+    train_subpolicy,
+)
 
 
 @dataclass(frozen=True)
@@ -51,6 +59,8 @@ class Refinement:
     stats: dict[str, Any] = field(default_factory=dict)
     subpolicy_s: float = 0.0
     correction_s: float = 0.0
+    #: The PPO arguments pi_c trained with beyond ``train_subpolicy``'s defaults (box mode).
+    subpolicy_ppo: dict[str, Any] = field(default_factory=dict)
 
 
 @contextlib.contextmanager
@@ -72,34 +82,69 @@ def global_state_kept() -> Iterator[None]:
         torch.set_num_threads(threads)
 
 
+def _robustness_scale(group: SpecFailures) -> float:
+    """The spec's robustness unit for pi_c's shaping: the median violation of its failures."""
+    violations = [abs(min(c.robustness.values())) for c in group.failures]
+    return max(float(np.median(violations)) if violations else 1.0, 1e-9)
+
+
 def _starts(groups: Sequence[SpecFailures]) -> list[Start]:
     starts = []
     for group in groups:
-        violations = [abs(min(c.robustness.values())) for c in group.failures]
-        scale = float(np.median(violations)) if violations else 1.0
+        scale = _robustness_scale(group)
         for c in group.failures:
             saddle = c.saddle_step
             if saddle is None:
                 saddle = group.spec.saddle_step(c.trajectory, group.fixtures)
             if not saddle:  # None, or violated in the initial state: no policy action can help
                 continue
-            starts.append(Start(group.spec, c.trajectory, saddle, group.fixtures, max(scale, 1e-9)))
+            starts.append(Start(group.spec, c.trajectory, saddle, group.fixtures, scale))
     return starts
+
+
+def _box_starts(
+    groups: Sequence[SpecFailures], starts: Sequence[Start], settings: RefineSettings
+) -> tuple[list[Start], list[Start]]:
+    """``subpolicy="box"``: pi_c's training starts (``settings.box_draws`` uniform draws of each
+    spec's box in its failures' world, and ``starts`` repeated to as many) and the
+    ``settings.box_corrected`` other draws per spec its corrected rollouts also begin at. The
+    draws depend on ``settings.seed`` only."""
+    train: list[Start] = []
+    corrected: list[Start] = []
+    for index, group in enumerate(groups):
+        if not group.failures:
+            continue
+        world, scale = int(group.failures[0].trajectory.seed), _robustness_scale(group)
+        for out, count, purpose in ((train, settings.box_draws, 0), (corrected, settings.box_corrected, 1)):
+            rng = np.random.default_rng([settings.seed, index, purpose, 0xB0])
+            out.extend(box_starts(group.spec, count, scale, world, rng, group.fixtures))
+    return train + list(starts) * max(1, round(len(train) / len(starts))), corrected
+
+
+def _subpolicy_ppo(policy: Policy, settings: RefineSettings) -> dict[str, Any]:
+    """``train_subpolicy``'s PPO arguments: none for ``subpolicy="windows"``; for "box", the
+    settings pi_old's archive records (``MlpPolicy.trained_with``), its rollout ``n_steps`` per
+    environment, the first rollout a critic warm-up."""
+    if settings.subpolicy != "box":
+        return {}
+    trained = dict(getattr(policy, "trained_with", None) or {})
+    rollout = int(trained.pop("n_steps", SUBPOLICY_ROLLOUT // SUBPOLICY_ENVS)) * SUBPOLICY_ENVS
+    return {"rollout": rollout, "critic_warmup": rollout, **trained}
 
 
 def _corrected_data(
     env: StartsBeforeSaddle, model: Any, settings: RefineSettings, old: PolicyNetwork
-) -> tuple[CorrectionData, int]:
-    """pi_c's rollouts from evenly spaced pre-saddle states; keeps those that satisfy the spec
-    (scored with the episodes' real flags). Returns the correction's samples and how many
-    rollouts were kept.
+) -> tuple[CorrectionData, list[Start]]:
+    """pi_c's rollouts from evenly spaced pre-saddle states of ``env.starts``; keeps those that
+    satisfy the spec (scored with the episodes' real flags). Returns the correction's samples
+    and the start of each rollout kept.
 
     Actions and their reference log-probabilities: :func:`reference_samples` (continuous actions
     take the std of pi_old's network ``old``).
     """
     torch.manual_seed(settings.seed)
     actor = deterministic_actor(model, env)
-    states, actions, log_probs, kept = [], [], [], 0
+    states, actions, log_probs, kept = [], [], [], []
     for start in env.starts:
         steps = start.steps(env.window)
         picks = np.unique(
@@ -115,7 +160,7 @@ def _corrected_data(
                 done = terminated or truncated
             if min(start.spec.robustness(env.episode(), start.fixtures).values()) < 0:
                 continue
-            kept += 1
+            kept.append(start)
             batch = torch.as_tensor(np.stack(visited))
             with torch.no_grad():
                 subpolicy = model.policy.get_distribution(batch).distribution
@@ -124,7 +169,7 @@ def _corrected_data(
                     actions.append(action.numpy())
                     log_probs.append(log_prob.numpy())
     if not states:
-        return CorrectionData(np.empty((0,)), np.empty((0,)), np.empty((0,))), 0
+        return CorrectionData(np.empty((0,)), np.empty((0,)), np.empty((0,))), []
     return CorrectionData(np.concatenate(states), np.concatenate(actions), np.concatenate(log_probs)), kept
 
 
@@ -151,10 +196,16 @@ def nominal_states_and_reward(
 
 
 def refine_policy(
-    policy: Policy, groups: Sequence[SpecFailures], settings: RefineSettings | None = None
+    policy: Policy,
+    groups: Sequence[SpecFailures],
+    settings: RefineSettings | None = None,
+    subpolicy: Any = None,
 ) -> Refinement:
-    """Train pi_c on every failure of every spec in ``groups``, then correct pi_old towards it.
+    """Train pi_c on every failure of every spec in ``groups`` (and, with ``settings.subpolicy``
+    "box", on uniform draws of their boxes), then correct pi_old towards it.
 
+    ``subpolicy``: a pi_c already trained (an SB3 PPO model on these specs' observation and
+    action spaces) to correct towards instead; ``settings.subpolicy_steps`` is then not used.
     Returns pi_new in the same format as ``policy``; ``policy`` itself is not modified.
     ``settings`` default: ``RefineSettings()``.
     """
@@ -164,28 +215,39 @@ def refine_policy(
     starts = _starts(groups)
     if not starts:  # every failure violates the spec in its initial state: nothing to learn
         return Refinement(policy, 0, 0, 0, 0, time.perf_counter() - started)
-    envs = [StartsBeforeSaddle(starts, settings.beta, settings.window) for _ in range(SUBPOLICY_ENVS)]
-    env = envs[0]
-    init = (
-        to_network(policy, env.action_space)
-        if settings.init == "old" and isinstance(policy, MlpPolicy)
-        else None
-    )
-    model = train_subpolicy(envs, settings.subpolicy_steps, settings.seed, init=init)
-    network = init if init is not None else to_network(policy, env.action_space)  # pi_c only read init
-    data, kept = _corrected_data(env, model, settings, network)
+    checked: list[Start] = []  # box starts of the corrected rollouts, whose kept ones are checked too
+    train_starts = starts
+    if settings.subpolicy == "box":
+        train_starts, checked = _box_starts(groups, starts, settings)
+    env = StartsBeforeSaddle(starts + checked, settings.beta, settings.window)
+    network = to_network(policy, env.action_space)
+    init = network if settings.init == "old" and isinstance(policy, MlpPolicy) else None
+    if subpolicy is None:
+        envs = [
+            StartsBeforeSaddle(train_starts, settings.beta, settings.window) for _ in range(SUBPOLICY_ENVS)
+        ]
+        ppo = _subpolicy_ppo(policy, settings)
+        model = train_subpolicy(envs, settings.subpolicy_steps, settings.seed, init=init, **ppo)
+        steps = settings.subpolicy_steps
+    else:
+        model, steps, ppo = subpolicy, int(subpolicy.num_timesteps), {}
+    data, kept_starts = _corrected_data(env, model, settings, network)  # pi_c only read the network
+    kept = len(kept_starts)
     subpolicy_s = time.perf_counter() - started
     stats: dict[str, Any] = {}
 
     correctable: dict[int, tuple[SafetySpec, Mapping[str, Any] | None, list[Known]]] = {}
-    for start in starts:  # the failures with a state before their saddle step
+    box = {id(s) for s in checked}
+    for start in starts + [s for s in kept_starts if id(s) in box]:
+        # the failures with a state before their saddle step, and the box draws pi_c passes
         entry = correctable.setdefault(id(start.spec), (start.spec, start.fixtures, []))
         entry[2].append((start.trajectory.params, int(start.trajectory.seed)))
 
     def still_failing(candidate: PolicyNetwork) -> int:
-        """How many of the failures pi_theta is corrected on it still fails, replayed (the
-        round's acceptance asks for none, and more): the correction stops at none, and keeps its
-        best pass. A failure violated at reset is left out: no policy can pass it."""
+        """How many of the failures pi_theta is corrected on (and of the box draws pi_c passes)
+        it still fails, replayed (the round's acceptance asks for none of the failures, and
+        more): the correction stops at none, and keeps its best pass. A failure violated at
+        reset is left out: no policy can pass it."""
         new = export(candidate, policy)
         return sum(
             sum(replay_known(spec, new, known, fixtures, settings.rollout_timeout))
@@ -217,11 +279,12 @@ def refine_policy(
         len(starts),
         kept,
         int(data.states.shape[0]),
-        settings.subpolicy_steps,
+        steps,
         wall_s,
         stats,
         subpolicy_s,
         wall_s - subpolicy_s,
+        ppo,
     )
 
 
@@ -421,6 +484,7 @@ def refine_until_safe(
         record: dict[str, Any] = {
             "iteration": iteration,
             "subpolicy_steps": refined.subpolicy_steps,
+            "subpolicy_ppo": refined.subpolicy_ppo,
             "corrected_trajectories": refined.corrected_trajectories,
             "corrected_states": refined.corrected_states,
             "correction_epochs": int(refined.stats.get("epochs", 0)),

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import stat
 import zipfile
@@ -112,7 +113,7 @@ def export(network: PolicyNetwork, original: Policy) -> Policy:
             )
             for m in linears
         ]
-        return MlpPolicy(original.path, original.format, layers, original.activation, original.log_std)
+        return dataclasses.replace(original, layers=layers)
     return TorchScriptPolicy(original.path, network.body)
 
 

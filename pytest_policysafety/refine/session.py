@@ -71,6 +71,7 @@ def refine_session(session: pytest.Session, options: Options) -> dict[str, Any] 
         clip=asked.clip,
         learning_rate=asked.lr,
         epochs=asked.epochs,
+        subpolicy=asked.subpolicy,
         checks=asked.checks,
         workers=options.workers,
         rollout_timeout=options.rollout_timeout,

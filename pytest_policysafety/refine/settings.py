@@ -17,6 +17,13 @@ class RefineSettings:
     window: states before each saddle point that pi_c may start from.
     subpolicy_steps: PPO environment steps for pi_c.
     init: "old" starts pi_c from pi_old's actor weights (SB3 policies), "fresh" from scratch.
+    subpolicy: where pi_c learns. "windows" (the paper's): episodes that start in the windows
+        before the failures' saddle steps, SB3's PPO defaults. "box": half of its episodes start
+        instead at step 0 of ``box_draws`` uniform draws of each spec's box (the failures'
+        world), its PPO takes the settings pi_old's SB3 PPO archive records (``trained_with``;
+        the rollout is its ``n_steps`` per environment) and its first rollout trains only the
+        critic; pi_c's corrected rollouts also start from ``box_corrected`` other draws, and the
+        correction's stop rule also counts those of them pi_c passes that pi_theta fails.
     clip, learning_rate, epochs, retention: the correction (see ``correction``); ``epochs`` is
         at most how many passes it makes.
     early_stop: end the correction after the first pass at which pi_theta passes every failure
@@ -35,6 +42,9 @@ class RefineSettings:
     window: int = 25
     subpolicy_steps: int = 20_000
     init: str = "old"
+    subpolicy: str = "windows"
+    box_draws: int = 2_000
+    box_corrected: int = 100
     clip: float = 0.2
     learning_rate: float = 3e-5
     epochs: int = 30

@@ -17,7 +17,7 @@ never avoids it.
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -43,6 +43,55 @@ class Start:
     def steps(self, window: int) -> range:
         """Steps whose states precede the saddle point, at most ``window`` of them."""
         return range(max(0, self.saddle_step - window), max(self.saddle_step, 1))
+
+
+def episode_starts(
+    spec: SafetySpec,
+    scale: float,
+    episodes: Iterable[tuple[Mapping[str, Any], int]],
+    fixtures: Mapping[str, Any] | None = None,
+) -> list[Start]:
+    """Starts at step 0 of ``episodes``, each given as (params, reset seed).
+
+    A start's pre-saddle states are ``range(0, saddle_step)``; with ``saddle_step = 1`` its only
+    state is the initial one, so :class:`StartsBeforeSaddle` begins an ordinary episode there,
+    with the spec's penalty in units of ``scale``.
+    """
+    simulator = spec.simulator()
+    space = simulator.env.action_space
+    adapter = simulator.adapter
+    starts = []
+    for params, seed in episodes:
+        obs = simulator.reset(dict(params), seed)
+        extras = adapter.extras(simulator.env) if adapter else {}
+        record = Trajectory(
+            observations=np.array(obs)[None],
+            actions=np.empty((0, *(space.shape or ())), dtype=space.dtype),
+            rewards=np.empty(0),
+            params=dict(params),
+            terminated=False,
+            truncated=False,
+            seed=seed,
+            extras={k: np.array([v]) for k, v in extras.items()},
+            channels=simulator.channels,
+        )
+        starts.append(Start(spec, record, 1, fixtures, scale))
+    simulator.close()
+    return starts
+
+
+def box_starts(
+    spec: SafetySpec,
+    count: int,
+    scale: float,
+    world: int,
+    rng: np.random.Generator,
+    fixtures: Mapping[str, Any] | None = None,
+) -> list[Start]:
+    """``count`` :func:`episode_starts` of uniform draws of ``spec``'s box (from ``rng``), reset
+    with seed ``world``: ordinary episodes of the box."""
+    draws = [spec.space.to_params(spec.space.from_unit(rng.random(spec.space.dim))) for _ in range(count)]
+    return episode_starts(spec, scale, ((params, world) for params in draws), fixtures)
 
 
 class _Record:
