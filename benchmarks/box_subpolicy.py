@@ -39,6 +39,7 @@ from pytest_policysafety.refine.algorithm import (
 )
 from pytest_policysafety.refine.network import save as save_policy
 from pytest_policysafety.refine.network import to_network
+from pytest_policysafety.refine.settings import CORRECTION_LEARNING_RATES
 from pytest_policysafety.refine.subpolicy import (
     SUBPOLICY_ENVS,
     Start,
@@ -81,7 +82,7 @@ def main() -> None:
         type=float,
         nargs="+",
         default=[RefineSettings.learning_rate],
-        help="the correction's learning rates, one correction each",
+        help="the correction's learning rates, one correction each (default: subpolicy='box''s)",
     )
     parser.add_argument(
         "--searches",
@@ -118,7 +119,12 @@ def main() -> None:
             f"{' '.join(map(str, args.steps))} --draws {args.draws} --seed {args.seed} --lr {args.lr} "
             f"--rollout {args.rollout} --gamma {args.gamma} --warmup {args.warmup}"
             + (
-                f" --correct {args.correct} --correct-lr {' '.join(map(str, args.correct_lr))}"
+                f" --correct {args.correct}"
+                + (
+                    f" --correct-lr {' '.join(map(str, args.correct_lr))}"
+                    if args.correct_lr != [None]
+                    else ""
+                )
                 if args.correct is not None
                 else ""
             )
@@ -162,7 +168,7 @@ def main() -> None:
         )
         stats = refined.stats
         return {
-            "learning_rate": learning_rate,
+            "learning_rate": learning_rate or CORRECTION_LEARNING_RATES["box"],
             "kept_rollouts": refined.corrected_trajectories,
             "of_rollouts": len(failure_starts) * settings.starts_per_failure + args.correct,
             "samples": refined.corrected_states,

@@ -47,7 +47,10 @@ def parse_variant(text: str) -> dict:
         if not hasattr(defaults, name):
             raise SystemExit(f"unknown RefineSettings field {name!r}")
         default = getattr(defaults, name)
-        out[name] = value if isinstance(default, str) else type(default)(float(value))
+        if isinstance(default, str):
+            out[name] = value
+        else:  # a number; None stands for one (the correction's learning rate)
+            out[name] = float(value) if default is None else type(default)(float(value))
     return out
 
 

@@ -68,7 +68,7 @@ def run(
     window: int = 25,
     retention: float = 1.0,
     first_searches: int = 1,
-    learning_rate: float = RefineSettings.learning_rate,
+    learning_rate: float | None = RefineSettings.learning_rate,
     clip: float = RefineSettings.clip,
     refine_seed: int = 0,
     subpolicy: str = RefineSettings.subpolicy,
@@ -112,7 +112,7 @@ def run(
         "subpolicy_steps": steps,
         "beta": beta,
         "window": window,
-        "learning_rate": learning_rate,
+        "learning_rate": settings.correction_learning_rate,
         "clip": clip,
         "refine_seed": refine_seed,
         "subpolicy": subpolicy,
@@ -176,7 +176,10 @@ def main() -> None:
         "--retention", type=float, default=1.0, help="the correction's KL weight on pi_old's states (lambda)"
     )
     parser.add_argument(
-        "--lr", type=float, default=RefineSettings.learning_rate, help="the correction's learning rate"
+        "--lr",
+        type=float,
+        default=RefineSettings.learning_rate,
+        help="the correction's learning rate (default: that of --subpolicy, as --refine-lr)",
     )
     parser.add_argument(
         "--clip", type=float, default=RefineSettings.clip, help="the correction's clip range (epsilon)"
@@ -221,7 +224,7 @@ def main() -> None:
         f"--steps {args.steps} --beta {args.beta:g} --iterations {args.iterations} --window {args.window}"
         + (f" --retention {args.retention:g}" if args.retention != 1.0 else "")
         + (f" --first-searches {args.first_searches}" if args.first_searches != 1 else "")
-        + (f" --lr {args.lr:g}" if args.lr != RefineSettings.learning_rate else "")
+        + (f" --lr {args.lr:g}" if args.lr is not None else "")
         + (f" --clip {args.clip:g}" if args.clip != RefineSettings.clip else "")
         + (f" --seed {args.seed}" if args.seed else "")
         + (f" --subpolicy {args.subpolicy}" if args.subpolicy != RefineSettings.subpolicy else ""),

@@ -13,7 +13,7 @@ from typing import Any
 
 import pytest
 
-from .refine.settings import RECHECK_SEED_STRIDE, RefineSettings
+from .refine.settings import CORRECTION_LEARNING_RATES, RECHECK_SEED_STRIDE, RefineSettings
 from .search import DEFAULT_BATCH, MAX_BATCH, SEARCH_NAMES
 
 #: The refinement's defaults, which the ``--refine-*`` options take.
@@ -142,7 +142,9 @@ OPTIONS: tuple[Option, ...] = (
     Option("--refine-clip", "refine_clip", "refine.clip", "float",
            "clip epsilon of the correction's PPO objective", default=_REFINE.clip, minimum=1e-6, metavar="X"),
     Option("--refine-lr", "refine_lr", "refine.lr", "float",
-           "learning rate of the correction", default=_REFINE.learning_rate, minimum=1e-9, metavar="X"),
+           "learning rate of the correction", minimum=1e-9, metavar="X",
+           shown_default=f"{CORRECTION_LEARNING_RATES['windows']:g}; "
+           f"{CORRECTION_LEARNING_RATES['box']:g} with --refine-subpolicy box"),
     Option("--refine-epochs", "refine_epochs", "refine.epochs", "int",
            "at most this many epochs of the correction, which stops once the failures it corrects pass "
            f"or after {_REFINE.patience} epochs without fewer of them failing, and keeps its best epoch",
@@ -188,7 +190,7 @@ class RefineOptions:
     window: int
     beta: float
     clip: float
-    lr: float
+    lr: float | None
     epochs: int
     subpolicy: str = _REFINE.subpolicy
 

@@ -266,7 +266,7 @@ def refine_policy(
             data,
             retention_states,
             clip=settings.clip,
-            learning_rate=settings.learning_rate,
+            learning_rate=settings.correction_learning_rate,
             epochs=settings.epochs,
             retention=settings.retention,
             seed=settings.seed,

@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 from .network import PolicyNetwork
-from .settings import RefineSettings
+from .settings import CORRECTION_LEARNING_RATES, RefineSettings
 
 
 def clipped_objective(log_prob: torch.Tensor, log_prob_reference: torch.Tensor, clip: float) -> torch.Tensor:
@@ -87,7 +87,7 @@ def correct(
     retention_states: np.ndarray,
     *,
     clip: float = 0.2,
-    learning_rate: float = RefineSettings.learning_rate,
+    learning_rate: float = CORRECTION_LEARNING_RATES["windows"],
     epochs: int = 30,
     batch_size: int = 256,
     retention: float = 1.0,

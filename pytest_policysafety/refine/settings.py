@@ -4,6 +4,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+#: The correction's learning rate for each ``subpolicy`` when ``learning_rate`` is None: the
+#: small one was chosen on the windows' pi_c (docs/refinement.md), the large one on pi_c
+#: trained over the box, whose stop rule also counts box draws.
+CORRECTION_LEARNING_RATES = {"windows": 3e-5, "box": 1e-3}
+
 #: A round's fresh searches use seeds run seed + this x iteration + 0, 1, ..., checks - 1, so
 #: ``checks`` may be at most this many without two rounds sharing a seed.
 RECHECK_SEED_STRIDE = 1000
@@ -25,7 +30,8 @@ class RefineSettings:
         critic; pi_c's corrected rollouts also start from ``box_corrected`` other draws, and the
         correction's stop rule also counts those of them pi_c passes that pi_theta fails.
     clip, learning_rate, epochs, retention: the correction (see ``correction``); ``epochs`` is
-        at most how many passes it makes.
+        at most how many passes it makes; ``learning_rate`` None takes
+        :data:`CORRECTION_LEARNING_RATES` of ``subpolicy`` (:attr:`correction_learning_rate`).
     early_stop: end the correction after the first pass at which pi_theta passes every failure
         it is corrected on, replayed, or after ``patience`` passes in a row without fewer of them
         failing, and keep the earliest pass with the fewest failing.
@@ -46,7 +52,7 @@ class RefineSettings:
     box_draws: int = 2_000
     box_corrected: int = 100
     clip: float = 0.2
-    learning_rate: float = 3e-5
+    learning_rate: float | None = None
     epochs: int = 30
     retention: float = 1.0
     early_stop: bool = True
@@ -59,3 +65,10 @@ class RefineSettings:
     checks: int = 2
     workers: int = 1
     rollout_timeout: float | None = None
+
+    @property
+    def correction_learning_rate(self) -> float:
+        """The correction's learning rate: ``learning_rate``, else its ``subpolicy``'s default."""
+        if self.learning_rate is not None:
+            return self.learning_rate
+        return CORRECTION_LEARNING_RATES[self.subpolicy]
