@@ -103,19 +103,20 @@ def _starts(groups: Sequence[SpecFailures]) -> list[Start]:
 
 
 def _box_starts(
-    groups: Sequence[SpecFailures], starts: Sequence[Start], settings: RefineSettings
+    groups: Sequence[SpecFailures], starts: Sequence[Start], settings: RefineSettings, train_pi_c: bool
 ) -> tuple[list[Start], list[Start]]:
     """``subpolicy="box"``: pi_c's training starts (``settings.box_draws`` uniform draws of each
-    spec's box in its failures' world, and ``starts`` repeated to as many) and the
-    ``settings.box_corrected`` other draws per spec its corrected rollouts also begin at. The
-    draws depend on ``settings.seed`` only."""
+    spec's box in its failures' world, and ``starts`` repeated to as many; only ``starts``
+    unless ``train_pi_c``) and the ``settings.box_corrected`` other draws per spec its corrected
+    rollouts also begin at. The draws depend on ``settings.seed`` only."""
     train: list[Start] = []
     corrected: list[Start] = []
     for index, group in enumerate(groups):
         if not group.failures:
             continue
         world, scale = int(group.failures[0].trajectory.seed), _robustness_scale(group)
-        for out, count, purpose in ((train, settings.box_draws, 0), (corrected, settings.box_corrected, 1)):
+        draws = settings.box_draws if train_pi_c else 0
+        for out, count, purpose in ((train, draws, 0), (corrected, settings.box_corrected, 1)):
             rng = np.random.default_rng([settings.seed, index, purpose, 0xB0])
             out.extend(box_starts(group.spec, count, scale, world, rng, group.fixtures))
     return train + list(starts) * max(1, round(len(train) / len(starts))), corrected
@@ -218,7 +219,7 @@ def refine_policy(
     checked: list[Start] = []  # box starts of the corrected rollouts, whose kept ones are checked too
     train_starts = starts
     if settings.subpolicy == "box":
-        train_starts, checked = _box_starts(groups, starts, settings)
+        train_starts, checked = _box_starts(groups, starts, settings, train_pi_c=subpolicy is None)
     env = StartsBeforeSaddle(starts + checked, settings.beta, settings.window)
     network = to_network(policy, env.action_space)
     init = network if settings.init == "old" and isinstance(policy, MlpPolicy) else None
