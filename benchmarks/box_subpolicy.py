@@ -39,12 +39,12 @@ from pytest_policysafety.refine.algorithm import (
 )
 from pytest_policysafety.refine.network import save as save_policy
 from pytest_policysafety.refine.network import to_network
-from pytest_policysafety.refine.settings import CORRECTION_LEARNING_RATES
 from pytest_policysafety.refine.subpolicy import (
     SUBPOLICY_ENVS,
     Start,
     StartsBeforeSaddle,
     box_starts,
+    half_and_half,
     subpolicy_as_policy,
     train_subpolicy,
 )
@@ -102,7 +102,7 @@ def main() -> None:
     failure_starts = algorithm._starts([SpecFailures(spec, before.failures)])
     scale = failure_starts[0].scale
     box = train_draws(spec, TRAIN_DRAWS, scale)
-    mixed = box + failure_starts * max(1, round(len(box) / len(failure_starts)))
+    mixed = half_and_half(box, failure_starts)
     old = {
         "first_search_failing": len(before.failures),
         "uniform_failing": uniform_failing(spec, policy, args.draws),
@@ -158,17 +158,13 @@ def main() -> None:
         (pi_c's safe rollouts from the failures' windows and from ``--correct`` box draws, the
         stop rule counting both), judged alike."""
         clock = time.perf_counter()
-        refined = refine_policy(
-            policy,
-            [SpecFailures(spec, before.failures)],
-            dataclasses.replace(
-                settings, subpolicy="box", box_corrected=args.correct, learning_rate=learning_rate
-            ),
-            subpolicy=model,
+        box_settings = dataclasses.replace(
+            settings, subpolicy="box", box_corrected=args.correct, learning_rate=learning_rate
         )
+        refined = refine_policy(policy, [SpecFailures(spec, before.failures)], box_settings, subpolicy=model)
         stats = refined.stats
         return {
-            "learning_rate": learning_rate or CORRECTION_LEARNING_RATES["box"],
+            "learning_rate": box_settings.correction_learning_rate,
             "kept_rollouts": refined.corrected_trajectories,
             "of_rollouts": len(failure_starts) * settings.starts_per_failure + args.correct,
             "samples": refined.corrected_states,

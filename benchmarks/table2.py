@@ -67,6 +67,7 @@ from pytest_policysafety.refine.subpolicy import (
     Start,
     StartsBeforeSaddle,
     episode_starts,
+    half_and_half,
     train_subpolicy,
 )
 
@@ -235,8 +236,7 @@ def run(env: str, args: argparse.Namespace, save: Callable[[dict], None]) -> dic
     failure_starts = algorithm._starts([SpecFailures(spec, before.failures)])
     scale = failure_starts[0].scale
     nominal = nominal_starts(spec, NOMINAL_STARTS, scale)
-    repeat = max(1, round(len(nominal) / len(failure_starts)))
-    mixed = nominal + failure_starts * repeat
+    mixed = half_and_half(nominal, failure_starts)
     rows: list[dict] = []
     entry = {
         "spec": spec.name,
@@ -250,7 +250,7 @@ def run(env: str, args: argparse.Namespace, save: Callable[[dict], None]) -> dic
         "penalty_scale": scale,
         "failure_starts": len(failure_starts),
         "nominal_starts": len(nominal),
-        "C_counterexample_fraction": len(failure_starts) * repeat / len(mixed),
+        "C_counterexample_fraction": (len(mixed) - len(nominal)) / len(mixed),
         "rows": rows,
     }
 

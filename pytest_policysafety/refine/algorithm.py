@@ -32,6 +32,7 @@ from .subpolicy import (
     StartsBeforeSaddle,
     box_starts,
     deterministic_actor,
+    half_and_half,
     train_subpolicy,
 )
 
@@ -119,7 +120,7 @@ def _box_starts(
         for out, count, purpose in ((train, draws, 0), (corrected, settings.box_corrected, 1)):
             rng = np.random.default_rng([settings.seed, index, purpose, 0xB0])
             out.extend(box_starts(group.spec, count, scale, world, rng, group.fixtures))
-    return train + list(starts) * max(1, round(len(train) / len(starts))), corrected
+    return half_and_half(train, starts), corrected
 
 
 def _subpolicy_ppo(policy: Policy, settings: RefineSettings) -> dict[str, Any]:

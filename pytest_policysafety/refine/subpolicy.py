@@ -94,6 +94,12 @@ def box_starts(
     return episode_starts(spec, scale, ((params, world) for params in draws), fixtures)
 
 
+def half_and_half(episodes: Sequence[Start], failures: Sequence[Start]) -> list[Start]:
+    """``episodes`` followed by ``failures`` repeated to about as many (at least once): a
+    :class:`StartsBeforeSaddle` over them begins about half its episodes at each kind."""
+    return list(episodes) + list(failures) * max(1, round(len(episodes) / len(failures)))
+
+
 class _Record:
     """Observations, actions and rewards of one episode, in preallocated arrays."""
 
