@@ -492,15 +492,16 @@ def test_a_refinement_that_cannot_remove_the_failures_says_so_keeps_its_best_and
         "--refine",
         "--refine-steps=8000",
         "--refine-lr=1e-9",
-        "--refine-iterations=1",
+        "--refine-iterations=2",
         "--refine-out=out/best.zip",
         "--safety-batch=2",
+        "--safety-store=none",  # no store entry joins the known failures: they are counted below
         "--safety-report=r.json",
     )
     result.stdout.fnmatch_lines(
         [
-            "*refinement could not remove every failure: the best policy (iteration 1) still fails * of * "
-            "known failures and * rollouts of its fresh searches*",
+            "*refinement could not remove every failure: the best policy (iteration *) still fails * of the * "
+            "failures known at the end, its fresh searches' * among them*",
             "*written to*out/best.zip",
         ]
     )
@@ -509,9 +510,19 @@ def test_a_refinement_that_cannot_remove_the_failures_says_so_keeps_its_best_and
     assert load_policy(out).format == "sb3"
     assert stat.S_IMODE(out.stat().st_mode) == 0o644  # the input's, not mkstemp's 0600
     section = json.loads((pytester.path / "r.json").read_text())["refinement"]
-    after = section["specs"][0]["after"]
-    assert section["iterations"][0]["corrected_trajectories"] > 0
+    spec = section["specs"][0]
+    after, rounds = spec["after"], section["iterations"]
+    assert len(rounds) == 2 and all(r["corrected_trajectories"] > 0 for r in rounds)
     assert after["known_failures"] > 0 and not after["passed"] and not section["passed"]
+    # both rounds are judged on every failure known at the end: pi_old's and both rounds' searches'
+    found = spec["before"]["known_failures"] + sum(r["failing_evaluations"] for r in rounds)
+    assert after["known_replayed"] == found
+    # round 1 met round 2's findings only at the end, so it fails at least what it failed then
+    assert (
+        rounds[0]["known_failures_at_end"] >= rounds[0]["known_failures"] + rounds[0]["failing_evaluations"]
+    )
+    assert after["known_failures"] == rounds[section["best_iteration"] - 1]["known_failures_at_end"]
+    assert after["known_failures"] == min(r["known_failures_at_end"] for r in rounds)
     # the re-checks search with the first run's batch
     assert [s["batch"] for s in after["fresh_searches"]] == [2, 2]
 

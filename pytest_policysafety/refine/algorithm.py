@@ -395,8 +395,9 @@ class Outcome:
 
     ``policy`` is None when no round changed the policy (no corrected trajectory in any round):
     there is nothing to write, and ``message`` says why. ``passed``: the best round's pi_new
-    passed every known failure and every fresh search of every spec. ``failing``: its failing
-    known failures plus its failing fresh-search rollouts.
+    passed every known failure and every fresh search of every spec. ``failing``: how many of
+    the failures known at the end it fails (pi_old's, the store's and every round's searches'),
+    0 when it passed.
     """
 
     policy: Policy | None
@@ -448,8 +449,12 @@ def refine_until_safe(
     found, and (b) passes ``settings.checks`` fresh searches in the same world (reset seed) with
     distinct seeds. A round that corrected nothing (pi_new is its pi_old) is not re-checked and is
     no candidate, and the next round trains pi_c for twice its steps (at most ``MAX_STEP_GROWTH``
-    times ``settings.subpolicy_steps``). The best candidate passed, else has the fewest failing
-    known failures and fresh-search rollouts, then the highest nominal reward.
+    times ``settings.subpolicy_steps``). The best candidate is the round that passed; when none
+    did, every candidate is judged on the same evidence: it is also replayed on the failures the
+    later rounds' searches found, so each is scored on every failure known at the end (its own
+    fresh-search failures among them), and the fewest failing wins, then the highest nominal
+    reward, then the earlier round. The best's ``known_replayed``/``known_failures`` are then
+    those of that whole set, and each round's record carries its ``known_failures_at_end``.
 
     Each round's record is appended to ``records`` (a new list by default) once the round is
     done, so a caller that is interrupted keeps the rounds that finished.
@@ -473,7 +478,8 @@ def refine_until_safe(
         for run in runs
     }
     records = [] if records is None else records
-    current, best, reasons, steps = original, None, [], settings.subpolicy_steps
+    current, reasons, steps = original, [], settings.subpolicy_steps
+    candidates: list[_Candidate] = []
     for iteration in range(1, iterations + 1):
         groups = [
             SpecFailures(run.spec, failures[run.nodeid], run.fixtures) for run in runs if failures[run.nodeid]
@@ -505,9 +511,12 @@ def refine_until_safe(
             continue
         checking = time.perf_counter()
         after = {}
+        candidate = _Candidate(iteration, refined.policy, record, after)
         for run in runs:
             replayed = known[run.nodeid]
             failed = replay_known(run.spec, refined.policy, replayed, run.fixtures, settings.rollout_timeout)
+            candidate.replayed[run.nodeid] = len(failed)
+            candidate.failing[run.nodeid] = sum(failed)
             searches = []
             for check in range(settings.checks):
                 # a fresh search seed, in the same world (reset seed) the failures were found in
@@ -540,8 +549,8 @@ def refine_until_safe(
         for run in runs:  # the next round's pi_new must also pass what this round's searches found
             _merge_known(known[run.nodeid], _known_of(failures[run.nodeid]))
         passed = all(f["passed"] for f in after.values())
-        failing = sum(f["known_failures"] + f["failing_evaluations"] for f in after.values())
-        mean_reward = float(np.mean([f["nominal_reward"] for f in after.values()]))
+        candidate.reward = float(np.mean([f["nominal_reward"] for f in after.values()]))
+        candidates.append(candidate)
         record.update(
             passed=passed,
             known_failures=sum(f["known_failures"] for f in after.values()),
@@ -551,16 +560,63 @@ def refine_until_safe(
         )
         record["wall_s"] = refined.wall_s + record["recheck_s"]
         records.append(record)
-        if best is None or (not passed, failing, -mean_reward) < (not best[0], best[1], -best[2]):
-            best = (passed, failing, mean_reward, iteration, refined.policy, after)
         if passed:
             break
         current = refined.policy
-    wall_s = time.perf_counter() - started
-    if best is None:
+    if not candidates:
         rounds = f"{len(reasons)} round{'' if len(reasons) == 1 else 's'}"
         why = reasons[0] if len(set(reasons)) == 1 else "; ".join(dict.fromkeys(reasons))
         message = f"refinement changed nothing in {rounds}, so no policy was written: {why}"
-        return Outcome(None, None, False, 0, before, {}, records, wall_s, message)
-    passed, failing, _, iteration, policy, after = best
-    return Outcome(policy, iteration, passed, failing, before, after, records, wall_s)
+        return Outcome(None, None, False, 0, before, {}, records, time.perf_counter() - started, message)
+    best, passed = candidates[-1], all(f["passed"] for f in candidates[-1].after.values())
+    after = best.after
+    if not passed:  # no round passed: judge every candidate on every failure known at the end
+        best = _best_on_all_known(candidates, runs, known, settings)
+        after = {
+            nodeid: {
+                **figures,
+                "known_replayed": best.replayed[nodeid],
+                "known_failures": best.failing[nodeid],
+                "passed": figures["passed"] and not best.failing[nodeid],
+            }
+            for nodeid, figures in best.after.items()
+        }
+    failing = sum(f["known_failures"] for f in after.values())
+    wall_s = time.perf_counter() - started
+    return Outcome(best.policy, best.iteration, passed, failing, before, after, records, wall_s)
+
+
+@dataclass
+class _Candidate:
+    """A round's pi_new and how it fared: ``replayed[nodeid]`` known failures replayed on it (a
+    prefix of the refinement's known list for the spec), ``failing[nodeid]`` of them failing."""
+
+    iteration: int
+    policy: Policy
+    record: dict[str, Any]
+    after: dict[str, dict[str, Any]]
+    reward: float = 0.0
+    replayed: dict[str, int] = field(default_factory=dict)
+    failing: dict[str, int] = field(default_factory=dict)
+
+
+def _best_on_all_known(
+    candidates: Sequence[_Candidate],
+    runs: Sequence[SpecRun],
+    known: Mapping[str, Sequence[Known]],
+    settings: RefineSettings,
+) -> _Candidate:
+    """Replay on each candidate the known failures it has not met (those the later rounds'
+    searches found, and its own searches'), then return the one failing fewest of them all (then
+    the highest nominal reward, then the earliest). Updates each candidate's ``replayed`` and
+    ``failing`` to the whole known set, and its record's ``known_failures_at_end``.
+    """
+    for candidate in candidates:
+        for run in runs:
+            nodeid = run.nodeid
+            unseen = known[nodeid][candidate.replayed[nodeid] :]
+            failed = replay_known(run.spec, candidate.policy, unseen, run.fixtures, settings.rollout_timeout)
+            candidate.failing[nodeid] += sum(failed)
+            candidate.replayed[nodeid] = len(known[nodeid])
+        candidate.record["known_failures_at_end"] = sum(candidate.failing.values())
+    return min(candidates, key=lambda c: (sum(c.failing.values()), -c.reward, c.iteration))

@@ -148,8 +148,8 @@ def refine_session(session: pytest.Session, options: Options) -> dict[str, Any] 
             f"and {settings.checks} fresh search{'' if settings.checks == 1 else 'es'} per spec"
             if outcome.passed
             else f"refinement could not remove every failure: the best policy (iteration "
-            f"{outcome.best_iteration}) still fails {known} of {replayed} known failures and "
-            f"{fresh} rollouts of its fresh searches "
+            f"{outcome.best_iteration}) still fails {known} of the {replayed} failures known at the "
+            f"end, its fresh searches' {fresh} among them "
             f"(the input failed {sum(len(run.result.failures) for run in runs)})"
         ),
     )
