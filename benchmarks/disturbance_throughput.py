@@ -58,10 +58,10 @@ def rate(config: str, steps: int) -> float:
     actor = load_policy(POLICY).bind(sim.env.observation_space, sim.env.action_space)
     rng = np.random.default_rng(0)
     done = 0
-    sim.rollout(actor, space.to_params(space.from_unit(rng.random(space.dim))), 0)  # warm-up
+    sim.rollout(actor, space.uniform(rng), 0)  # warm-up
     started = time.process_time()
     while done < steps:
-        done += len(sim.rollout(actor, space.to_params(space.from_unit(rng.random(space.dim))), 0))
+        done += len(sim.rollout(actor, space.uniform(rng), 0))
     return done / (time.process_time() - started)
 
 

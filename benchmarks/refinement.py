@@ -52,10 +52,7 @@ def uniform_failing(spec, policy, draws: int = UNIFORM_DRAWS, seed: int = 0) -> 
     """How many of ``draws`` uniform parameter draws from the spec's box ``policy`` fails (the
     world of the spec's seed): the share of the box it fails, which a BO search's count is not."""
     rng = np.random.default_rng([seed, 0x0F])
-    known = [
-        (spec.space.to_params(spec.space.from_unit(rng.random(spec.space.dim))), spec.seed)
-        for _ in range(draws)
-    ]
+    known = [(spec.space.uniform(rng), spec.seed) for _ in range(draws)]
     return sum(replay_known(spec, policy, known))
 
 

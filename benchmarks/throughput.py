@@ -57,7 +57,7 @@ def our_rate(env_id: str, kwargs: dict, bounds: dict, policy, steps: int) -> flo
     done = 0
     started = time.perf_counter()
     while done < steps:
-        done += len(sim.rollout(actor, space.to_params(space.from_unit(rng.random(space.dim))), 0))
+        done += len(sim.rollout(actor, space.uniform(rng), 0))
     return done / (time.perf_counter() - started)
 
 

@@ -158,6 +158,10 @@ class ParameterSpace:
         x = np.asarray(x, dtype=float)
         return bool(np.all(x >= self.low) and np.all(x <= self.high))
 
+    def uniform(self, rng: np.random.Generator) -> Params:
+        """Named parameters of one uniform draw of the box, ``dim`` numbers from ``rng``."""
+        return self.to_params(self.from_unit(rng.random(self.dim)))
+
     def to_params(self, x: np.ndarray) -> Params:
         """Named parameters for a point ``x`` (dim,): floats, or lists for vector parameters."""
         out: Params = {}

@@ -42,7 +42,7 @@ def simulator(bounds=BOUNDS):
 def test_first_step_matches_the_equations_of_motion_for_random_parameters(seed):
     rng = np.random.default_rng(seed)
     space = ParameterSpace("s", BOUNDS)
-    params = space.to_params(space.from_unit(rng.random(space.dim)))
+    params = space.uniform(rng)
     action = int(rng.integers(2))
     trajectory = simulator().rollout(lambda obs: action, params, seed=seed)
     assert trajectory.observations[0].tolist() == pytest.approx(params["state"], abs=1e-7)

@@ -299,10 +299,7 @@ def paired_distance(
     spaces = (simulator.env.observation_space, simulator.env.action_space)
     old_actor, new_actor = old.bind(*spaces), new.bind(*spaces)
     rng = np.random.default_rng([seed, 0xD5])
-    cases = [
-        (spec.space.to_params(spec.space.from_unit(rng.random(spec.space.dim))), spec.seed)
-        for _ in range(rollouts)
-    ]
+    cases = [(spec.space.uniform(rng), spec.seed) for _ in range(rollouts)]
     cases += [(c.params, c.trajectory.seed) for c in failures]
     pairs = [
         (simulator.rollout(old_actor, p, s).observations, simulator.rollout(new_actor, p, s).observations)

@@ -90,7 +90,7 @@ def box_starts(
 ) -> list[Start]:
     """``count`` :func:`episode_starts` of uniform draws of ``spec``'s box (from ``rng``), reset
     with seed ``world``: ordinary episodes of the box."""
-    draws = [spec.space.to_params(spec.space.from_unit(rng.random(spec.space.dim))) for _ in range(count)]
+    draws = [spec.space.uniform(rng) for _ in range(count)]
     return episode_starts(spec, scale, ((params, world) for params in draws), fixtures)
 
 
