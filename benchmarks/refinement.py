@@ -116,6 +116,7 @@ def run(
         "budget": spec.budget,
         "iterations_run": len(outcome.iterations),
         "best_iteration": outcome.best_iteration,
+        "best_candidate": outcome.best_kind,
         "passed": outcome.passed,
         "first_searches": first_searches,
         "failing_before": len(before.failures),
@@ -152,6 +153,23 @@ def run(
         "correction_kept_epoch": [r.get("correction_kept_epoch") for r in outcome.iterations],
         "correction_failing": [r.get("correction_failing") for r in outcome.iterations],
         "known_failing_per_iteration": [r.get("known_failures", "-") for r in outcome.iterations],
+        "known_failing_at_end_per_iteration": [r.get("known_failures_at_end") for r in outcome.iterations],
+        # box mode: pi_c itself as the round's second candidate (known failing, fresh failing, reward)
+        "pi_c_per_iteration": [_pi_c_figures(r.get("pi_c")) for r in outcome.iterations],
+        "pi_c_recheck_s": sum(r.get("pi_c", {}).get("recheck_s", 0.0) for r in outcome.iterations),
+    }
+
+
+def _pi_c_figures(figures: dict | None) -> dict | None:
+    if not figures or "skipped" in figures:
+        return figures
+    (spec,) = figures["specs"].values()
+    return {
+        "known_failures": figures["known_failures"],
+        "failing_evaluations": figures["failing_evaluations"],
+        "known_failures_at_end": figures.get("known_failures_at_end"),
+        "nominal_reward": spec["nominal_reward"],
+        "passed": figures["passed"],
     }
 
 

@@ -215,6 +215,14 @@ def test_box_mode_trains_pi_c_with_pi_old_s_ppo_settings_and_corrects_on_box_dra
         cartpole_policy, [SpecFailures(upright.safety_spec, failures)], RefineSettings(subpolicy_steps=1024)
     )
     assert windows.subpolicy_ppo == {} and windows.corrected_trajectories <= 3 * len(failures)
+    # box mode's pi_c, trained from pi_old's weights, comes back in pi_old's format as a candidate
+    pi_c = refined.subpolicy_policy
+    assert pi_c.format == cartpole_policy.format and pi_c.activation == cartpole_policy.activation
+    assert [w.shape for w, _ in pi_c.layers] == [w.shape for w, _ in cartpole_policy.layers]
+    assert not all(
+        np.array_equal(a[0], b[0]) for a, b in zip(pi_c.layers, cartpole_policy.layers, strict=True)
+    )
+    assert windows.subpolicy_policy is None
 
 
 def test_refine_policy_corrects_towards_a_given_pi_c_deterministically_and_leaves_it_unchanged(
@@ -525,6 +533,42 @@ def test_a_refinement_that_cannot_remove_the_failures_says_so_keeps_its_best_and
     assert after["known_failures"] == min(r["known_failures_at_end"] for r in rounds)
     # the re-checks search with the first run's batch
     assert [s["batch"] for s in after["fresh_searches"]] == [2, 2]
+
+
+def test_box_mode_checks_pi_c_itself_when_pi_new_fails_on_the_same_evidence(pytester, cartpole_policy_path):
+    policy = pytester.path / "cartpole.zip"
+    policy.write_bytes(cartpole_policy_path.read_bytes())
+    pytester.makepyfile(test_lander=REFINE_SPEC)
+    # a correction with this learning rate leaves pi_new at pi_old, so pi_new fails its re-check
+    result = pytester.runpytest(
+        f"--policy={policy}",
+        "--refine",
+        "--refine-subpolicy=box",
+        "--refine-lr=1e-9",
+        "--refine-iterations=1",
+        "--safety-store=none",
+        "--safety-report=r.json",
+    )
+    section = json.loads((pytester.path / "r.json").read_text())["refinement"]
+    round_1 = section["iterations"][0]
+    assert not round_1["passed"] and round_1["known_failures"] > 0
+    pi_c = round_1["pi_c"]  # checked on the same evidence: the same known failures and search seeds
+    spec = next(iter(pi_c["specs"].values()))
+    assert spec["known_replayed"] == next(iter(round_1["specs"].values()))["known_replayed"]
+    assert [f["seed"] for f in spec["fresh_searches"]] == [
+        f["seed"] for f in next(iter(round_1["specs"].values()))["fresh_searches"]
+    ]
+    assert pi_c["known_failures"] < round_1["known_failures"]  # pi_c learnt over the box
+    assert section["best_candidate"] == "pi_c"
+    result.stdout.fnmatch_lines(
+        ["*refined policy (iteration 1 of 1) (pi_c itself, trained over the box) written to*"]
+    )
+    assert (result.ret == pytest.ExitCode.OK) == pi_c["passed"] == section["passed"]
+    written = load_policy(section["output"])
+    assert written.format == "sb3"
+    assert not all(
+        np.array_equal(a[0], b[0]) for a, b in zip(written.layers, load_policy(policy).layers, strict=True)
+    )
 
 
 PUSH_SPEC = """

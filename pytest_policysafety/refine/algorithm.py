@@ -33,6 +33,7 @@ from .subpolicy import (
     box_starts,
     deterministic_actor,
     half_and_half,
+    subpolicy_as_policy,
     train_subpolicy,
 )
 
@@ -62,6 +63,9 @@ class Refinement:
     correction_s: float = 0.0
     #: The PPO arguments pi_c trained with beyond ``train_subpolicy``'s defaults (box mode).
     subpolicy_ppo: dict[str, Any] = field(default_factory=dict)
+    #: Box mode, pi_c trained here from pi_old's weights: pi_c's actor in pi_old's format (its
+    #: deterministic actions; pi_old's std), a candidate beside pi_new. None otherwise.
+    subpolicy_policy: Policy | None = None
 
 
 @contextlib.contextmanager
@@ -208,8 +212,9 @@ def refine_policy(
 
     ``subpolicy``: a pi_c already trained (an SB3 PPO model on these specs' observation and
     action spaces) to correct towards instead; ``settings.subpolicy_steps`` is then not used.
-    Returns pi_new in the same format as ``policy``; ``policy`` itself is not modified.
-    ``settings`` default: ``RefineSettings()``.
+    Returns pi_new in the same format as ``policy``; ``policy`` itself is not modified. In box
+    mode with pi_c trained here from pi_old's weights, also pi_c's actor in that format
+    (``subpolicy_policy``). ``settings`` default: ``RefineSettings()``.
     """
     settings = settings or RefineSettings()
     started = time.perf_counter()
@@ -218,7 +223,7 @@ def refine_policy(
     if not starts:  # every failure violates the spec in its initial state: nothing to learn
         return Refinement(policy, 0, 0, 0, 0, time.perf_counter() - started)
     checked: list[Start] = []  # box starts of the corrected rollouts, whose kept ones are checked too
-    train_starts = starts
+    train_starts, pi_c = starts, None
     if settings.subpolicy == "box":
         train_starts, checked = _box_starts(groups, starts, settings, train_pi_c=subpolicy is None)
     env = StartsBeforeSaddle(starts + checked, settings.beta, settings.window)
@@ -231,6 +236,8 @@ def refine_policy(
         ppo = _subpolicy_ppo(policy, settings)
         model = train_subpolicy(envs, settings.subpolicy_steps, settings.seed, init=init, **ppo)
         steps = settings.subpolicy_steps
+        if settings.subpolicy == "box" and init is not None:  # pi_c has pi_old's layers: a candidate
+            pi_c = dataclasses.replace(policy, layers=subpolicy_as_policy(model).layers)
     else:
         model, steps, ppo = subpolicy, int(subpolicy.num_timesteps), {}
     data, kept_starts = _corrected_data(env, model, settings, network)  # pi_c only read the network
@@ -287,6 +294,7 @@ def refine_policy(
         subpolicy_s,
         wall_s - subpolicy_s,
         ppo,
+        pi_c,
     )
 
 
@@ -406,6 +414,8 @@ class Outcome:
     iterations: list[dict[str, Any]]
     wall_s: float
     message: str = ""
+    #: "pi_new", or "pi_c" when the best candidate is box mode's pi_c itself.
+    best_kind: str = "pi_new"
 
 
 def _search_figures(result: SpecResult) -> dict[str, Any]:
@@ -446,12 +456,19 @@ def refine_until_safe(
     found, and (b) passes ``settings.checks`` fresh searches in the same world (reset seed) with
     distinct seeds. A round that corrected nothing (pi_new is its pi_old) is not re-checked and is
     no candidate, and the next round trains pi_c for twice its steps (at most ``MAX_STEP_GROWTH``
-    times ``settings.subpolicy_steps``). The best candidate is the round that passed; when none
-    did, every candidate is judged on the same evidence: it is also replayed on the failures the
-    later rounds' searches found, so each is scored on every failure known at the end (its own
-    fresh-search failures among them), and the fewest failing wins, then the highest nominal
-    reward, then the earlier round. The best's ``known_replayed``/``known_failures`` are then
-    those of that whole set, and each round's record carries its ``known_failures_at_end``.
+    times ``settings.subpolicy_steps``).
+
+    In box mode pi_c itself (trained from pi_old's weights) is a second candidate of a round whose
+    pi_new did not pass: when its nominal reward keeps ``settings.reward_kept`` of pi_old's on
+    every spec, it is checked on the same evidence (the same search seeds), and the round passes
+    if it does; the next round refines the one of the two that failed less.
+
+    The best candidate is the one that passed; when none did, every candidate is judged on the
+    same evidence: it is also replayed on the failures the later rounds' searches found, so each
+    is scored on every failure known at the end (its own fresh-search failures among them), and
+    the fewest failing wins, then the highest nominal reward, then the earlier round, then pi_new
+    before pi_c. The best's ``known_replayed``/``known_failures`` are then those of that whole
+    set, and each round's record carries its ``known_failures_at_end``.
 
     Each round's record is appended to ``records`` (a new list by default) once the round is
     done, so a caller that is interrupted keeps the rounds that finished.
@@ -474,6 +491,55 @@ def refine_until_safe(
         }
         for run in runs
     }
+
+    def check(kind: str, policy: Policy, iteration: int, record: dict[str, Any]) -> _Candidate:
+        """Replay the known failures on ``policy`` and run the round's fresh searches of it;
+        its figures go into ``record``."""
+        checking = time.perf_counter()
+        candidate = _Candidate(iteration, policy, record, {}, kind)
+        for run in runs:
+            replayed = known[run.nodeid]
+            failed = replay_known(run.spec, policy, replayed, run.fixtures, settings.rollout_timeout)
+            candidate.replayed[run.nodeid], candidate.failing[run.nodeid] = len(failed), sum(failed)
+            searches = []
+            for index in range(settings.checks):
+                # a fresh search seed, in the same world (reset seed) the failures were found in
+                search = find_counterexamples(
+                    run.spec,
+                    policy,
+                    budget=run.budget,
+                    search=run.result.search,
+                    batch=run.batch,
+                    seed=run.seed + RECHECK_SEED_STRIDE * iteration + index,
+                    fixtures=run.fixtures,
+                    episode_seed=run.seed,
+                    workers=settings.workers,
+                    rollout_timeout=settings.rollout_timeout,
+                )
+                searches.append(_search_figures(search))
+                failures[run.nodeid].extend(search.failures)  # nothing found is lost
+            distance = paired_distance(
+                run.spec, original, policy, run.result.failures, settings.paired_rollouts, 0
+            )
+            candidate.after[run.nodeid] = {
+                "known_replayed": len(replayed),
+                "known_failures": sum(failed),
+                "fresh_searches": searches,
+                "failing_evaluations": sum(f["failing_evaluations"] for f in searches),
+                "passed": not any(failed) and not any(f["failing_evaluations"] for f in searches),
+                "nominal_reward": reward(run.spec, policy),
+                "variation_distance": distance,
+            }
+        candidate.reward = float(np.mean([f["nominal_reward"] for f in candidate.after.values()]))
+        record.update(
+            passed=candidate.passed,
+            known_failures=sum(candidate.failing.values()),
+            failing_evaluations=candidate.fresh_failing,
+            specs=candidate.after,
+            recheck_s=time.perf_counter() - checking,
+        )
+        return candidate
+
     records = [] if records is None else records
     current, reasons, steps = original, [], settings.subpolicy_steps
     candidates: list[_Candidate] = []
@@ -506,68 +572,29 @@ def refine_until_safe(
             if refined.starts:  # pi_c found no safe continuation: give the next one longer
                 steps = min(2 * steps, MAX_STEP_GROWTH * settings.subpolicy_steps)
             continue
-        checking = time.perf_counter()
-        after = {}
-        candidate = _Candidate(iteration, refined.policy, record, after)
-        for run in runs:
-            replayed = known[run.nodeid]
-            failed = replay_known(run.spec, refined.policy, replayed, run.fixtures, settings.rollout_timeout)
-            candidate.replayed[run.nodeid] = len(failed)
-            candidate.failing[run.nodeid] = sum(failed)
-            searches = []
-            for check in range(settings.checks):
-                # a fresh search seed, in the same world (reset seed) the failures were found in
-                search = find_counterexamples(
-                    run.spec,
-                    refined.policy,
-                    budget=run.budget,
-                    search=run.result.search,
-                    batch=run.batch,
-                    seed=run.seed + RECHECK_SEED_STRIDE * iteration + check,
-                    fixtures=run.fixtures,
-                    episode_seed=run.seed,
-                    workers=settings.workers,
-                    rollout_timeout=settings.rollout_timeout,
-                )
-                searches.append(_search_figures(search))
-                failures[run.nodeid].extend(search.failures)  # nothing found is lost
-            distance = paired_distance(
-                run.spec, original, refined.policy, run.result.failures, settings.paired_rollouts, 0
-            )
-            after[run.nodeid] = {
-                "known_replayed": len(replayed),
-                "known_failures": sum(failed),
-                "fresh_searches": searches,
-                "failing_evaluations": sum(f["failing_evaluations"] for f in searches),
-                "passed": not any(failed) and not any(f["failing_evaluations"] for f in searches),
-                "nominal_reward": reward(run.spec, refined.policy),
-                "variation_distance": distance,
-            }
+        round_ = [check("pi_new", refined.policy, iteration, record)]
+        if not round_[0].passed and refined.subpolicy_policy is not None:
+            why = _reward_lost(refined.subpolicy_policy, runs, before, settings)
+            record["pi_c"] = {"passed": False, "skipped": why} if why else {}
+            if not why:
+                round_.append(check("pi_c", refined.subpolicy_policy, iteration, record["pi_c"]))
         for run in runs:  # the next round's pi_new must also pass what this round's searches found
             _merge_known(known[run.nodeid], _known_of(failures[run.nodeid]))
-        passed = all(f["passed"] for f in after.values())
-        candidate.reward = float(np.mean([f["nominal_reward"] for f in after.values()]))
-        candidates.append(candidate)
-        record.update(
-            passed=passed,
-            known_failures=sum(f["known_failures"] for f in after.values()),
-            failing_evaluations=sum(f["failing_evaluations"] for f in after.values()),
-            specs=after,
-            recheck_s=time.perf_counter() - checking,
-        )
-        record["wall_s"] = refined.wall_s + record["recheck_s"]
+        candidates += round_
+        record["wall_s"] = refined.wall_s + record["recheck_s"] + record.get("pi_c", {}).get("recheck_s", 0.0)
         records.append(record)
-        if passed:
+        if any(c.passed for c in round_):
             break
-        current = refined.policy
+        current = min(round_, key=lambda c: (sum(c.failing.values()) + c.fresh_failing, -c.reward)).policy
     if not candidates:
         rounds = f"{len(reasons)} round{'' if len(reasons) == 1 else 's'}"
         why = reasons[0] if len(set(reasons)) == 1 else "; ".join(dict.fromkeys(reasons))
         message = f"refinement changed nothing in {rounds}, so no policy was written: {why}"
         return Outcome(None, None, False, 0, before, {}, records, time.perf_counter() - started, message)
-    best, passed = candidates[-1], all(f["passed"] for f in candidates[-1].after.values())
-    after = best.after
-    if not passed:  # no round passed: judge every candidate on every failure known at the end
+    passing = [c for c in candidates if c.passed]
+    if passing:
+        best, after = passing[0], passing[0].after
+    else:  # no round passed: judge every candidate on every failure known at the end
         best = _best_on_all_known(candidates, runs, known, settings)
         after = {
             nodeid: {
@@ -580,21 +607,57 @@ def refine_until_safe(
         }
     failing = sum(f["known_failures"] for f in after.values())
     wall_s = time.perf_counter() - started
-    return Outcome(best.policy, best.iteration, passed, failing, before, after, records, wall_s)
+    return Outcome(
+        best.policy,
+        best.iteration,
+        bool(passing),
+        failing,
+        before,
+        after,
+        records,
+        wall_s,
+        best_kind=best.kind,
+    )
+
+
+def _reward_lost(
+    pi_c: Policy, runs: Sequence[SpecRun], before: Mapping[str, Mapping[str, Any]], settings: RefineSettings
+) -> str:
+    """Why pi_c is no candidate: its nominal reward on a spec is under ``settings.reward_kept``
+    of pi_old's (``old - (1 - reward_kept) * |old|``, so negative rewards too); "" if it keeps it."""
+    for run in runs:
+        old = before[run.nodeid]["nominal_reward"]
+        new = nominal_states_and_reward(run.spec, pi_c, settings.nominal_rollouts, 0)[1]
+        if new < old - (1.0 - settings.reward_kept) * abs(old):
+            return (
+                f"pi_c's nominal reward {new:.4g} on {run.nodeid} is under {settings.reward_kept:.0%} "
+                f"of pi_old's {old:.4g}"
+            )
+    return ""
 
 
 @dataclass
 class _Candidate:
-    """A round's pi_new and how it fared: ``replayed[nodeid]`` known failures replayed on it (a
-    prefix of the refinement's known list for the spec), ``failing[nodeid]`` of them failing."""
+    """A round's pi_new (or pi_c, ``kind``) and how it fared: ``replayed[nodeid]`` known failures
+    replayed on it (a prefix of the refinement's known list for the spec), ``failing[nodeid]``
+    of them failing; ``after``: its figures per spec; ``record``: where its figures are kept."""
 
     iteration: int
     policy: Policy
     record: dict[str, Any]
     after: dict[str, dict[str, Any]]
+    kind: str = "pi_new"
     reward: float = 0.0
     replayed: dict[str, int] = field(default_factory=dict)
     failing: dict[str, int] = field(default_factory=dict)
+
+    @property
+    def passed(self) -> bool:
+        return all(f["passed"] for f in self.after.values())
+
+    @property
+    def fresh_failing(self) -> int:
+        return sum(f["failing_evaluations"] for f in self.after.values())
 
 
 def _best_on_all_known(
@@ -605,8 +668,9 @@ def _best_on_all_known(
 ) -> _Candidate:
     """Replay on each candidate the known failures it has not met (those the later rounds'
     searches found, and its own searches'), then return the one failing fewest of them all (then
-    the highest nominal reward, then the earliest). Updates each candidate's ``replayed`` and
-    ``failing`` to the whole known set, and its record's ``known_failures_at_end``.
+    the highest nominal reward, then the earliest round, then pi_new). Updates each candidate's
+    ``replayed`` and ``failing`` to the whole known set, and its record's
+    ``known_failures_at_end``.
     """
     for candidate in candidates:
         for run in runs:
@@ -616,4 +680,6 @@ def _best_on_all_known(
             candidate.failing[nodeid] += sum(failed)
             candidate.replayed[nodeid] = len(known[nodeid])
         candidate.record["known_failures_at_end"] = sum(candidate.failing.values())
-    return min(candidates, key=lambda c: (sum(c.failing.values()), -c.reward, c.iteration))
+    return min(
+        candidates, key=lambda c: (sum(c.failing.values()), -c.reward, c.iteration, c.kind != "pi_new")
+    )

@@ -133,6 +133,7 @@ def refine_session(session: pytest.Session, options: Options) -> dict[str, Any] 
     section.update(
         output=str(out),
         best_iteration=outcome.best_iteration,
+        best_candidate=outcome.best_kind,
         passed=outcome.passed,
         specs=[
             {
@@ -188,8 +189,9 @@ def summary_lines(section: dict[str, Any]) -> list[str]:
             )
         lines += format_table(rows)
     if section.get("output"):
+        which = " (pi_c itself, trained over the box)" if section.get("best_candidate") == "pi_c" else ""
         lines.append(
-            f"refined policy (iteration {section['best_iteration']} of {len(section['iterations'])}) "
+            f"refined policy (iteration {section['best_iteration']} of {len(section['iterations'])}){which} "
             f"written to {section['output']}"
         )
     return lines

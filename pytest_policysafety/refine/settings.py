@@ -39,6 +39,8 @@ class RefineSettings:
     starts_per_failure: corrected rollouts per failure, from evenly spaced pre-saddle states.
     paired_rollouts, nominal_rollouts: rollouts for the variation distance and the reward.
     checks: fresh BO searches per spec that a round's pi_new must pass, each with its own seed.
+    reward_kept: box mode's pi_c is a candidate only if its nominal reward on every spec is at
+        least this share of pi_old's.
     workers: processes for the re-checks' rollouts (results do not depend on it).
     rollout_timeout: seconds one re-check rollout may take (None: no limit); a slower one is a
         fault of that re-check, as in any search.
@@ -63,6 +65,7 @@ class RefineSettings:
     nominal_rollouts: int = 10
     seed: int = 0
     checks: int = 2
+    reward_kept: float = 0.95
     workers: int = 1
     rollout_timeout: float | None = None
 
