@@ -405,13 +405,21 @@ def test_heavy_pole(trajectory):
 """
 
 
-def test_refine_removes_a_real_failure_and_the_refined_policy_fails_less_on_its_own(
-    pytester, cartpole_policy_path
-):
+@pytest.fixture
+def heavy_pole_project(pytester, cartpole_policy_path):
+    """The shipped CartPole policy copied into the pytester project as cartpole.zip (returned),
+    and ``REFINE_SPEC`` as its test file."""
     policy = pytester.path / "cartpole.zip"
     policy.write_bytes(cartpole_policy_path.read_bytes())
-    digest = hashlib.sha256(policy.read_bytes()).hexdigest()
     pytester.makepyfile(test_lander=REFINE_SPEC)
+    return policy
+
+
+def test_refine_removes_a_real_failure_and_the_refined_policy_fails_less_on_its_own(
+    pytester, heavy_pole_project
+):
+    policy = heavy_pole_project
+    digest = hashlib.sha256(policy.read_bytes()).hexdigest()
     # the default --refine-steps: with 8,000, pi_c finds a safe continuation for 8 of the 12
     # failures and the correction (which moves pi_old little) leaves one of the others failing
     result = pytester.runpytest(f"--policy={policy}", "--refine", "--safety-report=r.json")
@@ -455,12 +463,8 @@ def test_refine_removes_a_real_failure_and_the_refined_policy_fails_less_on_its_
     assert failing(section["output"], "again.json") < failing(policy, "old.json")
 
 
-def test_a_refinement_that_changes_nothing_writes_nothing_says_why_and_exits_1(
-    pytester, cartpole_policy_path
-):
-    policy = pytester.path / "cartpole.zip"
-    policy.write_bytes(cartpole_policy_path.read_bytes())
-    pytester.makepyfile(test_lander=REFINE_SPEC)
+def test_a_refinement_that_changes_nothing_writes_nothing_says_why_and_exits_1(pytester, heavy_pole_project):
+    policy = heavy_pole_project
     # one PPO update of the sub-policy finds no safe continuation: no corrected trajectory
     result = pytester.runpytest(
         f"--policy={policy}",
@@ -488,12 +492,10 @@ def test_a_refinement_that_changes_nothing_writes_nothing_says_why_and_exits_1(
 
 
 def test_a_refinement_that_cannot_remove_the_failures_says_so_keeps_its_best_and_exits_1(
-    pytester, cartpole_policy_path
+    pytester, heavy_pole_project
 ):
-    policy = pytester.path / "cartpole.zip"
-    policy.write_bytes(cartpole_policy_path.read_bytes())
+    policy = heavy_pole_project
     policy.chmod(0o644)
-    pytester.makepyfile(test_lander=REFINE_SPEC)
     # pi_c finds corrected trajectories, but a correction with this learning rate barely moves pi_old
     result = pytester.runpytest(
         f"--policy={policy}",
@@ -535,10 +537,8 @@ def test_a_refinement_that_cannot_remove_the_failures_says_so_keeps_its_best_and
     assert [s["batch"] for s in after["fresh_searches"]] == [2, 2]
 
 
-def test_box_mode_checks_pi_c_itself_when_pi_new_fails_on_the_same_evidence(pytester, cartpole_policy_path):
-    policy = pytester.path / "cartpole.zip"
-    policy.write_bytes(cartpole_policy_path.read_bytes())
-    pytester.makepyfile(test_lander=REFINE_SPEC)
+def test_box_mode_checks_pi_c_itself_when_pi_new_fails_on_the_same_evidence(pytester, heavy_pole_project):
+    policy = heavy_pole_project
     # a correction with this learning rate leaves pi_new at pi_old, so pi_new fails its re-check
     result = pytester.runpytest(
         f"--policy={policy}",
