@@ -561,7 +561,7 @@ def test_box_mode_checks_pi_c_itself_when_pi_new_fails_on_the_same_evidence(pyte
     assert pi_c["known_failures"] < round_1["known_failures"]  # pi_c learnt over the box
     assert section["best_candidate"] == "pi_c"
     result.stdout.fnmatch_lines(
-        ["*refined policy (iteration 1 of 1) (pi_c itself, trained over the box) written to*"]
+        ["*refined policy (iteration 1 of 1, pi_c itself: the sub-policy trained over the box) written to*"]
     )
     assert (result.ret == pytest.ExitCode.OK) == pi_c["passed"] == section["passed"]
     written = load_policy(section["output"])

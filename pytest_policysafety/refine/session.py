@@ -189,9 +189,13 @@ def summary_lines(section: dict[str, Any]) -> list[str]:
             )
         lines += format_table(rows)
     if section.get("output"):
-        which = " (pi_c itself, trained over the box)" if section.get("best_candidate") == "pi_c" else ""
+        which = (
+            ", pi_c itself: the sub-policy trained over the box"
+            if section.get("best_candidate") == "pi_c"
+            else ""
+        )
         lines.append(
-            f"refined policy (iteration {section['best_iteration']} of {len(section['iterations'])}){which} "
+            f"refined policy (iteration {section['best_iteration']} of {len(section['iterations'])}{which}) "
             f"written to {section['output']}"
         )
     return lines
