@@ -58,6 +58,7 @@ class SearchInterrupted(KeyboardInterrupt):
             f"search of {result.spec!r} interrupted{by}{during} after {len(result.evaluations)} rollouts"
         )
         self.result = result
+        self.reason = reason
 
 
 def job_for(spec: SafetySpec, policy: Policy, timeout: float | None = None) -> RolloutJob:

@@ -11,6 +11,7 @@ import pytest
 import torch
 
 from pytest_policysafety import (
+    SearchInterrupted,
     find_counterexamples,
     interpolated,
     load_policy,
@@ -33,7 +34,7 @@ from pytest_policysafety.refine.correction import (
 from pytest_policysafety.refine.distance import trajectory_distance, variation_distance
 from pytest_policysafety.refine.network import export, save, to_network
 from pytest_policysafety.refine.replay import ReplayMismatch, replay_to
-from pytest_policysafety.refine.session import stored_known
+from pytest_policysafety.refine.session import interrupted_message, stored_known
 from pytest_policysafety.refine.subpolicy import (
     SUBPOLICY_ENVS,
     Start,
@@ -89,6 +90,21 @@ def test_replay_of_a_tampered_record_is_refused(failures):
 
     with pytest.raises(ReplayMismatch, match="step 3"):
         replay_to(simulator(), replace(trajectory, observations=tampered), 5)
+
+
+def test_an_interrupt_in_a_re_check_search_is_reported_by_its_signal_and_spec(cartpole_policy):
+    result = find_counterexamples(upright.safety_spec, cartpole_policy, budget=3, seed=0)
+    stop = SearchInterrupted(result, "SIGTERM")
+    assert interrupted_message(stop, 1, 3) == (
+        "refinement interrupted by SIGTERM in round 2 of 3 (in a re-check search of 'upright'), so no "
+        "policy was written (1 round finished, none passed)"
+    )
+    assert interrupted_message(SearchInterrupted(result), 0, 3).startswith(
+        "refinement interrupted by Ctrl-C in"
+    )
+    assert interrupted_message(KeyboardInterrupt("SIGTERM"), 0, 1) == (
+        "refinement interrupted by SIGTERM in round 1 of 1, so no policy was written"
+    )
 
 
 def test_replaying_known_failures_fails_each_on_the_policy_that_failed_it_and_not_a_passing_point(

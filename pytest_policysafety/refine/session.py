@@ -8,6 +8,7 @@ from typing import Any
 import pytest
 
 from ..errors import SpecError
+from ..falsify import SearchInterrupted
 from ..known import misfit
 from ..options import Options
 from ..policies import TrustedSB3Policy, load_policy
@@ -110,12 +111,8 @@ def refine_session(session: pytest.Session, options: Options) -> dict[str, Any] 
     try:
         outcome = refine_until_safe(policy, runs, settings, asked.iterations, section["iterations"])
     except KeyboardInterrupt as stop:  # Ctrl-C, or SIGTERM (interrupts.sigterm_as_interrupt)
-        done = len(section["iterations"])
         section.update(
-            interrupted=True,
-            message=f"refinement interrupted by {stop.args[0] if stop.args else 'Ctrl-C'} in round "
-            f"{done + 1} of {asked.iterations}, so no policy was written"
-            + (f" ({done} round{'' if done == 1 else 's'} finished, none passed)" if done else ""),
+            interrupted=True, message=interrupted_message(stop, len(section["iterations"]), asked.iterations)
         )
         stop.refinement = section  # type: ignore[attr-defined]  # the plugin reports it, then pytest stops
         raise
@@ -155,6 +152,20 @@ def refine_session(session: pytest.Session, options: Options) -> dict[str, Any] 
         ),
     )
     return section
+
+
+def interrupted_message(stop: KeyboardInterrupt, done: int, iterations: int) -> str:
+    """The summary's one line for a refinement stopped by Ctrl-C or SIGTERM after ``done`` of
+    ``iterations`` rounds; an interrupt in a re-check search names that spec."""
+    if isinstance(stop, SearchInterrupted):
+        by, where = stop.reason or "Ctrl-C", f" (in a re-check search of {stop.result.spec!r})"
+    else:
+        by, where = (stop.args[0] if stop.args else "Ctrl-C"), ""
+    finished = f" ({done} round{'' if done == 1 else 's'} finished, none passed)" if done else ""
+    return (
+        f"refinement interrupted by {by} in round {done + 1} of {iterations}{where}, "
+        f"so no policy was written{finished}"
+    )
 
 
 def exit_status(section: dict[str, Any], status: int, failed: list[str]) -> int:
