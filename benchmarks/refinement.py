@@ -124,6 +124,8 @@ def run(
         "distinct_before": len(before.counterexamples),
         "known_replayed": after.get("known_replayed"),
         "known_failing_after": after.get("known_failures"),
+        # pi_old on the same known set (when no round passed)
+        "known_failing_old_at_end": outcome.before.get(env, {}).get("known_failures_at_end"),
         "failing_per_iteration": [r.get("failing_evaluations", "-") for r in outcome.iterations],
         "failing_after": [len(a.failures) for a in final],
         "failing_old_same_seeds": [len(a.failures) for a in original],

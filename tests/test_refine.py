@@ -527,7 +527,8 @@ def test_a_refinement_that_cannot_remove_the_failures_says_so_keeps_its_best_and
     result.stdout.fnmatch_lines(
         [
             "*refinement could not remove every failure: the best policy (iteration *) still fails * of the * "
-            "failures known at the end, its fresh searches' * among them*",
+            "failures known at the end, its fresh searches' * among them (the input fails * of them)*",
+            "*test_heavy_pole* -> * of * (pi_old *)*",
             "*written to*out/best.zip",
         ]
     )
@@ -549,6 +550,8 @@ def test_a_refinement_that_cannot_remove_the_failures_says_so_keeps_its_best_and
     )
     assert after["known_failures"] == rounds[section["best_iteration"] - 1]["known_failures_at_end"]
     assert after["known_failures"] == min(r["known_failures_at_end"] for r in rounds)
+    # pi_old replayed on the same set: it fails at least its own failures
+    assert spec["before"]["known_failures"] <= spec["before"]["known_failures_at_end"] <= found
     # the re-checks search with the first run's batch
     assert [s["batch"] for s in after["fresh_searches"]] == [2, 2]
 

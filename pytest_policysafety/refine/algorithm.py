@@ -468,7 +468,8 @@ def refine_until_safe(
     is scored on every failure known at the end (its own fresh-search failures among them), and
     the fewest failing wins, then the highest nominal reward, then the earlier round, then pi_new
     before pi_c. The best's ``known_replayed``/``known_failures`` are then those of that whole
-    set, and each round's record carries its ``known_failures_at_end``.
+    set, each round's record carries its ``known_failures_at_end``, and so does ``before`` for
+    pi_old (replayed on the same set).
 
     Each round's record is appended to ``records`` (a new list by default) once the round is
     done, so a caller that is interrupted keeps the rounds that finished.
@@ -605,6 +606,11 @@ def refine_until_safe(
             }
             for nodeid, figures in best.after.items()
         }
+        for run in runs:  # pi_old on the same set, so that before -> after compares like with like
+            failed = replay_known(
+                run.spec, original, known[run.nodeid], run.fixtures, settings.rollout_timeout
+            )
+            before[run.nodeid]["known_failures_at_end"] = sum(failed)
     failing = sum(f["known_failures"] for f in after.values())
     wall_s = time.perf_counter() - started
     return Outcome(

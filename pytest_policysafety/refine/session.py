@@ -147,8 +147,8 @@ def refine_session(session: pytest.Session, options: Options) -> dict[str, Any] 
             if outcome.passed
             else f"refinement could not remove every failure: the best policy (iteration "
             f"{outcome.best_iteration}) still fails {known} of the {replayed} failures known at the "
-            f"end, its fresh searches' {fresh} among them "
-            f"(the input failed {sum(len(run.result.failures) for run in runs)})"
+            f"end, its fresh searches' {fresh} among them (the input fails "
+            f"{sum(b.get('known_failures_at_end', 0) for b in outcome.before.values())} of them)"
         ),
     )
     return section
@@ -191,7 +191,8 @@ def summary_lines(section: dict[str, Any]) -> list[str]:
             rows.append(
                 (
                     s["nodeid"],
-                    f"{b['known_failures']} -> {a['known_failures']} of {a['known_replayed']}",
+                    f"{b['known_failures']} -> {a['known_failures']} of {a['known_replayed']}"
+                    + (f" (pi_old {b['known_failures_at_end']})" if "known_failures_at_end" in b else ""),
                     ", ".join(str(f["failing_evaluations"]) for f in searches),
                     f"{b['failure_modes']} -> " + ", ".join(str(f["failure_modes"]) for f in searches),
                     f"{b['nominal_reward']:.1f} -> {a['nominal_reward']:.1f}",
