@@ -493,9 +493,15 @@ def refine_until_safe(
         for run in runs
     }
 
-    def check(kind: str, policy: Policy, iteration: int, record: dict[str, Any]) -> _Candidate:
+    def check(
+        kind: str,
+        policy: Policy,
+        iteration: int,
+        record: dict[str, Any],
+        rewards: Mapping[str, float] | None = None,
+    ) -> _Candidate:
         """Replay the known failures on ``policy`` and run the round's fresh searches of it;
-        its figures go into ``record``."""
+        its figures go into ``record``. ``rewards``: its nominal reward per spec, if known."""
         checking = time.perf_counter()
         candidate = _Candidate(iteration, policy, record, {}, kind)
         for run in runs:
@@ -528,7 +534,7 @@ def refine_until_safe(
                 "fresh_searches": searches,
                 "failing_evaluations": sum(f["failing_evaluations"] for f in searches),
                 "passed": not any(failed) and not any(f["failing_evaluations"] for f in searches),
-                "nominal_reward": reward(run.spec, policy),
+                "nominal_reward": rewards[run.nodeid] if rewards else reward(run.spec, policy),
                 "variation_distance": distance,
             }
         candidate.reward = float(np.mean([f["nominal_reward"] for f in candidate.after.values()]))
@@ -574,11 +580,13 @@ def refine_until_safe(
                 steps = min(2 * steps, MAX_STEP_GROWTH * settings.subpolicy_steps)
             continue
         round_ = [check("pi_new", refined.policy, iteration, record)]
-        if not round_[0].passed and refined.subpolicy_policy is not None:
-            why = _reward_lost(refined.subpolicy_policy, runs, before, settings)
+        pi_c = refined.subpolicy_policy
+        if not round_[0].passed and pi_c is not None:
+            rewards = {run.nodeid: reward(run.spec, pi_c) for run in runs}
+            why = _reward_lost(rewards, before, settings.reward_kept)
             record["pi_c"] = {"passed": False, "skipped": why} if why else {}
             if not why:
-                round_.append(check("pi_c", refined.subpolicy_policy, iteration, record["pi_c"]))
+                round_.append(check("pi_c", pi_c, iteration, record["pi_c"], rewards))
         for run in runs:  # the next round's pi_new must also pass what this round's searches found
             _merge_known(known[run.nodeid], _known_of(failures[run.nodeid]))
         candidates += round_
@@ -627,16 +635,15 @@ def refine_until_safe(
 
 
 def _reward_lost(
-    pi_c: Policy, runs: Sequence[SpecRun], before: Mapping[str, Mapping[str, Any]], settings: RefineSettings
+    rewards: Mapping[str, float], before: Mapping[str, Mapping[str, Any]], reward_kept: float
 ) -> str:
-    """Why pi_c is no candidate: its nominal reward on a spec is under ``settings.reward_kept``
-    of pi_old's (``old - (1 - reward_kept) * |old|``, so negative rewards too); "" if it keeps it."""
-    for run in runs:
-        old = before[run.nodeid]["nominal_reward"]
-        new = nominal_states_and_reward(run.spec, pi_c, settings.nominal_rollouts, 0)[1]
-        if new < old - (1.0 - settings.reward_kept) * abs(old):
+    """Why pi_c, with nominal ``rewards`` per spec, is no candidate: one is under ``reward_kept``
+    of pi_old's (``old - (1 - reward_kept) * |old|``, so negative rewards too); "" if it keeps them."""
+    for nodeid, new in rewards.items():
+        old = before[nodeid]["nominal_reward"]
+        if new < old - (1.0 - reward_kept) * abs(old):
             return (
-                f"pi_c's nominal reward {new:.4g} on {run.nodeid} is under {settings.reward_kept:.0%} "
+                f"pi_c's nominal reward {new:.4g} on {nodeid} is under {reward_kept:.0%} "
                 f"of pi_old's {old:.4g}"
             )
     return ""
