@@ -196,6 +196,27 @@ def test_sub_policy_episodes_carry_their_real_flags(failures):
     assert (episode.terminated, episode.truncated) == flags[-1] == (True, False)
 
 
+def test_pi_c_s_shaping_sums_to_beta_times_the_violation_in_units_of_the_scale(failures):
+    """Replaying a failure's own actions from a pre-saddle state: the shaped rewards exceed the
+    environment's by beta * (min(0, rho_T) - min(0, rho_start)) / s, paid where the violation
+    deepens (the module docstring's formula)."""
+    spec = upright.safety_spec
+    failure = next(c for c in failures if c.saddle_step > 3)
+    record, start_step = failure.trajectory, failure.saddle_step - 3
+    start = Start(spec, record, failure.saddle_step, scale=0.02)
+    env = StartsBeforeSaddle([start], beta=2.0, window=5)
+    env.begin(start, start_step)
+    paid = []
+    for t, action in enumerate(record.actions[start_step:], start_step):
+        _, shaped, *_ = env.step(action)
+        paid.append(shaped - record.rewards[t])
+    rho_start, rho_end = spec.prefix_robustness(record.prefix(start_step)), spec.prefix_robustness(record)
+    assert rho_end < 0 < rho_start
+    assert sum(paid) == pytest.approx(2.0 * rho_end / 0.02)
+    holding = failure.saddle_step - start_step - 1  # steps whose prefixes still satisfy the spec
+    assert paid[:holding] == [0.0] * holding and all(p <= 1e-12 for p in paid)
+
+
 def test_the_critic_warm_up_holds_pi_c_s_actor_at_pi_old_while_its_value_function_learns(
     failures, cartpole_policy
 ):
