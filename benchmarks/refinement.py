@@ -118,6 +118,8 @@ def run(
         "best_iteration": outcome.best_iteration,
         "best_candidate": outcome.best_kind,
         "passed": outcome.passed,
+        # fewer of the failures known at the end than pi_old: what pytest --refine writes
+        "improved": outcome.improved,
         "first_searches": first_searches,
         "failing_before": len(before.failures),
         "modes_before": len(before.failure_modes),

@@ -528,12 +528,12 @@ def test_a_refinement_that_changes_nothing_writes_nothing_says_why_and_exits_1(p
     assert [r["subpolicy_steps"] for r in section["iterations"]] == [1, 2, 4, 8, 8]
 
 
-def test_a_refinement_that_cannot_remove_the_failures_says_so_keeps_its_best_and_exits_1(
+def test_a_refinement_no_better_than_its_input_on_the_evidence_writes_nothing_says_so_and_exits_1(
     pytester, heavy_pole_project
 ):
     policy = heavy_pole_project
-    policy.chmod(0o644)
-    # pi_c finds corrected trajectories, but a correction with this learning rate barely moves pi_old
+    # pi_c finds corrected trajectories, but a correction with this learning rate leaves pi_new
+    # at pi_old: every failure known at the end fails on both, so nothing is written
     result = pytester.runpytest(
         f"--policy={policy}",
         "--refine",
@@ -547,21 +547,22 @@ def test_a_refinement_that_cannot_remove_the_failures_says_so_keeps_its_best_and
     )
     result.stdout.fnmatch_lines(
         [
-            "*refinement could not remove every failure: the best policy (iteration *) still fails * of the * "
-            "failures known at the end, its fresh searches' * among them (the input fails * of them)*",
+            "*refinement found no policy better than the input, so none was written: the best policy "
+            "(iteration * of 2) fails * of the * failures known at the end, its fresh searches' * among "
+            "them, and the input * of them",
             "*test_heavy_pole* -> * of * (pi_old *)*",
-            "*written to*out/best.zip",
         ]
     )
+    result.stdout.no_fnmatch_line("*written to*")
     assert result.ret == pytest.ExitCode.TESTS_FAILED
-    out = pytester.path / "out" / "best.zip"
-    assert load_policy(out).format == "sb3"
-    assert stat.S_IMODE(out.stat().st_mode) == 0o644  # the input's, not mkstemp's 0600
+    assert not (pytester.path / "out").exists()
     section = json.loads((pytester.path / "r.json").read_text())["refinement"]
+    assert section["output"] is None and not section["passed"]
     spec = section["specs"][0]
     after, rounds = spec["after"], section["iterations"]
     assert len(rounds) == 2 and all(r["corrected_trajectories"] > 0 for r in rounds)
-    assert after["known_failures"] > 0 and not after["passed"] and not section["passed"]
+    assert after["known_failures"] > 0 and not after["passed"]
+    assert after["known_failures"] >= spec["before"]["known_failures_at_end"]  # not better than pi_old
     # both rounds are judged on every failure known at the end: pi_old's and both rounds' searches'
     found = spec["before"]["known_failures"] + sum(r["failing_evaluations"] for r in rounds)
     assert after["known_replayed"] == found
@@ -575,6 +576,38 @@ def test_a_refinement_that_cannot_remove_the_failures_says_so_keeps_its_best_and
     assert spec["before"]["known_failures"] <= spec["before"]["known_failures_at_end"] <= found
     # the re-checks search with the first run's batch
     assert [s["batch"] for s in after["fresh_searches"]] == [2, 2]
+
+
+def test_a_refinement_better_than_its_input_that_does_not_pass_writes_its_best_and_exits_1(
+    pytester, heavy_pole_project
+):
+    policy = heavy_pole_project
+    policy.chmod(0o644)
+    # one round with 8,000 pi_c steps repairs most of pi_old's failures, not all of them
+    result = pytester.runpytest(
+        f"--policy={policy}",
+        "--refine",
+        "--refine-steps=8000",
+        "--refine-iterations=1",
+        "--refine-out=out/best.zip",
+        "--safety-store=none",
+        "--safety-report=r.json",
+    )
+    result.stdout.fnmatch_lines(
+        [
+            "*refinement could not remove every failure: the best policy (iteration 1 of 1) still fails * "
+            "of the * failures known at the end, its fresh searches' * among them (the input fails * of them)",
+            "*written to*out/best.zip",
+        ]
+    )
+    assert result.ret == pytest.ExitCode.TESTS_FAILED
+    out = pytester.path / "out" / "best.zip"
+    assert load_policy(out).format == "sb3"
+    assert stat.S_IMODE(out.stat().st_mode) == 0o644  # the input's, not mkstemp's 0600
+    section = json.loads((pytester.path / "r.json").read_text())["refinement"]
+    spec = section["specs"][0]
+    assert section["output"] == str(out) and not section["passed"]
+    assert 0 < spec["after"]["known_failures"] < spec["before"]["known_failures_at_end"]
 
 
 def test_box_mode_checks_pi_c_itself_when_pi_new_fails_on_the_same_evidence(pytester, heavy_pole_project):

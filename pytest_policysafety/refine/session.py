@@ -122,13 +122,33 @@ def refine_session(session: pytest.Session, options: Options) -> dict[str, Any] 
         return section
     assert asked.out is not None  # read_options resolves it whenever --policy is given
     out = Path(asked.out)
-    save(outcome.policy, options.policy, out)
+    if outcome.improved:  # a policy no better than the input on the evidence is not written
+        save(outcome.policy, options.policy, out)
     after = outcome.after
     known = sum(a["known_failures"] for a in after.values())
     replayed = sum(a["known_replayed"] for a in after.values())
     fresh = sum(a["failing_evaluations"] for a in after.values())
+    old = sum(b.get("known_failures_at_end", 0) for b in outcome.before.values())
+    best = f"the best policy (iteration {outcome.best_iteration} of {len(outcome.iterations)})"
+    if outcome.passed:
+        message = (
+            f"the refined policy passes every spec: each of its {replayed} known failures replayed, "
+            f"and {settings.checks} fresh search{'' if settings.checks == 1 else 'es'} per spec"
+        )
+    elif outcome.improved:
+        message = (
+            f"refinement could not remove every failure: {best} still fails {known} of the "
+            f"{replayed} failures known at the end, its fresh searches' {fresh} among them (the "
+            f"input fails {old} of them)"
+        )
+    else:
+        message = (
+            f"refinement found no policy better than the input, so none was written: {best} fails "
+            f"{known} of the {replayed} failures known at the end, its fresh searches' {fresh} among "
+            f"them, and the input {old} of them"
+        )
     section.update(
-        output=str(out),
+        output=str(out) if outcome.improved else None,
         best_iteration=outcome.best_iteration,
         best_candidate=outcome.best_kind,
         passed=outcome.passed,
@@ -141,15 +161,7 @@ def refine_session(session: pytest.Session, options: Options) -> dict[str, Any] 
             }
             for run in runs
         ],
-        message=(
-            f"the refined policy passes every spec: each of its {replayed} known failures replayed, "
-            f"and {settings.checks} fresh search{'' if settings.checks == 1 else 'es'} per spec"
-            if outcome.passed
-            else f"refinement could not remove every failure: the best policy (iteration "
-            f"{outcome.best_iteration}) still fails {known} of the {replayed} failures known at the "
-            f"end, its fresh searches' {fresh} among them (the input fails "
-            f"{sum(b.get('known_failures_at_end', 0) for b in outcome.before.values())} of them)"
-        ),
+        message=message,
     )
     return section
 
