@@ -118,7 +118,8 @@ def run(
         "best_iteration": outcome.best_iteration,
         "best_candidate": outcome.best_kind,
         "passed": outcome.passed,
-        # fewer of the failures known at the end than pi_old: what pytest --refine writes
+        # pytest --refine writes the best only if improved (fewer of the failures known at the
+        # end than pi_old); the figures below are the best's either way
         "improved": outcome.improved,
         "first_searches": first_searches,
         "failing_before": len(before.failures),

@@ -532,6 +532,9 @@ def test_a_refinement_no_better_than_its_input_on_the_evidence_writes_nothing_sa
     pytester, heavy_pole_project
 ):
     policy = heavy_pole_project
+    stale = pytester.path / "out" / "best.zip"  # an earlier run's output: left as it was
+    stale.parent.mkdir()
+    stale.write_bytes(b"an earlier refinement")
     # pi_c finds corrected trajectories, but a correction with this learning rate leaves pi_new
     # at pi_old: every failure known at the end fails on both, so nothing is written
     result = pytester.runpytest(
@@ -547,15 +550,15 @@ def test_a_refinement_no_better_than_its_input_on_the_evidence_writes_nothing_sa
     )
     result.stdout.fnmatch_lines(
         [
-            "*refinement found no policy better than the input, so none was written: the best policy "
-            "(iteration * of 2) fails * of the * failures known at the end, its fresh searches' * among "
-            "them, and the input * of them",
+            "*refinement found no policy better than the input, so none was written (*out/best.zip from "
+            "before is left as it was): the best policy (iteration * of 2) fails * of the * failures known "
+            "at the end, its fresh searches' * among them, and the input fails * of them",
             "*test_heavy_pole* -> * of * (pi_old *)*",
         ]
     )
     result.stdout.no_fnmatch_line("*written to*")
     assert result.ret == pytest.ExitCode.TESTS_FAILED
-    assert not (pytester.path / "out").exists()
+    assert stale.read_bytes() == b"an earlier refinement" and len(list(stale.parent.iterdir())) == 1
     section = json.loads((pytester.path / "r.json").read_text())["refinement"]
     assert section["output"] is None and not section["passed"]
     spec = section["specs"][0]

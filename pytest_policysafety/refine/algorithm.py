@@ -402,9 +402,10 @@ class Outcome:
     there is nothing to write, and ``message`` says why. ``passed``: the best round's pi_new
     passed every known failure and every fresh search of every spec. ``failing``: how many of
     the failures known at the end it fails (pi_old's, the store's and every round's searches'),
-    0 when it passed. ``improved``: it passed, or fails fewer of those than pi_old does
-    (``before[nodeid]["known_failures_at_end"]``); a policy not improved is no refinement of
-    pi_old on the evidence, and ``pytest --refine`` does not write it.
+    0 when it passed. ``improved``: it passed, or it fails fewer of those than pi_old does in
+    total and no more of any spec's (``before[nodeid]["known_failures_at_end"]``); a policy not
+    improved is no refinement of pi_old on the evidence, and ``pytest --refine`` does not write
+    it. ``worse``: the specs whose known failures it fails more of than pi_old.
     """
 
     policy: Policy | None
@@ -418,7 +419,8 @@ class Outcome:
     message: str = ""
     #: "pi_new", or "pi_c" when the best candidate is box mode's pi_c itself.
     best_kind: str = "pi_new"
-    improved: bool = True
+    improved: bool = False
+    worse: tuple[str, ...] = ()
 
 
 def _search_figures(result: SpecResult) -> dict[str, Any]:
@@ -473,7 +475,7 @@ def refine_until_safe(
     before pi_c. The best's ``known_replayed``/``known_failures`` are then those of that whole
     set, each round's record carries its ``known_failures_at_end``, and so does ``before`` for
     pi_old (replayed on the same set); the outcome is ``improved`` only if the best fails fewer
-    of them than pi_old.
+    of them than pi_old in total, and no more of any spec's.
 
     Each round's record is appended to ``records`` (a new list by default) once the round is
     done, so a caller that is interrupted keeps the rounds that finished.
@@ -624,7 +626,11 @@ def refine_until_safe(
             )
             before[run.nodeid]["known_failures_at_end"] = sum(failed)
     failing = sum(f["known_failures"] for f in after.values())
-    improved = bool(passing) or failing < sum(b["known_failures_at_end"] for b in before.values())
+    worse, improved = (), bool(passing)
+    if not passing:  # a refinement of pi_old only if it fails fewer in all, and no more on any spec
+        old = {n: b["known_failures_at_end"] for n, b in before.items()}
+        worse = tuple(n for n, f in after.items() if f["known_failures"] > old[n])
+        improved = not worse and failing < sum(old.values())
     wall_s = time.perf_counter() - started
     return Outcome(
         best.policy,
@@ -637,6 +643,7 @@ def refine_until_safe(
         wall_s,
         best_kind=best.kind,
         improved=improved,
+        worse=worse,
     )
 
 

@@ -41,8 +41,10 @@ def refine_session(session: pytest.Session, options: Options) -> dict[str, Any] 
 
     Returns the report's ``refinement`` section, or None when no spec ran. The input file is never
     written to; the output is written atomically, with the input's permission bits, and only when
-    a round changed the policy. An interrupt re-raises with the section, marked ``interrupted``
-    and holding the rounds that finished, as the exception's ``refinement`` attribute.
+    a round changed the policy and the best policy passed or is better than the input on the
+    failures known at the end (``Outcome.improved``). An interrupt re-raises with the section,
+    marked ``interrupted`` and holding the rounds that finished, as the exception's
+    ``refinement`` attribute.
     """
     runs = []
     for item in session.items:
@@ -142,10 +144,14 @@ def refine_session(session: pytest.Session, options: Options) -> dict[str, Any] 
             f"input fails {old} of them)"
         )
     else:
+        worse = (
+            f"; it fails more of them than the input on {', '.join(outcome.worse)}" if outcome.worse else ""
+        )
+        kept = f" ({out} from before is left as it was)" if out.exists() else ""
         message = (
-            f"refinement found no policy better than the input, so none was written: {best} fails "
-            f"{known} of the {replayed} failures known at the end, its fresh searches' {fresh} among "
-            f"them, and the input {old} of them"
+            f"refinement found no policy better than the input, so none was written{kept}: {best} "
+            f"fails {known} of the {replayed} failures known at the end, its fresh searches' {fresh} "
+            f"among them, and the input fails {old} of them{worse}"
         )
     section.update(
         output=str(out) if outcome.improved else None,
