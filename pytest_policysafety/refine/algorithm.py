@@ -402,10 +402,7 @@ class Outcome:
     there is nothing to write, and ``message`` says why. ``passed``: the best round's pi_new
     passed every known failure and every fresh search of every spec. ``failing``: how many of
     the failures known at the end it fails (pi_old's, the store's and every round's searches'),
-    0 when it passed. ``improved``: it passed, or it fails fewer of those than pi_old does in
-    total and no more of any spec's (``before[nodeid]["known_failures_at_end"]``); a policy not
-    improved is no refinement of pi_old on the evidence, and ``pytest --refine`` does not write
-    it. ``worse``: the specs whose known failures it fails more of than pi_old.
+    0 when it passed.
     """
 
     policy: Policy | None
@@ -419,8 +416,28 @@ class Outcome:
     message: str = ""
     #: "pi_new", or "pi_c" when the best candidate is box mode's pi_c itself.
     best_kind: str = "pi_new"
-    improved: bool = False
-    worse: tuple[str, ...] = ()
+
+    @property
+    def input_failing(self) -> int:
+        """How many of the failures known at the end pi_old fails, when no round passed (0 else)."""
+        return sum(b.get("known_failures_at_end", 0) for b in self.before.values())
+
+    @property
+    def worse(self) -> tuple[str, ...]:
+        """The specs of which the best fails more known failures than pi_old (none if it passed)."""
+        if self.passed:
+            return ()
+        old = {n: b.get("known_failures_at_end", 0) for n, b in self.before.items()}
+        return tuple(n for n, f in self.after.items() if f["known_failures"] > old[n])
+
+    @property
+    def improved(self) -> bool:
+        """The best passed, or fails fewer of the failures known at the end than pi_old in total
+        and no more of any spec's: else it is no refinement of pi_old on the evidence, and
+        ``pytest --refine`` does not write it."""
+        return self.passed or (
+            self.policy is not None and not self.worse and self.failing < self.input_failing
+        )
 
 
 def _search_figures(result: SpecResult) -> dict[str, Any]:
@@ -626,11 +643,6 @@ def refine_until_safe(
             )
             before[run.nodeid]["known_failures_at_end"] = sum(failed)
     failing = sum(f["known_failures"] for f in after.values())
-    worse, improved = (), bool(passing)
-    if not passing:  # a refinement of pi_old only if it fails fewer in all, and no more on any spec
-        old = {n: b["known_failures_at_end"] for n, b in before.items()}
-        worse = tuple(n for n, f in after.items() if f["known_failures"] > old[n])
-        improved = not worse and failing < sum(old.values())
     wall_s = time.perf_counter() - started
     return Outcome(
         best.policy,
@@ -642,8 +654,6 @@ def refine_until_safe(
         records,
         wall_s,
         best_kind=best.kind,
-        improved=improved,
-        worse=worse,
     )
 
 

@@ -130,7 +130,7 @@ def refine_session(session: pytest.Session, options: Options) -> dict[str, Any] 
     known = sum(a["known_failures"] for a in after.values())
     replayed = sum(a["known_replayed"] for a in after.values())
     fresh = sum(a["failing_evaluations"] for a in after.values())
-    old = sum(b.get("known_failures_at_end", 0) for b in outcome.before.values())
+    old = outcome.input_failing
     best = f"the best policy (iteration {outcome.best_iteration} of {len(outcome.iterations)})"
     if outcome.passed:
         message = (
