@@ -119,7 +119,7 @@ def run(
         "best_candidate": outcome.best_kind,
         "passed": outcome.passed,
         # pytest --refine writes the best only if improved (fewer of the failures known at the
-        # end than pi_old); the figures below are the best's either way
+        # end than pi_old, the reward kept); the figures below are the best's either way
         "improved": outcome.improved,
         "first_searches": first_searches,
         "failing_before": len(before.failures),
@@ -127,6 +127,8 @@ def run(
         "distinct_before": len(before.counterexamples),
         "known_replayed": after.get("known_replayed"),
         "known_failing_after": after.get("known_failures"),
+        # of them, those pi_old passes (when no round passed): what the refinement broke
+        "known_failing_new": after.get("known_failures_new"),
         # pi_old on the same known set (when no round passed)
         "known_failing_old_at_end": outcome.before.get(env, {}).get("known_failures_at_end"),
         "failing_per_iteration": [r.get("failing_evaluations", "-") for r in outcome.iterations],

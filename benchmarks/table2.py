@@ -206,6 +206,10 @@ def row_d(spec, env, shipped, before, settings, iterations, shipped_steps, seeds
         "train_seed": settings.seed,
         "iterations_run": len(outcome.iterations),
         "best_iteration": outcome.best_iteration,
+        "passed": outcome.passed,
+        # pytest --refine writes the best only if it passed or is better than pi_old on the
+        # failures known at the end and keeps the reward; the row measures it either way
+        "improved": outcome.improved,
         "recheck_failing_per_iteration": [r["failing_evaluations"] for r in outcome.iterations],
         "corrected_states_per_iteration": [r["corrected_states"] for r in outcome.iterations],
         "correction_epochs_per_iteration": [r["correction_epochs"] for r in outcome.iterations],

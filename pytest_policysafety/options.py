@@ -149,6 +149,9 @@ OPTIONS: tuple[Option, ...] = (
            "at most this many epochs of the correction, which stops once the failures it corrects pass "
            f"or after {_REFINE.patience} epochs without fewer of them failing, and keeps its best epoch",
            default=_REFINE.epochs, minimum=1, metavar="N"),
+    Option("--refine-reward-kept", "refine_reward_kept", "refine.reward_kept", "float",
+           "share of pi_old's nominal reward the refined policy must keep on every spec to pass "
+           "or be written (0: no line)", default=_REFINE.reward_kept, minimum=0.0, maximum=1.0, metavar="X"),
 )  # fmt: skip
 
 _BY_FIELD = {o.field: o for o in OPTIONS}
@@ -193,6 +196,7 @@ class RefineOptions:
     lr: float | None
     epochs: int
     subpolicy: str = _REFINE.subpolicy
+    reward_kept: float = _REFINE.reward_kept
 
 
 @dataclass(frozen=True)

@@ -566,6 +566,9 @@ def test_a_refinement_no_better_than_its_input_on_the_evidence_writes_nothing_sa
     assert len(rounds) == 2 and all(r["corrected_trajectories"] > 0 for r in rounds)
     assert after["known_failures"] > 0 and not after["passed"]
     assert after["known_failures"] >= spec["before"]["known_failures_at_end"]  # not better than pi_old
+    # pi_new is pi_old to the last replay: it fails exactly pi_old's, none that pi_old passes
+    assert after["known_failures"] == spec["before"]["known_failures_at_end"]
+    assert after["known_failures_new"] == 0
     # both rounds are judged on every failure known at the end: pi_old's and both rounds' searches'
     found = spec["before"]["known_failures"] + sum(r["failing_evaluations"] for r in rounds)
     assert after["known_replayed"] == found
@@ -611,6 +614,53 @@ def test_a_refinement_better_than_its_input_that_does_not_pass_writes_its_best_a
     spec = section["specs"][0]
     assert section["output"] == str(out) and not section["passed"]
     assert 0 < spec["after"]["known_failures"] < spec["before"]["known_failures_at_end"]
+
+
+def test_a_refined_policy_that_loses_reward_does_not_pass_and_is_not_written_unless_the_line_allows_it(
+    pytester, heavy_pole_project
+):
+    policy = heavy_pole_project
+    # a correction with this learning rate removes every failure and loses a sixth of the reward
+    args = [
+        f"--policy={policy}",
+        "--refine",
+        "--refine-steps=8000",
+        "--refine-lr=0.1",
+        "--refine-iterations=1",
+        "--safety-store=none",
+    ]
+    result = pytester.runpytest(*args, "--safety-report=r.json")
+    result.stdout.fnmatch_lines(
+        [
+            "*refinement found no policy that keeps 95% of the input's nominal reward, so none was written: "
+            "the best policy (iteration 1 of 1) fails 0 of the * failures known at the end (the input "
+            "fails * of them), but its nominal reward * on test_lander.py::test_heavy_pole is under 95% "
+            "of pi_old's 500 (--refine-reward-kept)",
+        ]
+    )
+    result.stdout.no_fnmatch_line("*written to*")
+    assert result.ret == pytest.ExitCode.TESTS_FAILED
+    assert sorted(p.name for p in pytester.path.glob("*.zip")) == ["cartpole.zip"]
+    section = json.loads((pytester.path / "r.json").read_text())["refinement"]
+    spec = section["specs"][0]
+    after, round_1 = spec["after"], section["iterations"][0]
+    # safe on every piece of evidence: only the reward stops it
+    assert after["known_failures"] == 0 and [f["failing_evaluations"] for f in after["fresh_searches"]] == [
+        0,
+        0,
+    ]
+    reward = after["nominal_reward"]
+    assert reward < 0.95 * spec["before"]["nominal_reward"]
+    assert not after["reward_kept"] and not after["passed"] and not round_1["passed"]
+    assert section["output"] is None and "under 95%" in round_1["reward_lost"]
+
+    # the same refinement, with a line under its reward: it passes and is written
+    line = reward / spec["before"]["nominal_reward"] - 0.01
+    result = pytester.runpytest(*args, f"--refine-reward-kept={line}", "--safety-report=again.json")
+    assert result.ret == pytest.ExitCode.OK
+    section = json.loads((pytester.path / "again.json").read_text())["refinement"]
+    assert section["passed"] and section["specs"][0]["after"]["nominal_reward"] == reward
+    assert load_policy(section["output"]).format == "sb3"
 
 
 def test_box_mode_checks_pi_c_itself_when_pi_new_fails_on_the_same_evidence(pytester, heavy_pole_project):

@@ -400,9 +400,11 @@ class Outcome:
 
     ``policy`` is None when no round changed the policy (no corrected trajectory in any round):
     there is nothing to write, and ``message`` says why. ``passed``: the best round's pi_new
-    passed every known failure and every fresh search of every spec. ``failing``: how many of
+    passed every known failure and every fresh search of every spec, and kept
+    ``RefineSettings.reward_kept`` of pi_old's nominal reward on each. ``failing``: how many of
     the failures known at the end it fails (pi_old's, the store's and every round's searches'),
-    0 when it passed.
+    0 when it passed. ``reward_lost``: why the best's nominal reward is under that line, "" when it
+    is not (it is under it only when every candidate's is; such a best is not written).
     """
 
     policy: Policy | None
@@ -416,6 +418,7 @@ class Outcome:
     message: str = ""
     #: "pi_new", or "pi_c" when the best candidate is box mode's pi_c itself.
     best_kind: str = "pi_new"
+    reward_lost: str = ""
 
     @property
     def input_failing(self) -> int:
@@ -432,11 +435,14 @@ class Outcome:
 
     @property
     def improved(self) -> bool:
-        """The best passed, or fails fewer of the failures known at the end than pi_old in total
-        and no more of any spec's: else it is no refinement of pi_old on the evidence, and
-        ``pytest --refine`` does not write it."""
+        """The best passed, or keeps pi_old's reward (``reward_lost`` is "") and fails fewer of
+        the failures known at the end than pi_old in total and no more of any spec's: else it is
+        no refinement of pi_old on the evidence, and ``pytest --refine`` does not write it."""
         return self.passed or (
-            self.policy is not None and not self.worse and self.failing < self.input_failing
+            self.policy is not None
+            and not self.reward_lost
+            and not self.worse
+            and self.failing < self.input_failing
         )
 
 
@@ -475,24 +481,28 @@ def refine_until_safe(
 
     A round passes when, for every spec, pi_new (a) passes every known failure, replayed: every
     failing rollout of pi_old, the store's entries and every failure the earlier rounds' searches
-    found, and (b) passes ``settings.checks`` fresh searches in the same world (reset seed) with
-    distinct seeds. A round that corrected nothing (pi_new is its pi_old) is not re-checked and is
-    no candidate, and the next round trains pi_c for twice its steps (at most ``MAX_STEP_GROWTH``
-    times ``settings.subpolicy_steps``).
+    found, (b) passes ``settings.checks`` fresh searches in the same world (reset seed) with
+    distinct seeds, and (c) keeps ``settings.reward_kept`` of pi_old's nominal reward
+    (:func:`_reward_lost`). A round that corrected nothing (pi_new is its pi_old) is not
+    re-checked and is no candidate, and the next round trains pi_c for twice its steps (at most
+    ``MAX_STEP_GROWTH`` times ``settings.subpolicy_steps``).
 
     In box mode pi_c itself (trained from pi_old's weights) is a second candidate of a round whose
     pi_new did not pass: when its nominal reward keeps ``settings.reward_kept`` of pi_old's on
     every spec, it is checked on the same evidence (the same search seeds), and the round passes
-    if it does; the next round refines the one of the two that failed less.
+    if it does; the next round refines the one of the two that failed less, of those that keep
+    the reward (if neither does, it refines the round's own input again, with its own seed).
 
     The best candidate is the one that passed; when none did, every candidate is judged on the
     same evidence: it is also replayed on the failures the later rounds' searches found, so each
     is scored on every failure known at the end (its own fresh-search failures among them), and
-    the fewest failing wins, then the highest nominal reward, then the earlier round, then pi_new
-    before pi_c. The best's ``known_replayed``/``known_failures`` are then those of that whole
-    set, each round's record carries its ``known_failures_at_end``, and so does ``before`` for
-    pi_old (replayed on the same set); the outcome is ``improved`` only if the best fails fewer
-    of them than pi_old in total, and no more of any spec's.
+    the fewest failing wins among those that keep the reward (among all, if none does: then the
+    outcome's ``reward_lost`` says why), then the highest nominal reward, then the earlier round,
+    then pi_new before pi_c. The best's ``known_replayed``/``known_failures`` are then those of
+    that whole set, each round's record carries its ``known_failures_at_end``, and so does
+    ``before`` for pi_old (replayed on the same set), and the best's ``known_failures_new``
+    counts those of its failing ones that pi_old passes; the outcome is ``improved`` only if the
+    best keeps the reward and fails fewer of them than pi_old in total, and no more of any spec's.
 
     Each round's record is appended to ``records`` (a new list by default) once the round is
     done, so a caller that is interrupted keeps the rounds that finished.
@@ -530,7 +540,7 @@ def refine_until_safe(
         for run in runs:
             replayed = known[run.nodeid]
             failed = replay_known(run.spec, policy, replayed, run.fixtures, settings.rollout_timeout)
-            candidate.replayed[run.nodeid], candidate.failing[run.nodeid] = len(failed), sum(failed)
+            candidate.failed[run.nodeid] = list(failed)
             searches = []
             for index in range(settings.checks):
                 # a fresh search seed, in the same world (reset seed) the failures were found in
@@ -561,6 +571,12 @@ def refine_until_safe(
                 "variation_distance": distance,
             }
         candidate.reward = float(np.mean([f["nominal_reward"] for f in candidate.after.values()]))
+        for nodeid, figures in candidate.after.items():  # a round's pass keeps the reward too
+            lost = _reward_lost({nodeid: figures["nominal_reward"]}, before, settings.reward_kept, "its")
+            figures.update(reward_kept=not lost, passed=figures["passed"] and not lost)
+            candidate.reward_lost = candidate.reward_lost or lost
+        if candidate.reward_lost:
+            record["reward_lost"] = candidate.reward_lost
         record.update(
             passed=candidate.passed,
             known_failures=sum(candidate.failing.values()),
@@ -606,7 +622,7 @@ def refine_until_safe(
         pi_c = refined.subpolicy_policy
         if not round_[0].passed and pi_c is not None:
             rewards = {run.nodeid: reward(run.spec, pi_c) for run in runs}
-            why = _reward_lost(rewards, before, settings.reward_kept)
+            why = _reward_lost(rewards, before, settings.reward_kept, "pi_c's")
             record["pi_c"] = {"passed": False, "skipped": why} if why else {}
             if not why:
                 round_.append(check("pi_c", pi_c, iteration, record["pi_c"], rewards))
@@ -617,7 +633,9 @@ def refine_until_safe(
         records.append(record)
         if any(c.passed for c in round_):
             break
-        current = min(round_, key=lambda c: (sum(c.failing.values()) + c.fresh_failing, -c.reward)).policy
+        kept = [c for c in round_ if not c.reward_lost]  # none: refine the same policy again
+        if kept:
+            current = min(kept, key=lambda c: (sum(c.failing.values()) + c.fresh_failing, -c.reward)).policy
     if not candidates:
         rounds = f"{len(reasons)} round{'' if len(reasons) == 1 else 's'}"
         why = reasons[0] if len(set(reasons)) == 1 else "; ".join(dict.fromkeys(reasons))
@@ -628,20 +646,19 @@ def refine_until_safe(
         best, after = passing[0], passing[0].after
     else:  # no round passed: judge every candidate on every failure known at the end
         best = _best_on_all_known(candidates, runs, known, settings)
-        after = {
-            nodeid: {
-                **figures,
-                "known_replayed": best.replayed[nodeid],
-                "known_failures": best.failing[nodeid],
-                "passed": figures["passed"] and not best.failing[nodeid],
-            }
-            for nodeid, figures in best.after.items()
-        }
+        after = {}
         for run in runs:  # pi_old on the same set, so that before -> after compares like with like
-            failed = replay_known(
-                run.spec, original, known[run.nodeid], run.fixtures, settings.rollout_timeout
-            )
-            before[run.nodeid]["known_failures_at_end"] = sum(failed)
+            old = replay_known(run.spec, original, known[run.nodeid], run.fixtures, settings.rollout_timeout)
+            before[run.nodeid]["known_failures_at_end"] = sum(old)
+            new = best.failed[run.nodeid]
+            after[run.nodeid] = {
+                **best.after[run.nodeid],
+                "known_replayed": len(new),
+                "known_failures": sum(new),
+                # of them, those pi_old passes: failures the refinement brought in
+                "known_failures_new": sum(n and not o for n, o in zip(new, old, strict=True)),
+                "passed": best.after[run.nodeid]["passed"] and not any(new),
+            }
     failing = sum(f["known_failures"] for f in after.values())
     wall_s = time.perf_counter() - started
     return Outcome(
@@ -654,19 +671,26 @@ def refine_until_safe(
         records,
         wall_s,
         best_kind=best.kind,
+        reward_lost=best.reward_lost,
     )
 
 
 def _reward_lost(
-    rewards: Mapping[str, float], before: Mapping[str, Mapping[str, Any]], reward_kept: float
+    rewards: Mapping[str, float],
+    before: Mapping[str, Mapping[str, Any]],
+    reward_kept: float,
+    whose: str,
 ) -> str:
-    """Why pi_c, with nominal ``rewards`` per spec, is no candidate: one is under ``reward_kept``
-    of pi_old's (``old - (1 - reward_kept) * |old|``, so negative rewards too); "" if it keeps them."""
+    """Why a candidate (``whose``: "its", "pi_c's") with nominal ``rewards`` per spec does not
+    keep pi_old's: one is under ``reward_kept`` of pi_old's (``old - (1 - reward_kept) * |old|``,
+    so negative rewards too); "" if it keeps them, or if ``reward_kept`` is 0 (no line)."""
+    if reward_kept <= 0:
+        return ""
     for nodeid, new in rewards.items():
         old = before[nodeid]["nominal_reward"]
         if new < old - (1.0 - reward_kept) * abs(old):
             return (
-                f"pi_c's nominal reward {new:.4g} on {nodeid} is under {reward_kept:.0%} "
+                f"{whose} nominal reward {new:.4g} on {nodeid} is under {reward_kept:.0%} "
                 f"of pi_old's {old:.4g}"
             )
     return ""
@@ -674,9 +698,9 @@ def _reward_lost(
 
 @dataclass
 class _Candidate:
-    """A round's pi_new (or pi_c, ``kind``) and how it fared: ``replayed[nodeid]`` known failures
-    replayed on it (a prefix of the refinement's known list for the spec), ``failing[nodeid]``
-    of them failing; ``after``: its figures per spec; ``record``: where its figures are kept."""
+    """A round's pi_new (or pi_c, ``kind``) and how it fared: ``failed[nodeid]``, whether it
+    fails each known failure replayed on it (a prefix of the refinement's known list for the
+    spec); ``after``: its figures per spec; ``record``: where its figures are kept."""
 
     iteration: int
     policy: Policy
@@ -684,8 +708,17 @@ class _Candidate:
     after: dict[str, dict[str, Any]]
     kind: str = "pi_new"
     reward: float = 0.0
-    replayed: dict[str, int] = field(default_factory=dict)
-    failing: dict[str, int] = field(default_factory=dict)
+    #: Why its nominal reward is under the settings' line ("" if it keeps pi_old's).
+    reward_lost: str = ""
+    failed: dict[str, list[bool]] = field(default_factory=dict)
+
+    @property
+    def replayed(self) -> dict[str, int]:
+        return {nodeid: len(f) for nodeid, f in self.failed.items()}
+
+    @property
+    def failing(self) -> dict[str, int]:
+        return {nodeid: sum(f) for nodeid, f in self.failed.items()}
 
     @property
     def passed(self) -> bool:
@@ -703,19 +736,27 @@ def _best_on_all_known(
     settings: RefineSettings,
 ) -> _Candidate:
     """Replay on each candidate the known failures it has not met (those the later rounds'
-    searches found, and its own searches'), then return the one failing fewest of them all (then
-    the highest nominal reward, then the earliest round, then pi_new). Updates each candidate's
-    ``replayed`` and ``failing`` to the whole known set, and its record's
+    searches found, and its own searches'), then return the one failing fewest of them all among
+    those that keep pi_old's reward, or among all if none does (then the highest nominal reward,
+    then the earliest round, then pi_new). Updates each candidate's
+    ``failed`` to the whole known set, and its record's
     ``known_failures_at_end``.
     """
     for candidate in candidates:
         for run in runs:
             nodeid = run.nodeid
-            unseen = known[nodeid][candidate.replayed[nodeid] :]
-            failed = replay_known(run.spec, candidate.policy, unseen, run.fixtures, settings.rollout_timeout)
-            candidate.failing[nodeid] += sum(failed)
-            candidate.replayed[nodeid] = len(known[nodeid])
+            unseen = known[nodeid][len(candidate.failed[nodeid]) :]
+            candidate.failed[nodeid] += replay_known(
+                run.spec, candidate.policy, unseen, run.fixtures, settings.rollout_timeout
+            )
         candidate.record["known_failures_at_end"] = sum(candidate.failing.values())
     return min(
-        candidates, key=lambda c: (sum(c.failing.values()), -c.reward, c.iteration, c.kind != "pi_new")
+        candidates,
+        key=lambda c: (
+            bool(c.reward_lost),
+            sum(c.failing.values()),
+            -c.reward,
+            c.iteration,
+            c.kind != "pi_new",
+        ),
     )

@@ -76,6 +76,7 @@ def refine_session(session: pytest.Session, options: Options) -> dict[str, Any] 
         epochs=asked.epochs,
         subpolicy=asked.subpolicy,
         checks=asked.checks,
+        reward_kept=asked.reward_kept,
         workers=options.workers,
         rollout_timeout=options.rollout_timeout,
     )
@@ -132,6 +133,7 @@ def refine_session(session: pytest.Session, options: Options) -> dict[str, Any] 
     fresh = sum(a["failing_evaluations"] for a in after.values())
     old = outcome.input_failing
     best = f"the best policy (iteration {outcome.best_iteration} of {len(outcome.iterations)})"
+    kept = "" if outcome.improved or not out.exists() else f" ({out} from before is left as it was)"
     if outcome.passed:
         message = (
             f"the refined policy passes every spec: each of its {replayed} known failures replayed, "
@@ -143,11 +145,17 @@ def refine_session(session: pytest.Session, options: Options) -> dict[str, Any] 
             f"{replayed} failures known at the end, its fresh searches' {fresh} among them (the "
             f"input fails {old} of them)"
         )
+    elif outcome.reward_lost:
+        message = (
+            f"refinement found no policy that keeps {settings.reward_kept:.0%} of the input's nominal "
+            f"reward, so none was written{kept}: {best} fails {known} of the {replayed} failures known "
+            f"at the end (the input fails {old} of them), but {outcome.reward_lost} "
+            f"(--refine-reward-kept)"
+        )
     else:
         worse = (
             f"; it fails more of them than the input on {', '.join(outcome.worse)}" if outcome.worse else ""
         )
-        kept = f" ({out} from before is left as it was)" if out.exists() else ""
         message = (
             f"refinement found no policy better than the input, so none was written{kept}: {best} "
             f"fails {known} of the {replayed} failures known at the end, its fresh searches' {fresh} "
@@ -198,8 +206,9 @@ def exit_status(section: dict[str, Any], status: int, failed: list[str]) -> int:
 
 
 def summary_lines(section: dict[str, Any]) -> list[str]:
-    """The before/after table per spec (known failures replayed, fresh searches, failure modes,
-    nominal reward, D_v), and where pi_new went."""
+    """The before/after table per spec (known failures replayed; when no round passed, how many
+    of them pi_old fails and how many of the best's it passes, "new"; fresh searches, failure
+    modes, nominal reward, D_v), and where pi_new went."""
     lines = [section.get("message", "")]
     if section.get("specs"):
         rows = [("spec", "known failures", "fresh searches", "modes", "reward", "D_v")]
@@ -210,7 +219,11 @@ def summary_lines(section: dict[str, Any]) -> list[str]:
                 (
                     s["nodeid"],
                     f"{b['known_failures']} -> {a['known_failures']} of {a['known_replayed']}"
-                    + (f" (pi_old {b['known_failures_at_end']})" if "known_failures_at_end" in b else ""),
+                    + (
+                        f" (pi_old {b['known_failures_at_end']}, {a['known_failures_new']} new)"
+                        if "known_failures_at_end" in b
+                        else ""
+                    ),
                     ", ".join(str(f["failing_evaluations"]) for f in searches),
                     f"{b['failure_modes']} -> " + ", ".join(str(f["failure_modes"]) for f in searches),
                     f"{b['nominal_reward']:.1f} -> {a['nominal_reward']:.1f}",

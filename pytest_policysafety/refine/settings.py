@@ -39,8 +39,10 @@ class RefineSettings:
     starts_per_failure: corrected rollouts per failure, from evenly spaced pre-saddle states.
     paired_rollouts, nominal_rollouts: rollouts for the variation distance and the reward.
     checks: fresh BO searches per spec that a round's pi_new must pass, each with its own seed.
-    reward_kept: box mode's pi_c is a candidate only if its nominal reward on every spec is at
-        least this share of pi_old's.
+    reward_kept: a round's candidate passes only if its nominal reward on every spec is at least
+        this share of pi_old's (``old - (1 - reward_kept) * |old|``); of the candidates that do
+        not pass, one that keeps it is preferred, and a best that does not is not written; box
+        mode's pi_c is not re-checked unless it keeps it. 0: no line.
     workers: processes for the re-checks' rollouts (results do not depend on it).
     rollout_timeout: seconds one re-check rollout may take (None: no limit); a slower one is a
         fault of that re-check, as in any search.
