@@ -121,6 +121,7 @@ def run(
         # pytest --refine writes the best only if improved (fewer of the failures known at the
         # end than pi_old, the reward kept); the figures below are the best's either way
         "improved": outcome.improved,
+        "reward_lost": outcome.reward_lost,  # why the best's reward is under the line, "" if not
         "first_searches": first_searches,
         "failing_before": len(before.failures),
         "modes_before": len(before.failure_modes),

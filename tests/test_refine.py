@@ -24,6 +24,7 @@ from pytest_policysafety.refine.algorithm import (
     nominal_states_and_reward,
     refine_policy,
     replay_known,
+    reward_shortfall,
 )
 from pytest_policysafety.refine.correction import (
     CorrectionData,
@@ -375,6 +376,21 @@ def test_a_correction_whose_failures_never_all_pass_keeps_its_best_epoch_and_giv
     assert not all(torch.equal(kept[k], weights[-1][k]) for k in kept)
 
 
+def test_the_reward_line_is_the_kept_share_of_pi_old_s_reward_whatever_its_sign():
+    before = {"up": {"nominal_reward": 500.0}, "down": {"nominal_reward": -100.0}}
+    assert reward_shortfall({"up": 475.0, "down": -105.0}, before, 0.95, "its") == ""  # on the line
+    assert reward_shortfall({"up": 474.9}, before, 0.95, "its") == (
+        "its nominal reward 474.9 on up is under 475 (95% of pi_old's 500)"
+    )
+    assert reward_shortfall({"down": -105.1}, before, 0.95, "pi_c's") == (
+        "pi_c's nominal reward -105.1 on down is under -105 (pi_old's -100 less 5% of its magnitude)"
+    )
+    # the share as given, not rounded to a whole percent
+    assert "(95.4% of pi_old's 500)" in reward_shortfall({"up": 476.0}, before, 0.954, "its")
+    assert reward_shortfall({"up": 499.0}, before, 1.0, "its") != ""  # 1: none may be lost
+    assert reward_shortfall({"up": -1e9, "down": -1e9}, before, 0.0, "its") == ""  # 0: no line
+
+
 def test_variation_distance_is_equation_6():
     a = np.zeros((3, 2))
     b = np.array([[0.0, 0.0], [3.0, 4.0]])  # shorter: its last state is repeated
@@ -553,7 +569,7 @@ def test_a_refinement_no_better_than_its_input_on_the_evidence_writes_nothing_sa
             "*refinement found no policy better than the input, so none was written (*out/best.zip from "
             "before is left as it was): the best policy (iteration * of 2) fails * of the * failures known "
             "at the end, its fresh searches' * among them, and the input fails * of them",
-            "*test_heavy_pole* -> * of * (pi_old *)*",
+            "*test_heavy_pole* -> * of * (pi_old *, 0 new)*",
         ]
     )
     result.stdout.no_fnmatch_line("*written to*")
@@ -632,10 +648,10 @@ def test_a_refined_policy_that_loses_reward_does_not_pass_and_is_not_written_unl
     result = pytester.runpytest(*args, "--safety-report=r.json")
     result.stdout.fnmatch_lines(
         [
-            "*refinement found no policy that keeps 95% of the input's nominal reward, so none was written: "
-            "the best policy (iteration 1 of 1) fails 0 of the * failures known at the end (the input "
-            "fails * of them), but its nominal reward * on test_lander.py::test_heavy_pole is under 95% "
-            "of pi_old's 500 (--refine-reward-kept)",
+            "*refinement found no policy that keeps 95% of the input's nominal reward (--refine-reward-kept), "
+            "so none was written: the best policy (iteration 1 of 1) fails 0 of the * failures known at the "
+            "end (the input fails * of them), and its nominal reward * on test_lander.py::test_heavy_pole "
+            "is under 475 (95% of pi_old's 500)",
         ]
     )
     result.stdout.no_fnmatch_line("*written to*")
@@ -651,8 +667,8 @@ def test_a_refined_policy_that_loses_reward_does_not_pass_and_is_not_written_unl
     ]
     reward = after["nominal_reward"]
     assert reward < 0.95 * spec["before"]["nominal_reward"]
-    assert not after["reward_kept"] and not after["passed"] and not round_1["passed"]
-    assert section["output"] is None and "under 95%" in round_1["reward_lost"]
+    assert not after["keeps_reward"] and not after["passed"] and not round_1["passed"]
+    assert section["output"] is None and "(95% of pi_old's 500)" in round_1["reward_lost"]
 
     # the same refinement, with a line under its reward: it passes and is written
     line = reward / spec["before"]["nominal_reward"] - 0.01

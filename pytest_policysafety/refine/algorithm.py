@@ -476,14 +476,15 @@ def refine_until_safe(
     iterations: int,
     records: list[dict[str, Any]] | None = None,
 ) -> Outcome:
-    """Refine, then accept pi_new only on evidence; repeat from pi_new on every failure found so far
-    until a round passes or ``iterations`` are spent.
+    """Refine, then accept pi_new only on evidence; repeat from pi_new (from the round's input if
+    no candidate of the round kept the reward) on every failure found so far until a round
+    passes or ``iterations`` are spent.
 
     A round passes when, for every spec, pi_new (a) passes every known failure, replayed: every
     failing rollout of pi_old, the store's entries and every failure the earlier rounds' searches
     found, (b) passes ``settings.checks`` fresh searches in the same world (reset seed) with
     distinct seeds, and (c) keeps ``settings.reward_kept`` of pi_old's nominal reward
-    (:func:`_reward_lost`). A round that corrected nothing (pi_new is its pi_old) is not
+    (:func:`reward_shortfall`). A round that corrected nothing (pi_new is its pi_old) is not
     re-checked and is no candidate, and the next round trains pi_c for twice its steps (at most
     ``MAX_STEP_GROWTH`` times ``settings.subpolicy_steps``).
 
@@ -572,8 +573,8 @@ def refine_until_safe(
             }
         candidate.reward = float(np.mean([f["nominal_reward"] for f in candidate.after.values()]))
         for nodeid, figures in candidate.after.items():  # a round's pass keeps the reward too
-            lost = _reward_lost({nodeid: figures["nominal_reward"]}, before, settings.reward_kept, "its")
-            figures.update(reward_kept=not lost, passed=figures["passed"] and not lost)
+            lost = reward_shortfall({nodeid: figures["nominal_reward"]}, before, settings.reward_kept, "its")
+            figures.update(keeps_reward=not lost, passed=figures["passed"] and not lost)
             candidate.reward_lost = candidate.reward_lost or lost
         if candidate.reward_lost:
             record["reward_lost"] = candidate.reward_lost
@@ -622,7 +623,7 @@ def refine_until_safe(
         pi_c = refined.subpolicy_policy
         if not round_[0].passed and pi_c is not None:
             rewards = {run.nodeid: reward(run.spec, pi_c) for run in runs}
-            why = _reward_lost(rewards, before, settings.reward_kept, "pi_c's")
+            why = reward_shortfall(rewards, before, settings.reward_kept, "pi_c's")
             record["pi_c"] = {"passed": False, "skipped": why} if why else {}
             if not why:
                 round_.append(check("pi_c", pi_c, iteration, record["pi_c"], rewards))
@@ -675,25 +676,34 @@ def refine_until_safe(
     )
 
 
-def _reward_lost(
+def reward_shortfall(
     rewards: Mapping[str, float],
     before: Mapping[str, Mapping[str, Any]],
     reward_kept: float,
     whose: str,
 ) -> str:
     """Why a candidate (``whose``: "its", "pi_c's") with nominal ``rewards`` per spec does not
-    keep pi_old's: one is under ``reward_kept`` of pi_old's (``old - (1 - reward_kept) * |old|``,
-    so negative rewards too); "" if it keeps them, or if ``reward_kept`` is 0 (no line)."""
+    keep pi_old's: one is under the line ``old - (1 - reward_kept) * |old|`` (``reward_kept``
+    of pi_old's reward when it is positive; negative rewards too), named with its value; "" if
+    it keeps them, or if ``reward_kept`` is 0 (no line)."""
     if reward_kept <= 0:
         return ""
     for nodeid, new in rewards.items():
         old = before[nodeid]["nominal_reward"]
-        if new < old - (1.0 - reward_kept) * abs(old):
-            return (
-                f"{whose} nominal reward {new:.4g} on {nodeid} is under {reward_kept:.0%} "
-                f"of pi_old's {old:.4g}"
+        line = old - (1.0 - reward_kept) * abs(old)
+        if new < line:
+            share = (
+                f"{percent(reward_kept)} of pi_old's {old:.4g}"
+                if old > 0
+                else f"pi_old's {old:.4g} less {percent(1.0 - reward_kept)} of its magnitude"
             )
+            return f"{whose} nominal reward {new:.4g} on {nodeid} is under {line:.4g} ({share})"
     return ""
+
+
+def percent(share: float) -> str:
+    """``share`` as a percentage without rounding it away: 0.95 -> "95%", 0.954 -> "95.4%"."""
+    return f"{round(share * 100, 6):g}%"
 
 
 @dataclass

@@ -16,7 +16,7 @@ from ..report import format_table
 from ..spec import SafetySpec
 from ..spec_item import ORIGIN_KEY, RESULT_KEY, RUN_KEY
 from ..store import CounterexampleStore
-from .algorithm import Known, RefineSettings, SpecRun, refine_until_safe
+from .algorithm import Known, RefineSettings, SpecRun, percent, refine_until_safe
 from .network import save
 
 
@@ -41,10 +41,10 @@ def refine_session(session: pytest.Session, options: Options) -> dict[str, Any] 
 
     Returns the report's ``refinement`` section, or None when no spec ran. The input file is never
     written to; the output is written atomically, with the input's permission bits, and only when
-    a round changed the policy and the best policy passed or is better than the input on the
-    failures known at the end (``Outcome.improved``). An interrupt re-raises with the section,
-    marked ``interrupted`` and holding the rounds that finished, as the exception's
-    ``refinement`` attribute.
+    a round changed the policy and the best policy passed, or keeps the input's reward and is
+    better than the input on the failures known at the end (``Outcome.improved``). An interrupt
+    re-raises with the section, marked ``interrupted`` and holding the rounds that finished, as
+    the exception's ``refinement`` attribute.
     """
     runs = []
     for item in session.items:
@@ -132,6 +132,7 @@ def refine_session(session: pytest.Session, options: Options) -> dict[str, Any] 
     replayed = sum(a["known_replayed"] for a in after.values())
     fresh = sum(a["failing_evaluations"] for a in after.values())
     old = outcome.input_failing
+    worse = f"; it fails more of them than the input on {', '.join(outcome.worse)}" if outcome.worse else ""
     best = f"the best policy (iteration {outcome.best_iteration} of {len(outcome.iterations)})"
     kept = "" if outcome.improved or not out.exists() else f" ({out} from before is left as it was)"
     if outcome.passed:
@@ -147,15 +148,12 @@ def refine_session(session: pytest.Session, options: Options) -> dict[str, Any] 
         )
     elif outcome.reward_lost:
         message = (
-            f"refinement found no policy that keeps {settings.reward_kept:.0%} of the input's nominal "
-            f"reward, so none was written{kept}: {best} fails {known} of the {replayed} failures known "
-            f"at the end (the input fails {old} of them), but {outcome.reward_lost} "
-            f"(--refine-reward-kept)"
+            f"refinement found no policy that keeps {percent(settings.reward_kept)} of the input's "
+            f"nominal reward (--refine-reward-kept), so none was written{kept}: {best} fails {known} of "
+            f"the {replayed} failures known at the end (the input fails {old} of them), and "
+            f"{outcome.reward_lost}{worse}"
         )
     else:
-        worse = (
-            f"; it fails more of them than the input on {', '.join(outcome.worse)}" if outcome.worse else ""
-        )
         message = (
             f"refinement found no policy better than the input, so none was written{kept}: {best} "
             f"fails {known} of the {replayed} failures known at the end, its fresh searches' {fresh} "

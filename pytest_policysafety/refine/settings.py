@@ -41,8 +41,10 @@ class RefineSettings:
     checks: fresh BO searches per spec that a round's pi_new must pass, each with its own seed.
     reward_kept: a round's candidate passes only if its nominal reward on every spec is at least
         this share of pi_old's (``old - (1 - reward_kept) * |old|``); of the candidates that do
-        not pass, one that keeps it is preferred, and a best that does not is not written; box
-        mode's pi_c is not re-checked unless it keeps it. 0: no line.
+        not pass, one that keeps it is preferred (as the next round's input and as the best),
+        a round none of whose candidates keeps it is followed by one refining the same input,
+        and a best that does not keep it is not written; box mode's pi_c is not re-checked
+        unless it keeps it. 0: no line.
     workers: processes for the re-checks' rollouts (results do not depend on it).
     rollout_timeout: seconds one re-check rollout may take (None: no limit); a slower one is a
         fault of that re-check, as in any search.
