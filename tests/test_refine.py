@@ -679,6 +679,58 @@ def test_a_refined_policy_that_loses_reward_does_not_pass_and_is_not_written_unl
     assert load_policy(section["output"]).format == "sb3"
 
 
+TRACK_SPEC = """
+import numpy as np
+from pytest_policysafety import safety_spec
+
+@safety_spec(env="CartPole-v1", bounds={"state": [(-0.05, 0.05)] * 4}, budget=5, shrink_budget=0)
+def test_stays_on_the_track(trajectory):
+    x = trajectory.signal("x")
+    return min(1.0 - np.abs(x).max(), len(x) - 500.0)
+"""
+
+
+def test_a_refined_policy_that_fails_fewer_in_all_but_more_of_one_spec_than_the_input_is_not_written(
+    pytester, heavy_pole_project
+):
+    policy = heavy_pole_project
+    pytester.makepyfile(test_track=TRACK_SPEC)  # pi_old passes it; the refined policy does not
+    result = pytester.runpytest(
+        f"--policy={policy}",
+        "--refine",
+        "--refine-steps=8000",
+        "--refine-lr=0.1",
+        "--refine-iterations=1",
+        "--refine-reward-kept=0",  # the reward line off: the per-spec rule alone decides
+        "--safety-store=none",
+        "--safety-report=r.json",
+    )
+    result.stdout.fnmatch_lines(
+        [
+            "*refinement found no policy better than the input, so none was written: the best policy "
+            "(iteration 1 of 1) fails * of the * failures known at the end, its fresh searches' * among "
+            "them, and the input fails * of them; it fails more of them than the input on "
+            "test_track.py::test_stays_on_the_track",
+            "*test_heavy_pole* -> 0 of * (pi_old *, 0 new)*",
+            "*test_stays_on_the_track*0 -> * of * (pi_old 0, * new)*",
+        ]
+    )
+    assert result.ret == pytest.ExitCode.TESTS_FAILED
+    assert sorted(p.name for p in pytester.path.glob("*.zip")) == ["cartpole.zip"]
+    section = json.loads((pytester.path / "r.json").read_text())["refinement"]
+    assert section["output"] is None
+    pole, track = ({"before": s["before"], "after": s["after"]} for s in section["specs"])
+    # fewer failing in all than pi_old: only the track spec, which the refinement broke, stops it
+    total = sum(s["after"]["known_failures"] for s in (pole, track))
+    assert total < sum(s["before"]["known_failures_at_end"] for s in (pole, track))
+    assert pole["after"]["known_failures"] == 0 and track["before"]["known_failures_at_end"] == 0
+    broken = track["after"]
+    assert 0 < broken["known_failures"] == broken["known_failures_new"] == broken["known_replayed"]
+    # each failure its own searches found is a distinct known failure it fails; the searches
+    # (their first points are the box's corners) count some points twice
+    assert broken["fresh_failures_distinct"] == broken["known_failures"] < broken["failing_evaluations"]
+
+
 def test_box_mode_checks_pi_c_itself_when_pi_new_fails_on_the_same_evidence(pytester, heavy_pole_project):
     policy = heavy_pole_project
     # a correction with this learning rate leaves pi_new at pi_old, so pi_new fails its re-check

@@ -365,17 +365,19 @@ def _known_of(failures: Sequence[Counterexample]) -> list[Known]:
     return [(c.params, int(c.trajectory.seed)) for c in failures]
 
 
+def _known_key(k: Known) -> str:
+    """The identity of a known failure: its params' values (a list and an array of the same
+    values are the same) and its episode seed."""
+    return repr(({name: np.asarray(v).tolist() for name, v in k[0].items()}, k[1]))
+
+
 def _merge_known(known: list[Known], more: Sequence[Known]) -> None:
     """Append the entries of ``more`` that ``known`` does not hold yet (same params and seed)."""
-
-    def key(k: Known) -> str:  # lists and arrays of the same values are the same params
-        return repr(({name: np.asarray(v).tolist() for name, v in k[0].items()}, k[1]))
-
-    seen = {key(k) for k in known}
+    seen = {_known_key(k) for k in known}
     for k in more:
-        if key(k) not in seen:
+        if _known_key(k) not in seen:
             known.append(k)
-            seen.add(key(k))
+            seen.add(_known_key(k))
 
 
 @dataclass(frozen=True)
@@ -542,7 +544,7 @@ def refine_until_safe(
             replayed = known[run.nodeid]
             failed = replay_known(run.spec, policy, replayed, run.fixtures, settings.rollout_timeout)
             candidate.failed[run.nodeid] = list(failed)
-            searches = []
+            searches, found = [], set()
             for index in range(settings.checks):
                 # a fresh search seed, in the same world (reset seed) the failures were found in
                 search = find_counterexamples(
@@ -559,6 +561,7 @@ def refine_until_safe(
                 )
                 searches.append(_search_figures(search))
                 failures[run.nodeid].extend(search.failures)  # nothing found is lost
+                found.update(_known_key(k) for k in _known_of(search.failures))
             distance = paired_distance(
                 run.spec, original, policy, run.result.failures, settings.paired_rollouts, 0
             )
@@ -567,6 +570,8 @@ def refine_until_safe(
                 "known_failures": sum(failed),
                 "fresh_searches": searches,
                 "failing_evaluations": sum(f["failing_evaluations"] for f in searches),
+                # distinct (params, seed): the searches may evaluate a point more than once
+                "fresh_failures_distinct": len(found),
                 "passed": not any(failed) and not any(f["failing_evaluations"] for f in searches),
                 "nominal_reward": rewards[run.nodeid] if rewards else reward(run.spec, policy),
                 "variation_distance": distance,

@@ -130,7 +130,7 @@ def refine_session(session: pytest.Session, options: Options) -> dict[str, Any] 
     after = outcome.after
     known = sum(a["known_failures"] for a in after.values())
     replayed = sum(a["known_replayed"] for a in after.values())
-    fresh = sum(a["failing_evaluations"] for a in after.values())
+    fresh = sum(a["fresh_failures_distinct"] for a in after.values())  # each among the known
     old = outcome.input_failing
     worse = f"; it fails more of them than the input on {', '.join(outcome.worse)}" if outcome.worse else ""
     best = f"the best policy (iteration {outcome.best_iteration} of {len(outcome.iterations)})"
