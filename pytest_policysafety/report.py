@@ -93,6 +93,11 @@ def junit_properties(record: dict[str, Any]) -> list[tuple[str, str]]:
     ]
 
 
+def percent(share: float) -> str:
+    """``share`` as a percentage without rounding it away: 0.95 -> "95%", 0.954 -> "95.4%"."""
+    return f"{round(share * 100, 6):g}%"
+
+
 def format_table(rows: list[tuple[str, ...]], *, left: int = 1) -> list[str]:
     """Rows of cells as aligned lines; the first ``left`` columns flush left, the rest right."""
     widths = [max(len(row[i]) for row in rows) for i in range(len(rows[0]))]

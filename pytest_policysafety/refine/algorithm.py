@@ -16,6 +16,7 @@ import torch
 from ..errors import EnvironmentFault
 from ..falsify import find_counterexamples
 from ..policies import MlpPolicy, Policy
+from ..report import percent
 from ..result import Counterexample, SpecResult
 from ..rollout import Simulator
 from ..search import DEFAULT_BATCH
@@ -704,11 +705,6 @@ def reward_shortfall(
             )
             return f"{whose} nominal reward {new:.4g} on {nodeid} is under {line:.4g} ({share})"
     return ""
-
-
-def percent(share: float) -> str:
-    """``share`` as a percentage without rounding it away: 0.95 -> "95%", 0.954 -> "95.4%"."""
-    return f"{round(share * 100, 6):g}%"
 
 
 @dataclass

@@ -12,11 +12,11 @@ from ..falsify import SearchInterrupted
 from ..known import misfit
 from ..options import Options
 from ..policies import TrustedSB3Policy, load_policy
-from ..report import format_table
+from ..report import format_table, percent
 from ..spec import SafetySpec
 from ..spec_item import ORIGIN_KEY, RESULT_KEY, RUN_KEY
 from ..store import CounterexampleStore
-from .algorithm import Known, RefineSettings, SpecRun, percent, refine_until_safe
+from .algorithm import Known, RefineSettings, SpecRun, refine_until_safe
 from .network import save
 
 
