@@ -376,9 +376,10 @@ def _merge_known(known: list[Known], more: Sequence[Known]) -> None:
     """Append the entries of ``more`` that ``known`` does not hold yet (same params and seed)."""
     seen = {_known_key(k) for k in known}
     for k in more:
-        if _known_key(k) not in seen:
+        key = _known_key(k)
+        if key not in seen:
             known.append(k)
-            seen.add(_known_key(k))
+            seen.add(key)
 
 
 @dataclass(frozen=True)
@@ -566,6 +567,10 @@ def refine_until_safe(
             distance = paired_distance(
                 run.spec, original, policy, run.result.failures, settings.paired_rollouts, 0
             )
+            nominal = rewards[run.nodeid] if rewards else reward(run.spec, policy)
+            lost = reward_shortfall({run.nodeid: nominal}, before, settings.reward_kept, "its")
+            candidate.reward_lost = candidate.reward_lost or lost
+            safe = not any(failed) and not any(f["failing_evaluations"] for f in searches)
             candidate.after[run.nodeid] = {
                 "known_replayed": len(replayed),
                 "known_failures": sum(failed),
@@ -573,15 +578,12 @@ def refine_until_safe(
                 "failing_evaluations": sum(f["failing_evaluations"] for f in searches),
                 # distinct (params, seed): the searches may evaluate a point more than once
                 "fresh_failures_distinct": len(found),
-                "passed": not any(failed) and not any(f["failing_evaluations"] for f in searches),
-                "nominal_reward": rewards[run.nodeid] if rewards else reward(run.spec, policy),
+                "passed": safe and not lost,  # a round's pass keeps the reward too
+                "nominal_reward": nominal,
                 "variation_distance": distance,
+                "keeps_reward": not lost,
             }
         candidate.reward = float(np.mean([f["nominal_reward"] for f in candidate.after.values()]))
-        for nodeid, figures in candidate.after.items():  # a round's pass keeps the reward too
-            lost = reward_shortfall({nodeid: figures["nominal_reward"]}, before, settings.reward_kept, "its")
-            figures.update(keeps_reward=not lost, passed=figures["passed"] and not lost)
-            candidate.reward_lost = candidate.reward_lost or lost
         if candidate.reward_lost:
             record["reward_lost"] = candidate.reward_lost
         record.update(
@@ -749,9 +751,8 @@ def _best_on_all_known(
     """Replay on each candidate the known failures it has not met (those the later rounds'
     searches found, and its own searches'), then return the one failing fewest of them all among
     those that keep pi_old's reward, or among all if none does (then the highest nominal reward,
-    then the earliest round, then pi_new). Updates each candidate's
-    ``failed`` to the whole known set, and its record's
-    ``known_failures_at_end``.
+    then the earliest round, then pi_new). Updates each candidate's ``failed`` to the whole
+    known set, and its record's ``known_failures_at_end``.
     """
     for candidate in candidates:
         for run in runs:
