@@ -69,6 +69,7 @@ def run(
     clip: float = RefineSettings.clip,
     refine_seed: int = 0,
     subpolicy: str = RefineSettings.subpolicy,
+    reward_kept: float = RefineSettings.reward_kept,
 ) -> dict:
     spec = load_spec(env)
     policy = load_policy(example_policy_path(env))
@@ -87,6 +88,7 @@ def run(
         clip=clip,
         seed=refine_seed,
         subpolicy=subpolicy,
+        reward_kept=reward_kept,
     )
     outcome = refine_until_safe(
         policy, [SpecRun(env, spec, before, None, spec.budget, spec.seed)], settings, iterations
@@ -113,6 +115,7 @@ def run(
         "clip": clip,
         "refine_seed": refine_seed,
         "subpolicy": subpolicy,
+        "reward_kept": reward_kept,
         "budget": spec.budget,
         "iterations_run": len(outcome.iterations),
         "best_iteration": outcome.best_iteration,
@@ -130,6 +133,8 @@ def run(
         "known_failing_after": after.get("known_failures"),
         # of them, those pi_old passes (when no round passed): what the refinement broke
         "known_failing_new": after.get("known_failures_new"),
+        # of pi_old's own failing rollouts (its first searches'), those the best still fails
+        "input_failing_after": after.get("input_failures_left"),
         # pi_old on the same known set (when no round passed)
         "known_failing_old_at_end": outcome.before.get(env, {}).get("known_failures_at_end"),
         "failing_per_iteration": [r.get("failing_evaluations", "-") for r in outcome.iterations],
@@ -219,6 +224,12 @@ def main() -> None:
         choices=["windows", "box"],
         help="as --refine-subpolicy: where pi_c learns",
     )
+    parser.add_argument(
+        "--reward-kept",
+        type=float,
+        default=RefineSettings.reward_kept,
+        help="as --refine-reward-kept: the share of pi_old's nominal reward a candidate keeps (0: no line)",
+    )
     parser.add_argument("--out", default="summary.json", help="file name in benchmarks/results/refinement/")
     args = parser.parse_args()
     rows = []
@@ -238,6 +249,7 @@ def main() -> None:
                     args.clip,
                     args.seed,
                     args.subpolicy,
+                    args.reward_kept,
                 )
             )
             print(json.dumps(rows[-1]), flush=True)
@@ -250,7 +262,8 @@ def main() -> None:
         + (f" --lr {args.lr:g}" if args.lr is not None else "")
         + (f" --clip {args.clip:g}" if args.clip != RefineSettings.clip else "")
         + (f" --seed {args.seed}" if args.seed else "")
-        + (f" --subpolicy {args.subpolicy}" if args.subpolicy != RefineSettings.subpolicy else ""),
+        + (f" --subpolicy {args.subpolicy}" if args.subpolicy != RefineSettings.subpolicy else "")
+        + (f" --reward-kept {args.reward_kept:g}" if args.reward_kept != RefineSettings.reward_kept else ""),
         "recheck_seeds": RECHECK_SEEDS,
         "results": rows,
     }

@@ -569,7 +569,7 @@ def test_a_refinement_no_better_than_its_input_on_the_evidence_writes_nothing_sa
             "*refinement found no policy better than the input, so none was written (*out/best.zip from "
             "before is left as it was): the best policy (iteration * of 2) fails * of the * failures known "
             "at the end, its fresh searches' * among them, and the input fails * of them",
-            "*test_heavy_pole* -> * of * (pi_old *, 0 new)*",
+            "*test_heavy_pole* -> * of * (pi_old *, 0 new; pi_old's *: *)*",
         ]
     )
     result.stdout.no_fnmatch_line("*written to*")
@@ -585,6 +585,7 @@ def test_a_refinement_no_better_than_its_input_on_the_evidence_writes_nothing_sa
     # pi_new is pi_old to the last replay: it fails exactly pi_old's, none that pi_old passes
     assert after["known_failures"] == spec["before"]["known_failures_at_end"]
     assert after["known_failures_new"] == 0
+    assert after["input_failures_left"] == spec["before"]["known_failures"] > 0  # none of its own repaired
     # both rounds are judged on every failure known at the end: pi_old's and both rounds' searches'
     found = spec["before"]["known_failures"] + sum(r["failing_evaluations"] for r in rounds)
     assert after["known_replayed"] == found
@@ -711,8 +712,8 @@ def test_a_refined_policy_that_fails_fewer_in_all_but_more_of_one_spec_than_the_
             "(iteration 1 of 1) fails * of the * failures known at the end, its fresh searches' * among "
             "them, and the input fails * of them; it fails more of them than the input on "
             "test_track.py::test_stays_on_the_track",
-            "*test_heavy_pole* -> 0 of * (pi_old *, 0 new)*",
-            "*test_stays_on_the_track*0 -> * of * (pi_old 0, * new)*",
+            "*test_heavy_pole* -> 0 of * (pi_old *, 0 new; pi_old's *: 0)*",
+            "*test_stays_on_the_track*0 -> * of * (pi_old 0, * new; pi_old's 0: 0)*",
         ]
     )
     assert result.ret == pytest.ExitCode.TESTS_FAILED
@@ -724,6 +725,7 @@ def test_a_refined_policy_that_fails_fewer_in_all_but_more_of_one_spec_than_the_
     total = sum(s["after"]["known_failures"] for s in (pole, track))
     assert total < sum(s["before"]["known_failures_at_end"] for s in (pole, track))
     assert pole["after"]["known_failures"] == 0 and track["before"]["known_failures_at_end"] == 0
+    assert pole["after"]["input_failures_left"] == 0 < pole["before"]["known_failures"]
     broken = track["after"]
     assert 0 < broken["known_failures"] == broken["known_failures_new"] == broken["known_replayed"]
     # each failure its own searches found is a distinct known failure it fails; the searches

@@ -505,9 +505,11 @@ def refine_until_safe(
     outcome's ``reward_lost`` says why), then the highest nominal reward, then the earlier round,
     then pi_new before pi_c. The best's ``known_replayed``/``known_failures`` are then those of
     that whole set, each round's record carries its ``known_failures_at_end``, and so does
-    ``before`` for pi_old (replayed on the same set), and the best's ``known_failures_new``
-    counts those of its failing ones that pi_old passes; the outcome is ``improved`` only if the
-    best keeps the reward and fails fewer of them than pi_old in total, and no more of any spec's.
+    ``before`` for pi_old (replayed on the same set), the best's ``known_failures_new``
+    counts those of its failing ones that pi_old passes, and its ``input_failures_left`` those
+    of pi_old's own failing rollouts (its first search's) it still fails; the outcome is
+    ``improved`` only if the best keeps the reward and fails fewer of them than pi_old in total,
+    and no more of any spec's.
 
     Each round's record is appended to ``records`` (a new list by default) once the round is
     done, so a caller that is interrupted keeps the rounds that finished.
@@ -666,6 +668,8 @@ def refine_until_safe(
                 "known_failures": sum(new),
                 # of them, those pi_old passes: failures the refinement brought in
                 "known_failures_new": sum(n and not o for n, o in zip(new, old, strict=True)),
+                # of pi_old's own failing rollouts (the first entries): those it was asked to repair
+                "input_failures_left": sum(new[: before[run.nodeid]["known_failures"]]),
                 "passed": best.after[run.nodeid]["passed"] and not any(new),
             }
     failing = sum(f["known_failures"] for f in after.values())

@@ -205,8 +205,9 @@ def exit_status(section: dict[str, Any], status: int, failed: list[str]) -> int:
 
 def summary_lines(section: dict[str, Any]) -> list[str]:
     """The before/after table per spec (known failures replayed; when no round passed, how many
-    of them pi_old fails and how many of the best's it passes, "new"; fresh searches, failure
-    modes, nominal reward, D_v), and where pi_new went."""
+    of them pi_old fails, how many of the best's it passes, "new", and how many of pi_old's own
+    the best still fails; fresh searches, failure modes, nominal reward, D_v), and where pi_new
+    went."""
     lines = [section.get("message", "")]
     if section.get("specs"):
         rows = [("spec", "known failures", "fresh searches", "modes", "reward", "D_v")]
@@ -218,7 +219,8 @@ def summary_lines(section: dict[str, Any]) -> list[str]:
                     s["nodeid"],
                     f"{b['known_failures']} -> {a['known_failures']} of {a['known_replayed']}"
                     + (
-                        f" (pi_old {b['known_failures_at_end']}, {a['known_failures_new']} new)"
+                        f" (pi_old {b['known_failures_at_end']}, {a['known_failures_new']} new;"
+                        f" pi_old's {b['known_failures']}: {a['input_failures_left']})"
                         if "known_failures_at_end" in b
                         else ""
                     ),
