@@ -569,7 +569,7 @@ def test_a_refinement_no_better_than_its_input_on_the_evidence_writes_nothing_sa
             "*refinement found no policy better than the input, so none was written (*out/best.zip from "
             "before is left as it was): the best policy (iteration * of 2) fails * of the * failures known "
             "at the end, its fresh searches' * among them, and the input fails * of them",
-            "*test_heavy_pole* -> * of * (pi_old *, 0 new; pi_old's *: *)*",
+            "*test_heavy_pole* -> * of * (pi_old *, 0 new; of pi_old's *, * left)*",
         ]
     )
     result.stdout.no_fnmatch_line("*written to*")
@@ -712,8 +712,8 @@ def test_a_refined_policy_that_fails_fewer_in_all_but_more_of_one_spec_than_the_
             "(iteration 1 of 1) fails * of the * failures known at the end, its fresh searches' * among "
             "them, and the input fails * of them; it fails more of them than the input on "
             "test_track.py::test_stays_on_the_track",
-            "*test_heavy_pole* -> 0 of * (pi_old *, 0 new; pi_old's *: 0)*",
-            "*test_stays_on_the_track*0 -> * of * (pi_old 0, * new; pi_old's 0: 0)*",
+            "*test_heavy_pole* -> 0 of * (pi_old *, 0 new; of pi_old's *, 0 left)*",
+            "*test_stays_on_the_track*0 -> * of * (pi_old 0, * new; of pi_old's 0, 0 left)*",
         ]
     )
     assert result.ret == pytest.ExitCode.TESTS_FAILED

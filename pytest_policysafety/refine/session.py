@@ -220,7 +220,7 @@ def summary_lines(section: dict[str, Any]) -> list[str]:
                     f"{b['known_failures']} -> {a['known_failures']} of {a['known_replayed']}"
                     + (
                         f" (pi_old {b['known_failures_at_end']}, {a['known_failures_new']} new;"
-                        f" pi_old's {b['known_failures']}: {a['input_failures_left']})"
+                        f" of pi_old's {b['known_failures']}, {a['input_failures_left']} left)"
                         if "known_failures_at_end" in b
                         else ""
                     ),
