@@ -152,6 +152,9 @@ OPTIONS: tuple[Option, ...] = (
     Option("--refine-reward-kept", "refine_reward_kept", "refine.reward_kept", "float",
            "share of pi_old's nominal reward the refined policy must keep on every spec to pass "
            "or be written (0: no line)", default=_REFINE.reward_kept, minimum=0.0, maximum=1.0, metavar="X"),
+    Option("--refine-seed", "refine_seed", "refine.seed", "int",
+           "seed of the refinement's own randomness: pi_c's PPO, its box draws and the correction "
+           "(the searches keep theirs)", default=_REFINE.seed, minimum=0, metavar="N"),
 )  # fmt: skip
 
 _BY_FIELD = {o.field: o for o in OPTIONS}
@@ -197,6 +200,7 @@ class RefineOptions:
     epochs: int
     subpolicy: str = _REFINE.subpolicy
     reward_kept: float = _REFINE.reward_kept
+    seed: int = _REFINE.seed
 
 
 @dataclass(frozen=True)

@@ -633,6 +633,32 @@ def test_a_refinement_better_than_its_input_that_does_not_pass_writes_its_best_a
     assert 0 < spec["after"]["known_failures"] < spec["before"]["known_failures_at_end"]
 
 
+def test_refine_seed_draws_another_refinement_and_is_recorded(pytester, heavy_pole_project):
+    policy = heavy_pole_project
+    rounds, before = {}, {}
+    for seed in (0, 1):
+        result = pytester.runpytest(
+            f"--policy={policy}",
+            "--refine",
+            "--refine-steps=8000",
+            "--refine-iterations=1",
+            "--refine-checks=1",
+            f"--refine-seed={seed}",
+            f"--refine-out=out/seed{seed}.zip",
+            "--safety-store=none",
+            f"--safety-report=r{seed}.json",
+        )
+        section = json.loads((pytester.path / f"r{seed}.json").read_text())["refinement"]
+        assert section["settings"]["seed"] == seed
+        (rounds[seed],) = section["iterations"]
+        before[seed] = [spec["before"]["known_failures"] for spec in section["specs"]]
+        assert rounds[seed]["corrected_trajectories"] > 0, result.stdout.str()
+    # the searches keep their seeds: the same failures to refine on; pi_c and the correction drew otherwise
+    assert before[0] == before[1] and before[0][0] > 0
+    assert rounds[0]["corrected_states"] != rounds[1]["corrected_states"]
+    assert rounds[0]["specs"] != rounds[1]["specs"]
+
+
 def test_a_refined_policy_that_loses_reward_does_not_pass_and_is_not_written_unless_the_line_allows_it(
     pytester, heavy_pole_project
 ):

@@ -77,6 +77,7 @@ def refine_session(session: pytest.Session, options: Options) -> dict[str, Any] 
         subpolicy=asked.subpolicy,
         checks=asked.checks,
         reward_kept=asked.reward_kept,
+        seed=asked.seed,
         workers=options.workers,
         rollout_timeout=options.rollout_timeout,
     )
