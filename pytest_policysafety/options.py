@@ -18,6 +18,9 @@ from .search import DEFAULT_BATCH, MAX_BATCH, SEARCH_NAMES
 
 #: The refinement's defaults, which the ``--refine-*`` options take.
 _REFINE = RefineSettings()
+#: Largest ``--refine-seed``: round k seeds pi_c's PPO with N + k, and SB3 seeds numpy's legacy
+#: generator with it, which takes at most 2**32 - 1; this leaves room for any number of rounds.
+MAX_REFINE_SEED = 2**31 - 1
 
 
 @dataclass(frozen=True)
@@ -154,7 +157,8 @@ OPTIONS: tuple[Option, ...] = (
            "or be written (0: no line)", default=_REFINE.reward_kept, minimum=0.0, maximum=1.0, metavar="X"),
     Option("--refine-seed", "refine_seed", "refine.seed", "int",
            "seed of the refinement's own randomness: pi_c's PPO, its box draws and the correction "
-           "(the searches keep theirs)", default=_REFINE.seed, minimum=0, metavar="N"),
+           "(the searches keep theirs)", default=_REFINE.seed, minimum=0, maximum=MAX_REFINE_SEED,
+           metavar="N"),
 )  # fmt: skip
 
 _BY_FIELD = {o.field: o for o in OPTIONS}
