@@ -49,8 +49,8 @@ from pytest_policysafety.refine import algorithm
 from pytest_policysafety.refine.algorithm import (
     RefineSettings,
     SpecRun,
-    _known_key,
     _known_of,
+    _merge_known,
     nominal_states_and_reward,
     refine_until_safe,
     replay_known,
@@ -116,12 +116,10 @@ def refine(seed: int, work: Path) -> None:
 
 
 def _distinct(lists) -> list:
-    out, keys = [], set()
+    """The known failures of ``lists`` in order, each (params, reset seed) once."""
+    out: list = []
     for known in lists:
-        for k in known:
-            if _known_key(k) not in keys:
-                keys.add(_known_key(k))
-                out.append(k)
+        _merge_known(out, known)
     return out
 
 
@@ -306,7 +304,7 @@ def evaluate(seeds: list[int], merges: list[str], work: Path, out: str, parts: l
         first = f"best{seeds[0]}"
         report["sensitivity"] = sensitivity(spec, {"pi_old": old, first: bests[first]}, shared)
     if "blends" in parts:
-        report["judged"] = blends(spec, old, runs, shared, len(inputs))
+        report["judged"] = blends(spec, old, bests, runs, shared, len(inputs))
     if "consolidation" in parts:
         report["consolidation"] = []
         for merge in merges:
@@ -318,9 +316,9 @@ def evaluate(seeds: list[int], merges: list[str], work: Path, out: str, parts: l
     result_path("refinement", out).write_text(json.dumps(report, indent=1, default=str) + "\n")
 
 
-def blends(spec, old, runs: dict, shared: list, inputs: int) -> list[dict]:
+def blends(spec, old, bests: dict, runs: dict, shared: list, inputs: int) -> list[dict]:
     """pi_old, each seed's best, their average, the round-1 candidates' average, halfway blends."""
-    policies = {"pi_old": old, **{f"best{s}": _mix(old, [(1.0, r["best_layers"])]) for s, r in runs.items()}}
+    policies = {"pi_old": old, **bests}
     policies["soup_best"] = _mix(old, [(1 / len(runs), r["best_layers"]) for r in runs.values()])
     round1 = [
         c[k] for r in runs.values() for k in ("pi_new", "pi_c") if (c := r["candidates"][0])[k] is not None
