@@ -216,7 +216,7 @@ def main() -> None:
         "--seed",
         type=int,
         default=0,
-        help="the refinement's seed: pi_c's PPO and the correction (pytest --refine uses 0)",
+        help="as --refine-seed: the refinement's own seed (pi_c's PPO, the correction); default 0",
     )
     parser.add_argument(
         "--subpolicy",

@@ -515,7 +515,7 @@ def refine_until_safe(
     done, so a caller that is interrupted keeps the rounds that finished.
     """
     started = time.perf_counter()
-    reward = lambda spec, policy: nominal_states_and_reward(spec, policy, settings.nominal_rollouts, 0)[1]  # noqa: E731
+    reward = lambda spec, policy: nominal_states_and_reward(spec, policy, settings.reward_rollouts, 0)[1]  # noqa: E731
     failures = {run.nodeid: list(run.result.failures) for run in runs}
     known: dict[str, list[Known]] = {}
     for run in runs:

@@ -37,7 +37,13 @@ class RefineSettings:
         failing, and keep the earliest pass with the fewest failing.
     samples: actions drawn from pi_c per corrected state.
     starts_per_failure: corrected rollouts per failure, from evenly spaced pre-saddle states.
-    paired_rollouts, nominal_rollouts: rollouts for the variation distance and the reward.
+    paired_rollouts: rollouts for the variation distance.
+    nominal_rollouts: pi_old's nominal episodes (reset seeds from ``seed``) whose states the
+        correction's retention term holds.
+    reward_rollouts: nominal episodes (reset seeds 0, 1, ..., the same for pi_old and every
+        candidate) whose mean return is the nominal reward of (c) and of the reports: 30, since
+        LunarLander's rare crashes make 10 too few (a candidate at 92% of pi_old's reward over
+        100 episodes kept 95% over the first 10; docs/refinement.md).
     checks: fresh BO searches per spec that a round's pi_new must pass, each with its own seed.
     reward_kept: a round's candidate passes only if its nominal reward on every spec is at least
         this share of pi_old's (``old - (1 - reward_kept) * |old|``); of the candidates that do
@@ -67,6 +73,7 @@ class RefineSettings:
     starts_per_failure: int = 3
     paired_rollouts: int = 20
     nominal_rollouts: int = 10
+    reward_rollouts: int = 30
     seed: int = 0
     checks: int = 2
     reward_kept: float = 0.95
