@@ -24,6 +24,13 @@ against it (how many still fail), and its mean return over 20 nominal episodes.
     python benchmarks/table2.py cartpole --train-seeds 0 1 2 --epochs 10 3
     python benchmarks/table2.py pendulum --train-seeds 0 1 2
     python benchmarks/table2.py cartpole --rows plain --train-seeds 0 1 2 --out plain.json
+    python benchmarks/table2.py bipedalwalker --rows A --train-seeds 0 --work /work/table2_walker \
+        --out bipedalwalker_A.json
+
+A and C train for train.py's steps (the walker's: 3M, about an hour each on a free core), behind
+train.py's ``VecNormalize`` where its recipe has one (folded into the policy at the end). With
+``--work`` they save checkpoints there and a re-run goes on from the newest, so a training can
+span sessions; the first search and the shipped row are re-run (the same figures: deterministic).
 
 Writes (merges per environment into) ``benchmarks/results/table2/<--out>`` (default ``summary.json``),
 the failing parameters of every check search into ``<stem>_failures.json.gz``, and prints a
@@ -41,6 +48,7 @@ import json
 import statistics
 import tempfile
 import time
+import zipfile
 from collections.abc import Callable, Iterator, Sequence
 from datetime import UTC, datetime
 from pathlib import Path
@@ -50,7 +58,9 @@ import torch
 from examples import ROOT, example_policy_path, load_json, result_path, save_json
 from refinement import SPECS, load_spec
 from stable_baselines3 import PPO
+from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.vec_env import VecNormalize
 
 from pytest_policysafety import SafetySpec, find_counterexamples, load_policy
 from pytest_policysafety.policies import Policy
@@ -75,13 +85,19 @@ NOMINAL_SEED = 100_000  # reset seeds of the nominal starts: NOMINAL_SEED + i
 NOMINAL_STARTS = 10_000
 
 
-def train_recipes() -> dict[str, dict[str, Any]]:
-    """``RECIPES`` of ``example_project/train.py``: env id, steps, n_envs and PPO hyperparameters."""
+def train_module() -> Any:
+    """``example_project/train.py`` as a module (its ``RECIPES`` and
+    ``fold_observation_normalisation``)."""
     path = ROOT / "example_project" / "train.py"
     module_spec = importlib.util.spec_from_file_location("example_train", path)
     module = importlib.util.module_from_spec(module_spec)
     module_spec.loader.exec_module(module)
-    return module.RECIPES
+    return module
+
+
+def train_recipes() -> dict[str, dict[str, Any]]:
+    """``RECIPES`` of ``example_project/train.py``: env id, steps, n_envs and PPO hyperparameters."""
+    return train_module().RECIPES
 
 
 def nominal_starts(spec: SafetySpec, count: int, scale: float) -> list[Start]:
@@ -94,16 +110,90 @@ def nominal_starts(spec: SafetySpec, count: int, scale: float) -> list[Start]:
     return episode_starts(spec, scale, ((params, NOMINAL_SEED + i) for i in range(count)))
 
 
-def train_recipe_ppo(recipe: dict[str, Any], starts: Sequence[Start], settings: RefineSettings, seed: int):
-    """SB3 PPO with train.py's hyperparameters, n_envs and step count, on ``StartsBeforeSaddle``
-    environments over ``starts``. Returns the model."""
+def latest_checkpoint(folder: Path, name: str) -> Path | None:
+    """The complete checkpoint ``<name>_<steps>.zip`` in ``folder`` with the most steps, if any
+    (complete: its ``.json``, written last, is there)."""
+    found = [
+        (int(p.stem.rsplit("_", 1)[1]), p)
+        for p in folder.glob(f"{name}_*.zip")
+        if p.with_suffix(".json").exists()
+    ]
+    return max(found)[1] if found else None
+
+
+def train_recipe_ppo(
+    recipe: dict[str, Any],
+    starts: Sequence[Start],
+    settings: RefineSettings,
+    seed: int,
+    work: Path | None = None,
+    name: str = "",
+    checkpoint_every: int = 262_144,
+) -> tuple[Any, float]:
+    """SB3 PPO with train.py's hyperparameters, n_envs and step count (and, for recipes behind
+    ``VecNormalize``, its normalisation, folded into the first layer at the end as train.py does),
+    on ``StartsBeforeSaddle`` environments over ``starts``.
+
+    With ``work``, checkpoints ``<name>_<steps>.zip`` (and ``.pkl``, the normalisation) are saved
+    there at the first rollout boundary after every ``checkpoint_every`` steps, and training goes
+    on from the newest one found: a resumed run re-seeds its environments with ``seed + steps
+    done`` and restarts the optimiser, so it is not bit for bit the run an unbroken one would be.
+    Returns the model and the training wall seconds, summed over the runs (``<name>_<steps>.json``
+    beside each checkpoint)."""
     torch.set_num_threads(1)
+    fold = train_module().fold_observation_normalisation
+    normalise = recipe.get("normalize", False)
+    resume = latest_checkpoint(work, name) if work is not None else None
+    done = {"steps": 0, "wall_s": 0.0}
+    if resume is not None:
+        done = json.loads(resume.with_suffix(".json").read_text())
     env = make_vec_env(
-        lambda: StartsBeforeSaddle(starts, settings.beta, settings.window), n_envs=recipe["n_envs"], seed=seed
+        lambda: StartsBeforeSaddle(starts, settings.beta, settings.window),
+        n_envs=recipe["n_envs"],
+        seed=seed + done["steps"],
     )
-    model = PPO("MlpPolicy", env, seed=seed, verbose=0, device="cpu", **recipe["ppo"])
-    model.learn(total_timesteps=recipe["steps"])
-    return model
+    if resume is not None:
+        if normalise:
+            env = VecNormalize.load(str(resume.with_suffix(".pkl")), env)
+        model = PPO.load(resume, env=env, device="cpu")
+        print(f"{name}: going on from {resume} ({done['steps']:,} steps, {done['wall_s']:.0f} s)", flush=True)
+    else:
+        if normalise:
+            env = VecNormalize(env, norm_obs=True, norm_reward=True, clip_obs=10.0)
+        model = PPO("MlpPolicy", env, seed=seed, verbose=0, device="cpu", **recipe["ppo"])
+    started = time.perf_counter()
+
+    def keep() -> None:  # the model, its normalisation and, written last, steps and wall time
+        path = work / f"{name}_{model.num_timesteps}.zip"
+        model.save(path)
+        if normalise:
+            env.save(str(path.with_suffix(".pkl")))
+        wall = done["wall_s"] + time.perf_counter() - started
+        path.with_suffix(".json").write_text(json.dumps({"steps": model.num_timesteps, "wall_s": wall}))
+        print(f"checkpoint {path} after {wall:.0f} s of training", flush=True)
+
+    class Checkpoints(BaseCallback):
+        next = done["steps"] + checkpoint_every
+
+        def _on_step(self) -> bool:
+            return True
+
+        def _on_rollout_start(self) -> None:  # after the update of the steps so far
+            if self.num_timesteps >= self.next:
+                self.next += checkpoint_every
+                keep()
+
+    remaining = recipe["steps"] - done["steps"]
+    if remaining > 0:
+        if work is not None:
+            work.mkdir(parents=True, exist_ok=True)
+        callback = Checkpoints() if work is not None else None
+        model.learn(total_timesteps=remaining, callback=callback, reset_num_timesteps=resume is None)
+        if work is not None:
+            keep()
+    if normalise:
+        fold(model, env)
+    return model, done["wall_s"] + time.perf_counter() - started
 
 
 def train_plain_ppo(recipe: dict[str, Any], seed: int):
@@ -229,7 +319,8 @@ def run(env: str, args: argparse.Namespace, save: Callable[[dict], None]) -> dic
     torch.set_num_threads(1)
     spec = load_spec(env)
     recipe = dict(train_recipes()[env])
-    shipped_steps = recipe["steps"]
+    with zipfile.ZipFile(example_policy_path(env)) as archive:  # the steps it was trained for
+        shipped_steps = json.loads(archive.read("data"))["num_timesteps"]
     if args.steps is not None:
         recipe["steps"] = args.steps
     settings = RefineSettings(subpolicy_steps=args.pi_c_steps, beta=args.beta)
@@ -287,6 +378,7 @@ def run(env: str, args: argparse.Namespace, save: Callable[[dict], None]) -> dic
     for seed in args.train_seeds:
         for name in [r for r in ("plain", "A", "B", "C") if r in args.rows]:
             started = time.perf_counter()
+            wall = None
             if name == "B":
                 envs_b = [
                     StartsBeforeSaddle(failure_starts, settings.beta, settings.window)
@@ -296,8 +388,13 @@ def run(env: str, args: argparse.Namespace, save: Callable[[dict], None]) -> dic
             elif name == "plain":
                 model, steps = train_plain_ppo(recipe, seed), recipe["steps"]
             else:
-                model, steps = train_recipe_ppo(recipe, starts_of[name], settings, seed), recipe["steps"]
-            wall = time.perf_counter() - started
+                work = args.work / f"{env}_{name}_seed{seed}" if args.work is not None else None
+                model, wall = train_recipe_ppo(
+                    recipe, starts_of[name], settings, seed, work, f"{env}_{name}", args.checkpoint_every
+                )
+                steps = model.num_timesteps
+            if wall is None:
+                wall = time.perf_counter() - started
             add(
                 {
                     "row": name,
@@ -380,6 +477,15 @@ def main() -> None:
     parser.add_argument("--iterations", type=int, default=3)
     parser.add_argument("--epochs", type=int, nargs="*", default=[], help="extra D rows with these epochs")
     parser.add_argument("--out", default="summary.json", help="results file in benchmarks/results/table2/")
+    parser.add_argument(
+        "--work",
+        type=Path,
+        default=None,
+        help="A and C save checkpoints under this folder and go on from the newest one there",
+    )
+    parser.add_argument(
+        "--checkpoint-every", type=int, default=262_144, help="with --work (4 walker rollouts)"
+    )
     args = parser.parse_args()
     command = "python benchmarks/table2.py " + " ".join(
         [
@@ -393,6 +499,11 @@ def main() -> None:
             f"--iterations {args.iterations}",
             *([f"--epochs {' '.join(map(str, args.epochs))}"] if args.epochs else []),
             f"--out {args.out}",
+            *(
+                [f"--work {args.work} --checkpoint-every {args.checkpoint_every}"]
+                if args.work is not None
+                else []
+            ),
         ]
     )
     results = result_path(__file__, args.out)
