@@ -170,11 +170,13 @@ def run(
         # box mode: pi_c itself as the round's second candidate (known failing, fresh failing, reward)
         "pi_c_per_iteration": [_pi_c_figures(r.get("pi_c")) for r in outcome.iterations],
         "pi_c_recheck_s": sum(r.get("pi_c", {}).get("recheck_s", 0.0) for r in outcome.iterations),
+        # what each round refined: None for pi_old, else {"iteration": k, "candidate": "pi_new"|"pi_c"}
+        "refined_from_per_iteration": [r.get("refined_from") for r in outcome.iterations],
     }
 
 
 def _pi_c_figures(figures: dict | None) -> dict | None:
-    if not figures or "skipped" in figures:
+    if not figures:
         return figures
     (spec,) = figures["specs"].values()
     return {

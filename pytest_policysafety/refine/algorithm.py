@@ -480,9 +480,8 @@ def refine_until_safe(
     iterations: int,
     records: list[dict[str, Any]] | None = None,
 ) -> Outcome:
-    """Refine, then accept pi_new only on evidence; repeat from pi_new (from the round's input if
-    no candidate of the round kept the reward) on every failure found so far until a round
-    passes or ``iterations`` are spent.
+    """Refine, then accept pi_new only on evidence; repeat from the round's candidate that failed
+    least on every failure found so far until a round passes or ``iterations`` are spent.
 
     A round passes when, for every spec, pi_new (a) passes every known failure, replayed: every
     failing rollout of pi_old, the store's entries and every failure the earlier rounds' searches
@@ -492,11 +491,15 @@ def refine_until_safe(
     re-checked and is no candidate, and the next round trains pi_c for twice its steps (at most
     ``MAX_STEP_GROWTH`` times ``settings.subpolicy_steps``).
 
-    In box mode pi_c itself (trained from pi_old's weights) is a second candidate of a round whose
-    pi_new did not pass: when its nominal reward keeps ``settings.reward_kept`` of pi_old's on
-    every spec, it is checked on the same evidence (the same search seeds), and the round passes
-    if it does; the next round refines the one of the two that failed less, of those that keep
-    the reward (if neither does, it refines the round's own input again, with its own seed).
+    In box mode pi_c itself (trained from the round's input's weights) is a second candidate of a
+    round whose pi_new did not pass: it is checked on the same evidence (the same search seeds),
+    and the round passes if it does.
+
+    The next round refines the round's candidate that failed least (its replayed known failures
+    plus its fresh searches' failing rollouts), then the one with the higher nominal reward,
+    whether or not it keeps the reward: the reward line decides what passes, what is best and what
+    is written, not where the next round starts (a round's ``refined_from`` names its input). A
+    reward lost in one round can be won back in the next, since pi_c trains on the task's reward.
 
     The best candidate is the one that passed; when none did, every candidate is judged on the
     same evidence: it is also replayed on the failures the later rounds' searches found, so each
@@ -538,10 +541,9 @@ def refine_until_safe(
         policy: Policy,
         iteration: int,
         record: dict[str, Any],
-        rewards: Mapping[str, float] | None = None,
     ) -> _Candidate:
         """Replay the known failures on ``policy`` and run the round's fresh searches of it;
-        its figures go into ``record``. ``rewards``: its nominal reward per spec, if known."""
+        its figures go into ``record``."""
         checking = time.perf_counter()
         candidate = _Candidate(iteration, policy, record, {}, kind)
         for run in runs:
@@ -569,7 +571,7 @@ def refine_until_safe(
             distance = paired_distance(
                 run.spec, original, policy, run.result.failures, settings.paired_rollouts, 0
             )
-            nominal = rewards[run.nodeid] if rewards else reward(run.spec, policy)
+            nominal = reward(run.spec, policy)
             lost = reward_shortfall({run.nodeid: nominal}, before, settings.reward_kept, "its")
             candidate.reward_lost = candidate.reward_lost or lost
             safe = not any(failed) and not any(f["failing_evaluations"] for f in searches)
@@ -599,6 +601,7 @@ def refine_until_safe(
 
     records = [] if records is None else records
     current, reasons, steps = original, [], settings.subpolicy_steps
+    refined_from: dict[str, Any] | None = None  # None: pi_old itself
     candidates: list[_Candidate] = []
     for iteration in range(1, iterations + 1):
         groups = [
@@ -611,6 +614,7 @@ def refine_until_safe(
         )
         record: dict[str, Any] = {
             "iteration": iteration,
+            "refined_from": refined_from,
             "subpolicy_steps": refined.subpolicy_steps,
             "subpolicy_ppo": refined.subpolicy_ppo,
             "corrected_trajectories": refined.corrected_trajectories,
@@ -632,11 +636,8 @@ def refine_until_safe(
         round_ = [check("pi_new", refined.policy, iteration, record)]
         pi_c = refined.subpolicy_policy
         if not round_[0].passed and pi_c is not None:
-            rewards = {run.nodeid: reward(run.spec, pi_c) for run in runs}
-            why = reward_shortfall(rewards, before, settings.reward_kept, "pi_c's")
-            record["pi_c"] = {"passed": False, "skipped": why} if why else {}
-            if not why:
-                round_.append(check("pi_c", pi_c, iteration, record["pi_c"], rewards))
+            record["pi_c"] = {}
+            round_.append(check("pi_c", pi_c, iteration, record["pi_c"]))
         for run in runs:  # the next round's pi_new must also pass what this round's searches found
             _merge_known(known[run.nodeid], _known_of(failures[run.nodeid]))
         candidates += round_
@@ -644,9 +645,8 @@ def refine_until_safe(
         records.append(record)
         if any(c.passed for c in round_):
             break
-        kept = [c for c in round_ if not c.reward_lost]  # none: refine the same policy again
-        if kept:
-            current = min(kept, key=lambda c: (sum(c.failing.values()) + c.fresh_failing, -c.reward)).policy
+        base = min(round_, key=lambda c: (sum(c.failing.values()) + c.fresh_failing, -c.reward))
+        current, refined_from = base.policy, {"iteration": base.iteration, "candidate": base.kind}
     if not candidates:
         rounds = f"{len(reasons)} round{'' if len(reasons) == 1 else 's'}"
         why = reasons[0] if len(set(reasons)) == 1 else "; ".join(dict.fromkeys(reasons))
