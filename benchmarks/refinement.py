@@ -176,7 +176,7 @@ def run(
 
 
 def _pi_c_figures(figures: dict | None) -> dict | None:
-    if not figures:
+    if not figures or "skipped" in figures:
         return figures
     (spec,) = figures["specs"].values()
     return {

@@ -706,7 +706,7 @@ def test_a_refined_policy_that_loses_reward_does_not_pass_and_is_not_written_unl
     assert load_policy(section["output"]).format == "sb3"
 
 
-def test_the_next_round_refines_the_candidate_that_failed_least_even_one_that_lost_the_reward(
+def test_a_round_whose_candidates_all_lost_the_reward_is_followed_by_refining_its_input_again(
     pytester, heavy_pole_project
 ):
     policy = heavy_pole_project
@@ -724,11 +724,12 @@ def test_the_next_round_refines_the_candidate_that_failed_least_even_one_that_lo
     round_1, round_2 = section["iterations"]
     assert round_1["refined_from"] is None  # pi_old itself
     assert round_1["known_failures"] == 0 and round_1["reward_lost"] and not round_1["passed"]
-    # the line judges what passes and what is written, not where the next round starts
-    assert round_2["refined_from"] == {"iteration": 1, "candidate": "pi_new"}
+    # round 2 refines pi_old again, with its own seed: another pi_c, another correction
+    assert round_2["refined_from"] is None
+    assert round_2["subpolicy_steps"] == round_1["subpolicy_steps"]  # it corrected something
     rewards = [next(iter(r["specs"].values()))["nominal_reward"] for r in (round_1, round_2)]
-    assert rewards[0] < rewards[1] < 475  # round 2 won some of it back, not enough
-    assert section["best_iteration"] == 2 and section["output"] is None
+    assert rewards[0] != rewards[1] and max(rewards) < 475
+    assert section["output"] is None
     assert result.ret == pytest.ExitCode.TESTS_FAILED
     assert sorted(p.name for p in pytester.path.glob("*.zip")) == ["cartpole.zip"]
 

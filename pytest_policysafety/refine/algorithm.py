@@ -480,8 +480,9 @@ def refine_until_safe(
     iterations: int,
     records: list[dict[str, Any]] | None = None,
 ) -> Outcome:
-    """Refine, then accept pi_new only on evidence; repeat from the round's candidate that failed
-    least on every failure found so far until a round passes or ``iterations`` are spent.
+    """Refine, then accept pi_new only on evidence; repeat from pi_new (from the round's input if
+    no candidate of the round kept the reward) on every failure found so far until a round
+    passes or ``iterations`` are spent.
 
     A round passes when, for every spec, pi_new (a) passes every known failure, replayed: every
     failing rollout of pi_old, the store's entries and every failure the earlier rounds' searches
@@ -491,15 +492,13 @@ def refine_until_safe(
     re-checked and is no candidate, and the next round trains pi_c for twice its steps (at most
     ``MAX_STEP_GROWTH`` times ``settings.subpolicy_steps``).
 
-    In box mode pi_c itself (trained from the round's input's weights) is a second candidate of a
-    round whose pi_new did not pass: it is checked on the same evidence (the same search seeds),
-    and the round passes if it does.
-
-    The next round refines the round's candidate that failed least (its replayed known failures
-    plus its fresh searches' failing rollouts), then the one with the higher nominal reward,
-    whether or not it keeps the reward: the reward line decides what passes, what is best and what
-    is written, not where the next round starts (a round's ``refined_from`` names its input). A
-    reward lost in one round can be won back in the next, since pi_c trains on the task's reward.
+    In box mode pi_c itself (trained from pi_old's weights) is a second candidate of a round whose
+    pi_new did not pass: when its nominal reward keeps ``settings.reward_kept`` of pi_old's on
+    every spec, it is checked on the same evidence (the same search seeds), and the round passes
+    if it does; the next round refines the one of the two that failed less, of those that keep
+    the reward (if neither does, it refines the round's own input again, with its own seed).
+    Each round's record names its input in ``refined_from``: ``None`` for pi_old, else the
+    round and kind of the candidate.
 
     The best candidate is the one that passed; when none did, every candidate is judged on the
     same evidence: it is also replayed on the failures the later rounds' searches found, so each
@@ -541,9 +540,10 @@ def refine_until_safe(
         policy: Policy,
         iteration: int,
         record: dict[str, Any],
+        rewards: Mapping[str, float] | None = None,
     ) -> _Candidate:
         """Replay the known failures on ``policy`` and run the round's fresh searches of it;
-        its figures go into ``record``."""
+        its figures go into ``record``. ``rewards``: its nominal reward per spec, if known."""
         checking = time.perf_counter()
         candidate = _Candidate(iteration, policy, record, {}, kind)
         for run in runs:
@@ -571,7 +571,7 @@ def refine_until_safe(
             distance = paired_distance(
                 run.spec, original, policy, run.result.failures, settings.paired_rollouts, 0
             )
-            nominal = reward(run.spec, policy)
+            nominal = rewards[run.nodeid] if rewards else reward(run.spec, policy)
             lost = reward_shortfall({run.nodeid: nominal}, before, settings.reward_kept, "its")
             candidate.reward_lost = candidate.reward_lost or lost
             safe = not any(failed) and not any(f["failing_evaluations"] for f in searches)
@@ -636,8 +636,11 @@ def refine_until_safe(
         round_ = [check("pi_new", refined.policy, iteration, record)]
         pi_c = refined.subpolicy_policy
         if not round_[0].passed and pi_c is not None:
-            record["pi_c"] = {}
-            round_.append(check("pi_c", pi_c, iteration, record["pi_c"]))
+            rewards = {run.nodeid: reward(run.spec, pi_c) for run in runs}
+            why = reward_shortfall(rewards, before, settings.reward_kept, "pi_c's")
+            record["pi_c"] = {"passed": False, "skipped": why} if why else {}
+            if not why:
+                round_.append(check("pi_c", pi_c, iteration, record["pi_c"], rewards))
         for run in runs:  # the next round's pi_new must also pass what this round's searches found
             _merge_known(known[run.nodeid], _known_of(failures[run.nodeid]))
         candidates += round_
@@ -645,8 +648,10 @@ def refine_until_safe(
         records.append(record)
         if any(c.passed for c in round_):
             break
-        base = min(round_, key=lambda c: (sum(c.failing.values()) + c.fresh_failing, -c.reward))
-        current, refined_from = base.policy, {"iteration": base.iteration, "candidate": base.kind}
+        kept = [c for c in round_ if not c.reward_lost]  # none: refine the same policy again
+        if kept:
+            base = min(kept, key=lambda c: (sum(c.failing.values()) + c.fresh_failing, -c.reward))
+            current, refined_from = base.policy, {"iteration": base.iteration, "candidate": base.kind}
     if not candidates:
         rounds = f"{len(reasons)} round{'' if len(reasons) == 1 else 's'}"
         why = reasons[0] if len(set(reasons)) == 1 else "; ".join(dict.fromkeys(reasons))
