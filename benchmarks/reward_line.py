@@ -28,7 +28,7 @@ from examples import example_policy_path, result_path
 from refinement import load_spec
 
 from pytest_policysafety import load_policy
-from pytest_policysafety.refine import algorithm
+from pytest_policysafety.refine.algorithm import nominal_trajectories
 
 ENV = "lunarlander"
 EPISODES = 100
@@ -38,12 +38,7 @@ SIZES = (10, 20, 30, 50)
 
 def returns(spec, policy) -> list[float]:
     """Returns of ``EPISODES`` nominal episodes, reset seeds 0, 1, ... (the reward line's)."""
-    simulator = spec.simulator()
-    actor = policy.bind(simulator.env.observation_space, simulator.env.action_space)
-    params = algorithm._nominal_params(spec, simulator)
-    out = [simulator.rollout(actor, params, seed).total_reward for seed in range(EPISODES)]
-    simulator.close()
-    return out
+    return [t.total_reward for t in nominal_trajectories(spec, policy, EPISODES, 0)]
 
 
 def main() -> None:

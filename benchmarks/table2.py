@@ -86,18 +86,13 @@ NOMINAL_STARTS = 10_000
 
 
 def train_module() -> Any:
-    """``example_project/train.py`` as a module (its ``RECIPES`` and
-    ``fold_observation_normalisation``)."""
+    """``example_project/train.py`` as a module: its ``RECIPES`` (env id, steps, n_envs and PPO
+    hyperparameters) and ``fold_observation_normalisation``."""
     path = ROOT / "example_project" / "train.py"
     module_spec = importlib.util.spec_from_file_location("example_train", path)
     module = importlib.util.module_from_spec(module_spec)
     module_spec.loader.exec_module(module)
     return module
-
-
-def train_recipes() -> dict[str, dict[str, Any]]:
-    """``RECIPES`` of ``example_project/train.py``: env id, steps, n_envs and PPO hyperparameters."""
-    return train_module().RECIPES
 
 
 def nominal_starts(spec: SafetySpec, count: int, scale: float) -> list[Start]:
@@ -318,7 +313,7 @@ def run(env: str, args: argparse.Namespace, save: Callable[[dict], None]) -> dic
     """Every row for ``env``; ``save(entry)`` is called after each row with the entry so far."""
     torch.set_num_threads(1)
     spec = load_spec(env)
-    recipe = dict(train_recipes()[env])
+    recipe = dict(train_module().RECIPES[env])
     with zipfile.ZipFile(example_policy_path(env)) as archive:  # the steps it was trained for
         shipped_steps = json.loads(archive.read("data"))["num_timesteps"]
     if args.steps is not None:

@@ -726,7 +726,8 @@ def test_a_round_whose_candidates_all_lost_the_reward_is_followed_by_refining_it
     assert round_1["known_failures"] == 0 and round_1["reward_lost"] and not round_1["passed"]
     # round 2 refines pi_old again, with its own seed: another pi_c, another correction
     assert round_2["refined_from"] is None
-    assert round_2["subpolicy_steps"] == round_1["subpolicy_steps"]  # it corrected something
+    # round 1 corrected something (else round 2's pi_c would train for twice the steps)
+    assert round_2["subpolicy_steps"] == round_1["subpolicy_steps"]
     rewards = [next(iter(r["specs"].values()))["nominal_reward"] for r in (round_1, round_2)]
     assert rewards[0] != rewards[1] and max(rewards) < 475
     assert section["output"] is None

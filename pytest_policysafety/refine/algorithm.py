@@ -22,6 +22,7 @@ from ..rollout import Simulator
 from ..search import DEFAULT_BATCH
 from ..space import Params
 from ..spec import SafetySpec
+from ..trajectory import Trajectory
 from .correction import CorrectionData, correct, reference_samples
 from .distance import variation_distance
 from .network import PolicyNetwork, export, to_network
@@ -189,15 +190,22 @@ def _nominal_params(spec: SafetySpec, simulator: Simulator) -> dict[str, Any]:
     return {k: v for k, v in nominal.items() if k not in known or known[k].varies}
 
 
-def nominal_states_and_reward(
-    spec: SafetySpec, policy: Policy, rollouts: int, seed: int
-) -> tuple[np.ndarray, float]:
-    """States visited (N, obs_dim) and mean return of ``rollouts`` nominal episodes of ``policy``."""
+def nominal_trajectories(spec: SafetySpec, policy: Policy, rollouts: int, seed: int) -> list[Trajectory]:
+    """``rollouts`` nominal episodes of ``policy`` (no disturbances), reset seeds ``seed``,
+    ``seed + 1``, ...: the same episodes for every policy given the same seed."""
     simulator = spec.simulator()
     actor = policy.bind(simulator.env.observation_space, simulator.env.action_space)
     params = _nominal_params(spec, simulator)
     trajectories = [simulator.rollout(actor, params, seed + i) for i in range(rollouts)]
     simulator.close()
+    return trajectories
+
+
+def nominal_states_and_reward(
+    spec: SafetySpec, policy: Policy, rollouts: int, seed: int
+) -> tuple[np.ndarray, float]:
+    """States visited (N, obs_dim) and mean return of ``rollouts`` nominal episodes of ``policy``."""
+    trajectories = nominal_trajectories(spec, policy, rollouts, seed)
     states = np.concatenate([t.observations[:-1] for t in trajectories])
     return states, float(np.mean([t.total_reward for t in trajectories]))
 
