@@ -70,6 +70,7 @@ def run(
     refine_seed: int = 0,
     subpolicy: str = RefineSettings.subpolicy,
     reward_kept: float = RefineSettings.reward_kept,
+    tries: int = RefineSettings.tries,
 ) -> dict:
     spec = load_spec(env)
     policy = load_policy(example_policy_path(env))
@@ -89,6 +90,7 @@ def run(
         seed=refine_seed,
         subpolicy=subpolicy,
         reward_kept=reward_kept,
+        tries=tries,
     )
     outcome = refine_until_safe(
         policy, [SpecRun(env, spec, before, None, spec.budget, spec.seed)], settings, iterations
@@ -116,10 +118,12 @@ def run(
         "refine_seed": refine_seed,
         "subpolicy": subpolicy,
         "reward_kept": reward_kept,
+        "tries": tries,
         "budget": spec.budget,
         "iterations_run": len(outcome.iterations),
         "best_iteration": outcome.best_iteration,
         "best_candidate": outcome.best_kind,
+        "best_try": outcome.best_try,
         "passed": outcome.passed,
         # pytest --refine writes the best only if improved (fewer of the failures known at the
         # end than pi_old, the reward kept); the figures below are the best's either way
@@ -158,8 +162,8 @@ def run(
         "variation_distance": paired_distance(spec, policy, refined, before.failures, 100, 0),
         "corrected_states": [r["corrected_states"] for r in outcome.iterations],
         "refine_s": outcome.wall_s,
-        "split_s": {
-            k: sum(r.get(k, 0.0) for r in outcome.iterations)
+        "split_s": {  # pi_c's re-checks are under pi_c_recheck_s
+            k: sum(t.get(k, 0.0) for r in outcome.iterations for t in [r, *r.get("tries", [])])
             for k in ("subpolicy_s", "correction_s", "recheck_s")
         },
         "correction_epochs": [r.get("correction_epochs") for r in outcome.iterations],
@@ -169,7 +173,26 @@ def run(
         "known_failing_at_end_per_iteration": [r.get("known_failures_at_end") for r in outcome.iterations],
         # box mode: pi_c itself as the round's second candidate (known failing, fresh failing, reward)
         "pi_c_per_iteration": [_pi_c_figures(r.get("pi_c")) for r in outcome.iterations],
-        "pi_c_recheck_s": sum(r.get("pi_c", {}).get("recheck_s", 0.0) for r in outcome.iterations),
+        "pi_c_recheck_s": sum(
+            t.get("pi_c", {}).get("recheck_s", 0.0)
+            for r in outcome.iterations
+            for t in [r, *r.get("tries", [])]
+        ),
+        # --tries: every try of every round, the first the figures above (pi_new's known failing
+        # then fresh failing, and pi_c's figures)
+        "tries_per_iteration": [
+            [
+                {
+                    "known_failures": t.get("known_failures", "-"),
+                    "failing_evaluations": t.get("failing_evaluations", "-"),
+                    "known_failures_at_end": t.get("known_failures_at_end"),
+                    "nominal_reward": next(iter(t.get("specs", {}).values()), {}).get("nominal_reward"),
+                    "pi_c": _pi_c_figures(t.get("pi_c")),
+                }
+                for t in [r, *r.get("tries", [])]
+            ]
+            for r in outcome.iterations
+        ],
         # what each round refined: None for pi_old, else {"iteration": k, "candidate": "pi_new"|"pi_c"}
         "refined_from_per_iteration": [r.get("refined_from") for r in outcome.iterations],
     }
@@ -232,6 +255,12 @@ def main() -> None:
         default=RefineSettings.reward_kept,
         help="as --refine-reward-kept: the share of pi_old's nominal reward a candidate keeps (0: no line)",
     )
+    parser.add_argument(
+        "--tries",
+        type=int,
+        default=RefineSettings.tries,
+        help="as --refine-tries: refinements per round, each with its own seed",
+    )
     parser.add_argument("--out", default="summary.json", help="file name in benchmarks/results/refinement/")
     args = parser.parse_args()
     rows = []
@@ -252,6 +281,7 @@ def main() -> None:
                     args.seed,
                     args.subpolicy,
                     args.reward_kept,
+                    args.tries,
                 )
             )
             print(json.dumps(rows[-1]), flush=True)
@@ -265,7 +295,8 @@ def main() -> None:
         + (f" --clip {args.clip:g}" if args.clip != RefineSettings.clip else "")
         + (f" --seed {args.seed}" if args.seed else "")
         + (f" --subpolicy {args.subpolicy}" if args.subpolicy != RefineSettings.subpolicy else "")
-        + (f" --reward-kept {args.reward_kept:g}" if args.reward_kept != RefineSettings.reward_kept else ""),
+        + (f" --reward-kept {args.reward_kept:g}" if args.reward_kept != RefineSettings.reward_kept else "")
+        + (f" --tries {args.tries}" if args.tries != RefineSettings.tries else ""),
         "recheck_seeds": RECHECK_SEEDS,
         "results": rows,
     }

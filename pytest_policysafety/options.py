@@ -13,13 +13,14 @@ from typing import Any
 
 import pytest
 
-from .refine.settings import CORRECTION_LEARNING_RATES, RECHECK_SEED_STRIDE, RefineSettings
+from .refine.settings import CORRECTION_LEARNING_RATES, MAX_TRIES, RECHECK_SEED_STRIDE, RefineSettings
 from .search import DEFAULT_BATCH, MAX_BATCH, SEARCH_NAMES
 
 #: The refinement's defaults, which the ``--refine-*`` options take.
 _REFINE = RefineSettings()
-#: Largest ``--refine-seed``: round k seeds pi_c's PPO with N + k, and SB3 seeds numpy's legacy
-#: generator with it, which takes at most 2**32 - 1; this leaves room for any number of rounds.
+#: Largest ``--refine-seed``: round k's try j seeds pi_c's PPO with N + k + 10**6 x j, and SB3
+#: seeds numpy's legacy generator with it, which takes at most 2**32 - 1; this leaves room for
+#: every ``--refine-tries`` and any number of rounds short of two billion.
 MAX_REFINE_SEED = 2**31 - 1
 
 
@@ -159,6 +160,10 @@ OPTIONS: tuple[Option, ...] = (
            "seed of the refinement's own randomness: pi_c's PPO, its box draws and the correction "
            "(the searches keep theirs)", default=_REFINE.seed, minimum=0, maximum=MAX_REFINE_SEED,
            metavar="N"),
+    Option("--refine-tries", "refine_tries", "refine.tries", "int",
+           "refinements per round, each with its own seed, every one checked on the same evidence; "
+           "the next round refines the best (costs N times a round)",
+           default=_REFINE.tries, minimum=1, maximum=MAX_TRIES, metavar="N"),
 )  # fmt: skip
 
 _BY_FIELD = {o.field: o for o in OPTIONS}
@@ -205,6 +210,7 @@ class RefineOptions:
     subpolicy: str = _REFINE.subpolicy
     reward_kept: float = _REFINE.reward_kept
     seed: int = _REFINE.seed
+    tries: int = _REFINE.tries
 
 
 @dataclass(frozen=True)

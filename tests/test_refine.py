@@ -659,6 +659,46 @@ def test_refine_seed_draws_another_refinement_and_is_recorded(pytester, heavy_po
     assert rounds[0]["specs"] != rounds[1]["specs"]
 
 
+def test_refine_tries_draws_more_refinements_per_round_each_judged_on_the_same_evidence(
+    pytester, heavy_pole_project
+):
+    policy = heavy_pole_project
+    common = [
+        "--refine",
+        "--refine-steps=8000",
+        "--refine-iterations=1",
+        "--refine-checks=1",
+        "--safety-store=none",
+    ]
+    result = pytester.runpytest(f"--policy={policy}", *common, "--refine-tries=2", "--safety-report=r.json")
+    section = json.loads((pytester.path / "r.json").read_text())["refinement"]
+    assert section["settings"]["tries"] == 2
+    (round_1,) = section["iterations"]
+    (second,) = round_1["tries"]  # the round's record is its first try's
+    assert second["try"] == 2 and second["iteration"] == 1 and second["refined_from"] is None
+    assert round_1["round_wall_s"] == round_1["wall_s"] + second["wall_s"]
+    # both tries are judged on the same evidence: the same known failures replayed, the same search seed
+    first_spec, second_spec = (next(iter(r["specs"].values())) for r in (round_1, second))
+    assert first_spec["known_replayed"] == second_spec["known_replayed"] > 0
+    assert [f["seed"] for f in first_spec["fresh_searches"]] == [
+        f["seed"] for f in second_spec["fresh_searches"]
+    ]
+    assert round_1["corrected_states"] != second["corrected_states"]  # another seed, another refinement
+    # the first try does not pass (it fails a known failure, and its search finds one); the
+    # second does, which ends the round: its policy is the one passed and written
+    assert not round_1["passed"] and second["passed"]
+    assert section["passed"] and section["best_try"] == 2 and result.ret == pytest.ExitCode.OK
+    assert section["specs"][0]["after"]["known_failures"] == 0
+    result.stdout.fnmatch_lines(["*refined policy (iteration 1 of 1, try 2 of 2) written*"])
+
+    # the second try is the one-try refinement with its seed: round 1 of --refine-seed 1000000
+    pytester.runpytest(f"--policy={policy}", *common, "--refine-seed=1000000", "--safety-report=s.json")
+    (alone,) = json.loads((pytester.path / "s.json").read_text())["refinement"]["iterations"]
+    assert alone["corrected_states"] == second["corrected_states"]
+    assert alone["known_failures"] == second["known_failures"]
+    assert next(iter(alone["specs"].values()))["fresh_searches"] == second_spec["fresh_searches"]
+
+
 def test_a_refined_policy_that_loses_reward_does_not_pass_and_is_not_written_unless_the_line_allows_it(
     pytester, heavy_pole_project
 ):

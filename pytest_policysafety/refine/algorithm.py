@@ -26,7 +26,7 @@ from ..trajectory import Trajectory
 from .correction import CorrectionData, correct, reference_samples
 from .distance import variation_distance
 from .network import PolicyNetwork, export, to_network
-from .settings import RECHECK_SEED_STRIDE, RefineSettings
+from .settings import RECHECK_SEED_STRIDE, TRY_SEED_STRIDE, RefineSettings
 from .subpolicy import (
     SUBPOLICY_ENVS,
     SUBPOLICY_ROLLOUT,
@@ -431,6 +431,8 @@ class Outcome:
     #: "pi_new", or "pi_c" when the best candidate is box mode's pi_c itself.
     best_kind: str = "pi_new"
     reward_lost: str = ""
+    #: The best's try within its round, 1-based (``RefineSettings.tries``); None when no policy.
+    best_try: int | None = None
 
     @property
     def input_failing(self) -> int:
@@ -481,6 +483,13 @@ def _unchanged_reason(refined: Refinement, settings: RefineSettings) -> str:
 MAX_STEP_GROWTH = 8
 
 
+def try_seed(seed: int, iteration: int, attempt: int) -> int:
+    """The refinement seed of round ``iteration``'s try ``attempt`` (0-based): ``seed +
+    iteration`` for the first, as with one try per round, and ``TRY_SEED_STRIDE`` further on for
+    each next one, so that no two tries of a run share a seed."""
+    return seed + iteration + TRY_SEED_STRIDE * attempt
+
+
 def refine_until_safe(
     original: Policy,
     runs: Sequence[SpecRun],
@@ -506,7 +515,15 @@ def refine_until_safe(
     if it does; the next round refines the one of the two that failed less, of those that keep
     the reward (if neither does, it refines the round's own input again, with its own seed).
     Each round's record names its input in ``refined_from``: ``None`` for pi_old, else the
-    round and kind of the candidate.
+    round and kind of the candidate (and its try, when not the round's first).
+
+    With ``settings.tries`` N > 1 a round refines its input N times on the same failures, each
+    with its own seed (:func:`try_seed`; the first try is the one-try round), and checks each
+    try's candidates on the same evidence (the same known failures, the same search seeds)
+    until one passes; the next round refines the least failing of all of them, as above, and
+    every one is judged at the end. The round's record is its first try's, with the others'
+    (their ``try``, 2 to N) under ``tries`` and the round's whole cost in ``round_wall_s``; a
+    round changed nothing only if none of its tries did.
 
     The best candidate is the one that passed; when none did, every candidate is judged on the
     same evidence: it is also replayed on the failures the later rounds' searches found, so each
@@ -549,11 +566,13 @@ def refine_until_safe(
         iteration: int,
         record: dict[str, Any],
         rewards: Mapping[str, float] | None = None,
+        attempt: int = 0,
     ) -> _Candidate:
         """Replay the known failures on ``policy`` and run the round's fresh searches of it;
-        its figures go into ``record``. ``rewards``: its nominal reward per spec, if known."""
+        its figures go into ``record``. ``rewards``: its nominal reward per spec, if known;
+        ``attempt``: the round's try it came from (0 for the first)."""
         checking = time.perf_counter()
-        candidate = _Candidate(iteration, policy, record, {}, kind)
+        candidate = _Candidate(iteration, policy, record, {}, kind, attempt=attempt)
         for run in runs:
             replayed = known[run.nodeid]
             failed = replay_known(run.spec, policy, replayed, run.fixtures, settings.rollout_timeout)
@@ -608,60 +627,83 @@ def refine_until_safe(
         return candidate
 
     records = [] if records is None else records
-    current, reasons, steps = original, [], settings.subpolicy_steps
+    current, reasons, steps, unchanged_rounds = original, [], settings.subpolicy_steps, 0
     refined_from: dict[str, Any] | None = None  # None: pi_old itself
     candidates: list[_Candidate] = []
     for iteration in range(1, iterations + 1):
-        groups = [
-            SpecFailures(run.spec, failures[run.nodeid], run.fixtures) for run in runs if failures[run.nodeid]
+        groups = [  # a copy: every try refines on the failures known at the round's start
+            SpecFailures(run.spec, list(failures[run.nodeid]), run.fixtures)
+            for run in runs
+            if failures[run.nodeid]
         ]
-        refined = refine_policy(
-            current,
-            groups,
-            dataclasses.replace(settings, seed=settings.seed + iteration, subpolicy_steps=steps),
-        )
-        record: dict[str, Any] = {
-            "iteration": iteration,
-            "refined_from": refined_from,
-            "subpolicy_steps": refined.subpolicy_steps,
-            "subpolicy_ppo": refined.subpolicy_ppo,
-            "corrected_trajectories": refined.corrected_trajectories,
-            "corrected_states": refined.corrected_states,
-            "correction_epochs": int(refined.stats.get("epochs", 0)),
-            "correction_kept_epoch": refined.stats.get("best_epoch"),
-            "correction_failing": refined.stats.get("failing"),
-            "subpolicy_s": refined.subpolicy_s,
-            "correction_s": refined.correction_s,
-            "wall_s": refined.wall_s,
-        }
-        if not refined.corrected_trajectories:  # pi_new is pi_old: nothing to re-check
-            reasons.append(_unchanged_reason(refined, settings))
-            record.update(passed=False, unchanged=reasons[-1])
-            records.append(record)
-            if refined.starts:  # pi_c found no safe continuation: give the next one longer
+        round_: list[_Candidate] = []
+        record: dict[str, Any] = {}
+        unchanged, grow = 0, False
+        for attempt in range(settings.tries):
+            refined = refine_policy(
+                current,
+                groups,
+                dataclasses.replace(
+                    settings, seed=try_seed(settings.seed, iteration, attempt), subpolicy_steps=steps
+                ),
+            )
+            figures: dict[str, Any] = {
+                "iteration": iteration,
+                "refined_from": refined_from,
+                "subpolicy_steps": refined.subpolicy_steps,
+                "subpolicy_ppo": refined.subpolicy_ppo,
+                "corrected_trajectories": refined.corrected_trajectories,
+                "corrected_states": refined.corrected_states,
+                "correction_epochs": int(refined.stats.get("epochs", 0)),
+                "correction_kept_epoch": refined.stats.get("best_epoch"),
+                "correction_failing": refined.stats.get("failing"),
+                "subpolicy_s": refined.subpolicy_s,
+                "correction_s": refined.correction_s,
+                "wall_s": refined.wall_s,
+            }
+            if attempt:  # the round's record is its first try's, with the others under "tries"
+                figures["try"] = attempt + 1
+                record.setdefault("tries", []).append(figures)
+            else:
+                record = figures
+            if not refined.corrected_trajectories:  # pi_new is pi_old: nothing to re-check
+                reasons.append(_unchanged_reason(refined, settings))
+                figures.update(passed=False, unchanged=reasons[-1])
+                unchanged, grow = unchanged + 1, grow or bool(refined.starts)
+                continue
+            tried = [check("pi_new", refined.policy, iteration, figures, attempt=attempt)]
+            pi_c = refined.subpolicy_policy
+            if not tried[0].passed and pi_c is not None:
+                rewards = {run.nodeid: reward(run.spec, pi_c) for run in runs}
+                why = reward_shortfall(rewards, before, settings.reward_kept, "pi_c's")
+                figures["pi_c"] = {"passed": False, "skipped": why} if why else {}
+                if not why:
+                    tried.append(check("pi_c", pi_c, iteration, figures["pi_c"], rewards, attempt))
+            figures["wall_s"] = (
+                refined.wall_s + figures["recheck_s"] + figures.get("pi_c", {}).get("recheck_s", 0.0)
+            )
+            round_ += tried
+            if any(c.passed for c in tried):
+                break
+        if settings.tries > 1:  # the round's wall time is its tries'
+            record["round_wall_s"] = record["wall_s"] + sum(t["wall_s"] for t in record.get("tries", []))
+        records.append(record)
+        if unchanged == attempt + 1:  # no try corrected anything: the next round gets more pi_c steps
+            unchanged_rounds += 1
+            if grow:  # pi_c found no safe continuation: give the next one longer
                 steps = min(2 * steps, MAX_STEP_GROWTH * settings.subpolicy_steps)
             continue
-        round_ = [check("pi_new", refined.policy, iteration, record)]
-        pi_c = refined.subpolicy_policy
-        if not round_[0].passed and pi_c is not None:
-            rewards = {run.nodeid: reward(run.spec, pi_c) for run in runs}
-            why = reward_shortfall(rewards, before, settings.reward_kept, "pi_c's")
-            record["pi_c"] = {"passed": False, "skipped": why} if why else {}
-            if not why:
-                round_.append(check("pi_c", pi_c, iteration, record["pi_c"], rewards))
         for run in runs:  # the next round's pi_new must also pass what this round's searches found
             _merge_known(known[run.nodeid], _known_of(failures[run.nodeid]))
         candidates += round_
-        record["wall_s"] = refined.wall_s + record["recheck_s"] + record.get("pi_c", {}).get("recheck_s", 0.0)
-        records.append(record)
         if any(c.passed for c in round_):
             break
         kept = [c for c in round_ if not c.reward_lost]  # none: refine the same policy again
         if kept:
             base = min(kept, key=lambda c: (sum(c.failing.values()) + c.fresh_failing, -c.reward))
-            current, refined_from = base.policy, {"iteration": base.iteration, "candidate": base.kind}
+            current, refined_from = base.policy, base.reference
     if not candidates:
-        rounds = f"{len(reasons)} round{'' if len(reasons) == 1 else 's'}"
+        rounds = f"{unchanged_rounds} round{'' if unchanged_rounds == 1 else 's'}"
         why = reasons[0] if len(set(reasons)) == 1 else "; ".join(dict.fromkeys(reasons))
         message = f"refinement changed nothing in {rounds}, so no policy was written: {why}"
         return Outcome(None, None, False, 0, before, {}, records, time.perf_counter() - started, message)
@@ -698,6 +740,7 @@ def refine_until_safe(
         wall_s,
         best_kind=best.kind,
         reward_lost=best.reward_lost,
+        best_try=best.attempt + 1,
     )
 
 
@@ -741,6 +784,15 @@ class _Candidate:
     #: Why its nominal reward is under the settings' line ("" if it keeps pi_old's).
     reward_lost: str = ""
     failed: dict[str, list[bool]] = field(default_factory=dict)
+    #: The round's try it came from: 0 for the first (``RefineSettings.tries``).
+    attempt: int = 0
+
+    @property
+    def reference(self) -> dict[str, Any]:
+        """How a round's ``refined_from`` names it: its round and kind, and its try (1-based)
+        when it is not the round's first."""
+        named: dict[str, Any] = {"iteration": self.iteration, "candidate": self.kind}
+        return {**named, "try": self.attempt + 1} if self.attempt else named
 
     @property
     def replayed(self) -> dict[str, int]:
@@ -786,6 +838,7 @@ def _best_on_all_known(
             sum(c.failing.values()),
             -c.reward,
             c.iteration,
+            c.attempt,
             c.kind != "pi_new",
         ),
     )

@@ -78,6 +78,7 @@ def refine_session(session: pytest.Session, options: Options) -> dict[str, Any] 
         checks=asked.checks,
         reward_kept=asked.reward_kept,
         seed=asked.seed,
+        tries=asked.tries,
         workers=options.workers,
         rollout_timeout=options.rollout_timeout,
     )
@@ -134,7 +135,8 @@ def refine_session(session: pytest.Session, options: Options) -> dict[str, Any] 
     fresh = sum(a["fresh_failures_distinct"] for a in after.values())  # each among the known
     old = outcome.input_failing
     worse = f"; it fails more of them than the input on {', '.join(outcome.worse)}" if outcome.worse else ""
-    best = f"the best policy (iteration {outcome.best_iteration} of {len(outcome.iterations)})"
+    which = f", try {outcome.best_try} of {settings.tries}" if settings.tries > 1 else ""
+    best = f"the best policy (iteration {outcome.best_iteration} of {len(outcome.iterations)}{which})"
     kept = "" if outcome.improved or not out.exists() else f" ({out} from before is left as it was)"
     if outcome.passed:
         message = (
@@ -164,6 +166,7 @@ def refine_session(session: pytest.Session, options: Options) -> dict[str, Any] 
         output=str(out) if outcome.improved else None,
         best_iteration=outcome.best_iteration,
         best_candidate=outcome.best_kind,
+        best_try=outcome.best_try,
         passed=outcome.passed,
         specs=[
             {
@@ -234,10 +237,12 @@ def summary_lines(section: dict[str, Any]) -> list[str]:
         lines += format_table(rows)
     if section.get("output"):
         which = (
-            ", pi_c itself: the sub-policy trained over the box"
-            if section.get("best_candidate") == "pi_c"
+            f", try {section['best_try']} of {section['settings']['tries']}"
+            if section["settings"].get("tries", 1) > 1
             else ""
         )
+        if section.get("best_candidate") == "pi_c":
+            which += ", pi_c itself: the sub-policy trained over the box"
         lines.append(
             f"refined policy (iteration {section['best_iteration']} of {len(section['iterations'])}{which}) "
             f"written to {section['output']}"

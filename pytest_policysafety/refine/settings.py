@@ -13,6 +13,13 @@ CORRECTION_LEARNING_RATES = {"windows": 3e-5, "box": 1e-3}
 #: ``checks`` may be at most this many without two rounds sharing a seed.
 RECHECK_SEED_STRIDE = 1000
 
+#: A round's try j (0-based) refines with seed N + iteration + this x j (``tries``), so two tries
+#: of a run share no seed unless it has more rounds than this.
+TRY_SEED_STRIDE = 1_000_000
+
+#: Most refinements per round (``tries``).
+MAX_TRIES = 100
+
 
 @dataclass(frozen=True)
 class RefineSettings:
@@ -51,6 +58,10 @@ class RefineSettings:
         a round none of whose candidates keeps it is followed by one refining the same input,
         and a best that does not keep it is not written; box mode's pi_c is not re-checked
         unless it keeps it. 0: no line.
+    tries: refinements of the round's input per round, each with its own seed (round k's try j,
+        0-based, seed + k + ``TRY_SEED_STRIDE`` x j; the first is the one-try round's); each of
+        their candidates is checked on the same evidence (the same known failures, the same search
+        seeds) until one passes, and the next round refines the least failing of them all.
     workers: processes for the re-checks' rollouts (results do not depend on it).
     rollout_timeout: seconds one re-check rollout may take (None: no limit); a slower one is a
         fault of that re-check, as in any search.
@@ -77,6 +88,7 @@ class RefineSettings:
     seed: int = 0
     checks: int = 2
     reward_kept: float = 0.95
+    tries: int = 1
     workers: int = 1
     rollout_timeout: float | None = None
 
