@@ -163,7 +163,7 @@ def run(
         "corrected_states": [r["corrected_states"] for r in outcome.iterations],
         "refine_s": outcome.wall_s,
         "split_s": {  # pi_c's re-checks are under pi_c_recheck_s
-            k: sum(t.get(k, 0.0) for r in outcome.iterations for t in [r, *r.get("tries", [])])
+            k: sum(t.get(k, 0.0) for t in _every_try(outcome.iterations))
             for k in ("subpolicy_s", "correction_s", "recheck_s")
         },
         "correction_epochs": [r.get("correction_epochs") for r in outcome.iterations],
@@ -174,9 +174,7 @@ def run(
         # box mode: pi_c itself as the round's second candidate (known failing, fresh failing, reward)
         "pi_c_per_iteration": [_pi_c_figures(r.get("pi_c")) for r in outcome.iterations],
         "pi_c_recheck_s": sum(
-            t.get("pi_c", {}).get("recheck_s", 0.0)
-            for r in outcome.iterations
-            for t in [r, *r.get("tries", [])]
+            t.get("pi_c", {}).get("recheck_s", 0.0) for t in _every_try(outcome.iterations)
         ),
         # --tries: every try of every round, the first the figures above (pi_new's known failing
         # then fresh failing, and pi_c's figures)
@@ -189,13 +187,19 @@ def run(
                     "nominal_reward": next(iter(t.get("specs", {}).values()), {}).get("nominal_reward"),
                     "pi_c": _pi_c_figures(t.get("pi_c")),
                 }
-                for t in [r, *r.get("tries", [])]
+                for t in _every_try([r])
             ]
             for r in outcome.iterations
         ],
         # what each round refined: None for pi_old, else {"iteration": k, "candidate": "pi_new"|"pi_c"}
         "refined_from_per_iteration": [r.get("refined_from") for r in outcome.iterations],
     }
+
+
+def _every_try(rounds: list[dict]) -> list[dict]:
+    """The records of every try of ``rounds``: a round's record is its first try's, the others
+    are under its ``tries`` (--tries)."""
+    return [t for r in rounds for t in [r, *r.get("tries", [])]]
 
 
 def _pi_c_figures(figures: dict | None) -> dict | None:

@@ -638,7 +638,6 @@ def refine_until_safe(
         ]
         round_: list[_Candidate] = []
         record: dict[str, Any] = {}
-        unchanged, grow = 0, False
         for attempt in range(settings.tries):
             refined = refine_policy(
                 current,
@@ -669,7 +668,6 @@ def refine_until_safe(
             if not refined.corrected_trajectories:  # pi_new is pi_old: nothing to re-check
                 reasons.append(_unchanged_reason(refined, settings))
                 figures.update(passed=False, unchanged=reasons[-1])
-                unchanged, grow = unchanged + 1, grow or bool(refined.starts)
                 continue
             tried = [check("pi_new", refined.policy, iteration, figures, attempt=attempt)]
             pi_c = refined.subpolicy_policy
@@ -688,9 +686,10 @@ def refine_until_safe(
         if settings.tries > 1:  # the round's wall time is its tries'
             record["round_wall_s"] = record["wall_s"] + sum(t["wall_s"] for t in record.get("tries", []))
         records.append(record)
-        if unchanged == attempt + 1:  # no try corrected anything: the next round gets more pi_c steps
+        if not round_:  # no try corrected anything (a try that did has a candidate)
             unchanged_rounds += 1
-            if grow:  # pi_c found no safe continuation: give the next one longer
+            # pi_c found no safe continuation (every try has the round's starts): give the next one longer
+            if refined.starts:
                 steps = min(2 * steps, MAX_STEP_GROWTH * settings.subpolicy_steps)
             continue
         for run in runs:  # the next round's pi_new must also pass what this round's searches found

@@ -135,7 +135,7 @@ def refine_session(session: pytest.Session, options: Options) -> dict[str, Any] 
     fresh = sum(a["fresh_failures_distinct"] for a in after.values())  # each among the known
     old = outcome.input_failing
     worse = f"; it fails more of them than the input on {', '.join(outcome.worse)}" if outcome.worse else ""
-    which = f", try {outcome.best_try} of {settings.tries}" if settings.tries > 1 else ""
+    which = try_named(outcome.best_try, settings.tries)
     best = f"the best policy (iteration {outcome.best_iteration} of {len(outcome.iterations)}{which})"
     kept = "" if outcome.improved or not out.exists() else f" ({out} from before is left as it was)"
     if outcome.passed:
@@ -180,6 +180,12 @@ def refine_session(session: pytest.Session, options: Options) -> dict[str, Any] 
         message=message,
     )
     return section
+
+
+def try_named(best_try: int | None, tries: int) -> str:
+    """How the summary names the best's try after its round: ``", try j of N"``, or "" with one
+    try a round (``--refine-tries``)."""
+    return f", try {best_try} of {tries}" if tries > 1 else ""
 
 
 def interrupted_message(stop: KeyboardInterrupt, done: int, iterations: int) -> str:
@@ -236,11 +242,7 @@ def summary_lines(section: dict[str, Any]) -> list[str]:
             )
         lines += format_table(rows)
     if section.get("output"):
-        which = (
-            f", try {section['best_try']} of {section['settings']['tries']}"
-            if section["settings"].get("tries", 1) > 1
-            else ""
-        )
+        which = try_named(section["best_try"], section["settings"]["tries"])
         if section.get("best_candidate") == "pi_c":
             which += ", pi_c itself: the sub-policy trained over the box"
         lines.append(
