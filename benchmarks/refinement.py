@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
+import time
 from datetime import date
 
 import numpy as np
@@ -92,8 +94,15 @@ def run(
         reward_kept=reward_kept,
         tries=tries,
     )
+    started = time.monotonic()
     outcome = refine_until_safe(
-        policy, [SpecRun(env, spec, before, None, spec.budget, spec.seed)], settings, iterations
+        policy,
+        [SpecRun(env, spec, before, None, spec.budget, spec.seed)],
+        settings,
+        iterations,
+        progress=lambda text: print(
+            f"{env}: {text} ({time.monotonic() - started:.0f} s)", file=sys.stderr, flush=True
+        ),
     )
     refined = outcome.policy if outcome.policy is not None else policy  # unchanged: nothing written
     final = [find_counterexamples(spec, refined, seed=s, episode_seed=spec.seed) for s in RECHECK_SEEDS]

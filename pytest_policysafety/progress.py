@@ -11,7 +11,7 @@ from __future__ import annotations
 import shutil
 import time
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from typing import Any
 
 import pytest
@@ -121,3 +121,23 @@ def live_progress(config: pytest.Config, nodeid: str) -> Iterator[LiveProgress |
         yield progress
     finally:
         progress.close()
+
+
+def phase_lines(config: pytest.Config, prefix: str) -> Callable[[str], None] | None:
+    """``say(text)``: writes ``"<prefix>: <text> (<s> s)"`` as its own terminal line, with output
+    capturing suspended, the seconds counted from this call; None when progress is not shown
+    (``-q``, no terminal reporter, an xdist worker). For phases of minutes, such as the rounds
+    of ``--refine``, so that a CI log is never silent for long."""
+    reporter = config.pluginmanager.get_plugin("terminalreporter")
+    if reporter is None or config.get_verbosity() < 0 or hasattr(config, "workerinput"):
+        return None
+    capture = config.pluginmanager.get_plugin("capturemanager")
+    started = time.monotonic()
+
+    def say(text: str) -> None:
+        line = f"{prefix}: {text} ({time.monotonic() - started:.0f} s)"
+        with capture.global_and_fixture_disabled() if capture is not None else nullcontext():
+            reporter.write_line(line)
+            reporter.flush()
+
+    return say

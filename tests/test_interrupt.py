@@ -266,7 +266,8 @@ def test_long_search(trajectory):"""
     assert "SearchInterrupted: search of 'test_long_search' interrupted by SIGTERM after" in out
     record = _record(report, "test_long_search")
     assert record["interrupted"] is True and record["interrupted_phase"] == "search"
-    assert 24 <= record["evaluations"] < 400 and record["failing_evaluations"] > 0
+    # the spec's 24th call touched the marker: 23 calls had returned (the signal may land in the 24th)
+    assert 23 <= record["evaluations"] < 400 and record["failing_evaluations"] > 0
     stored = json.loads(
         (pytester.path / ".policysafety" / "test_specs" / "test_long_search.json").read_text()
     )
@@ -452,4 +453,67 @@ def test_heavy_pole(trajectory):
     assert section["interrupted"] is True and section["output"] is None and section["iterations"] == []
     record = _record(report, "test_heavy_pole")
     assert record["outcome"] == "failed" and record["counterexamples"]  # the search's findings are kept
+    assert sorted(p.name for p in pytester.path.glob("*.zip")) == ["cartpole.zip"]
+
+
+def test_sigterm_in_a_rounds_second_try_keeps_the_first_tries_figures(
+    pytester, cartpole_policy_path, tmp_path
+):
+    policy = pytester.path / "cartpole.zip"
+    policy.write_bytes(cartpole_policy_path.read_bytes())
+    # the real refinement, with the signal sent (to this process) as the round's second try begins
+    pytester.makeconftest(
+        """
+import os
+import signal
+
+import pytest_policysafety.refine.algorithm as algorithm
+
+real, calls = algorithm.refine_policy, []
+
+
+def refine_policy(*args, **kwargs):
+    calls.append(1)
+    if len(calls) == 2:
+        os.kill(os.getpid(), signal.SIGTERM)
+    return real(*args, **kwargs)
+
+
+algorithm.refine_policy = refine_policy
+"""
+    )
+    pytester.makepyfile(
+        test_specs="""
+import numpy as np
+from pytest_policysafety import safety_spec
+
+@safety_spec(env="CartPole-v1", bounds={"masspole": (0.05, 0.25), "length": (0.4, 0.75),
+             "force_mag": (7.0, 12.0), "state": [(-0.05, 0.05)] * 4}, budget=40, shrink_budget=5)
+def test_heavy_pole(trajectory):
+    return 0.2 - np.abs(trajectory.signal("theta")).max()
+"""
+    )
+    report = tmp_path / "report.json"
+    refine = [
+        "--refine",
+        "--refine-steps=8000",
+        "--refine-iterations=1",
+        "--refine-checks=1",
+        "--refine-tries=2",
+    ]
+    process = _start(
+        pytester, f"--policy={policy}", *refine, "--safety-store=none", f"--safety-report={report}"
+    )
+    status, out = _finish(process, [], seconds=300)
+    assert status == 2, out
+    assert "refinement interrupted by SIGTERM in round 1 of 1, try 2 of 2, so no policy was written\n" in out
+    section = json.loads(report.read_text())["refinement"]
+    assert section["interrupted"] is True and section["output"] is None
+    # the first try's figures are kept, re-check included; the try in progress is not recorded
+    (round_1,) = section["iterations"]
+    assert round_1["interrupted"] is True and round_1["passed"] is False and "tries" not in round_1
+    (spec,) = round_1["specs"].values()
+    assert spec["known_replayed"] > 0 and len(spec["fresh_searches"]) == 1
+    assert round_1["corrected_trajectories"] > 0 and round_1["round_wall_s"] == round_1["wall_s"]
+    assert _record(report, "test_heavy_pole")["outcome"] == "failed"
     assert sorted(p.name for p in pytester.path.glob("*.zip")) == ["cartpole.zip"]

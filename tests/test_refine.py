@@ -96,15 +96,24 @@ def test_replay_of_a_tampered_record_is_refused(failures):
 def test_an_interrupt_in_a_re_check_search_is_reported_by_its_signal_and_spec(cartpole_policy):
     result = find_counterexamples(upright.safety_spec, cartpole_policy, budget=3, seed=0)
     stop = SearchInterrupted(result, "SIGTERM")
-    assert interrupted_message(stop, 1, 3) == (
+    assert interrupted_message(stop, [{"iteration": 1}], 3) == (
         "refinement interrupted by SIGTERM in round 2 of 3 (in a re-check search of 'upright'), so no "
         "policy was written (1 round finished, none passed)"
     )
-    assert interrupted_message(SearchInterrupted(result), 0, 3).startswith(
+    assert interrupted_message(SearchInterrupted(result), [], 3).startswith(
         "refinement interrupted by Ctrl-C in"
     )
-    assert interrupted_message(KeyboardInterrupt("SIGTERM"), 0, 1) == (
+    assert interrupted_message(KeyboardInterrupt("SIGTERM"), [], 1) == (
         "refinement interrupted by SIGTERM in round 1 of 1, so no policy was written"
+    )
+    # with tries: a round kept after its first try names the try the stop came in
+    partial = [{"iteration": 1}, {"iteration": 2, "tries": [{"try": 2}], "interrupted": True}]
+    assert interrupted_message(KeyboardInterrupt("SIGTERM"), partial, 3, tries=3) == (
+        "refinement interrupted by SIGTERM in round 2 of 3, try 3 of 3, so no policy was written "
+        "(1 round finished, none passed)"
+    )
+    assert interrupted_message(KeyboardInterrupt(), [], 3, tries=2).startswith(
+        "refinement interrupted by Ctrl-C in round 1 of 3, try 1 of 2, so"
     )
 
 
@@ -690,9 +699,25 @@ def test_refine_tries_draws_more_refinements_per_round_each_judged_on_the_same_e
     assert section["passed"] and section["best_try"] == 2 and result.ret == pytest.ExitCode.OK
     assert section["specs"][0]["after"]["known_failures"] == 0
     result.stdout.fnmatch_lines(["*refined policy (iteration 1 of 1, try 2 of 2) written*"])
+    # a line as each phase begins or ends, so a CI log is not silent for the refinement's minutes
+    phases = "policysafety refinement: round 1 of 1, try"
+    result.stdout.fnmatch_lines(
+        [
+            f"{phases} 1 of 2: refining pi_old on * failing rollouts (pi_c: 8000 steps) (* s)",
+            f"{phases} 1 of 2: re-checking pi_new: * known failures replayed, 1 fresh search per spec (* s)",
+            f"{phases} 1 of 2: pi_new does not pass: it fails 1 of * known failures, and its fresh searches "
+            "found 1 failing rollout (* s)",
+            f"{phases} 2 of 2: refining pi_old on *",
+            f"{phases} 2 of 2: pi_new passes: it passes all * known failures, and its fresh searches found no "
+            "failing rollouts (* s)",
+        ]
+    )
 
     # the second try is the one-try refinement with its seed: round 1 of --refine-seed 1000000
-    pytester.runpytest(f"--policy={policy}", *common, "--refine-seed=1000000", "--safety-report=s.json")
+    quiet = pytester.runpytest(
+        "-q", f"--policy={policy}", *common, "--refine-seed=1000000", "--safety-report=s.json"
+    )
+    assert "policysafety refinement: round" not in quiet.stdout.str()  # -q: no phase lines
     (alone,) = json.loads((pytester.path / "s.json").read_text())["refinement"]["iterations"]
     assert alone["corrected_states"] == second["corrected_states"]
     assert alone["known_failures"] == second["known_failures"]

@@ -6,7 +6,7 @@ import contextlib
 import dataclasses
 import random
 import time
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -496,6 +496,7 @@ def refine_until_safe(
     settings: RefineSettings,
     iterations: int,
     records: list[dict[str, Any]] | None = None,
+    progress: Callable[[str], None] | None = None,
 ) -> Outcome:
     """Refine, then accept pi_new only on evidence; repeat from pi_new (from the round's input if
     no candidate of the round kept the reward) on every failure found so far until a round
@@ -539,9 +540,13 @@ def refine_until_safe(
     and no more of any spec's.
 
     Each round's record is appended to ``records`` (a new list by default) once the round is
-    done, so a caller that is interrupted keeps the rounds that finished.
+    done, so a caller that is interrupted keeps the rounds that finished; an interrupt inside a
+    round whose first try finished appends that round's finished tries too, marked
+    ``"interrupted": true`` (the try in progress is dropped). ``progress(text)``, if given, hears
+    one line as each phase begins or ends (a try's refinement, a candidate's re-check).
     """
     started = time.perf_counter()
+    say = progress or (lambda text: None)
     reward = lambda spec, policy: nominal_states_and_reward(spec, policy, settings.reward_rollouts, 0)[1]  # noqa: E731
     failures = {run.nodeid: list(run.result.failures) for run in runs}
     known: dict[str, list[Known]] = {}
@@ -572,6 +577,10 @@ def refine_until_safe(
         its figures go into ``record``. ``rewards``: its nominal reward per spec, if known;
         ``attempt``: the round's try it came from (0 for the first)."""
         checking = time.perf_counter()
+        where = _round_named(iteration, iterations, attempt, settings.tries)
+        replaying = sum(len(known[run.nodeid]) for run in runs)
+        searches_ = f"{settings.checks} fresh search{'' if settings.checks == 1 else 'es'}"
+        say(f"{where}: re-checking {kind}: {replaying} known failures replayed, {searches_} per spec")
         candidate = _Candidate(iteration, policy, record, {}, kind, attempt=attempt)
         for run in runs:
             replayed = known[run.nodeid]
@@ -617,6 +626,14 @@ def refine_until_safe(
         candidate.reward = float(np.mean([f["nominal_reward"] for f in candidate.after.values()]))
         if candidate.reward_lost:
             record["reward_lost"] = candidate.reward_lost
+        fresh = candidate.fresh_failing
+        found = f"its fresh searches found {fresh or 'no'} failing rollout{'' if fresh == 1 else 's'}"
+        if candidate.passed:
+            say(f"{where}: {kind} passes: it passes all {replaying} known failures, and {found}")
+        else:
+            lost = f"; {candidate.reward_lost}" if candidate.reward_lost else ""
+            fails = f"it fails {sum(candidate.failing.values())} of {replaying} known failures"
+            say(f"{where}: {kind} does not pass: {fails}, and {found}{lost}")
         record.update(
             passed=candidate.passed,
             known_failures=sum(candidate.failing.values()),
@@ -637,54 +654,64 @@ def refine_until_safe(
             if failures[run.nodeid]
         ]
         round_: list[_Candidate] = []
-        record: dict[str, Any] = {}
-        for attempt in range(settings.tries):
-            refined = refine_policy(
-                current,
-                groups,
-                dataclasses.replace(
-                    settings, seed=try_seed(settings.seed, iteration, attempt), subpolicy_steps=steps
-                ),
-            )
-            figures: dict[str, Any] = {
-                "iteration": iteration,
-                "refined_from": refined_from,
-                "subpolicy_steps": refined.subpolicy_steps,
-                "subpolicy_ppo": refined.subpolicy_ppo,
-                "corrected_trajectories": refined.corrected_trajectories,
-                "corrected_states": refined.corrected_states,
-                "correction_epochs": int(refined.stats.get("epochs", 0)),
-                "correction_kept_epoch": refined.stats.get("best_epoch"),
-                "correction_failing": refined.stats.get("failing"),
-                "subpolicy_s": refined.subpolicy_s,
-                "correction_s": refined.correction_s,
-                "wall_s": refined.wall_s,
-            }
-            if attempt:  # the round's record is its first try's, with the others under "tries"
-                figures["try"] = attempt + 1
-                record.setdefault("tries", []).append(figures)
-            else:
-                record = figures
-            if not refined.corrected_trajectories:  # pi_new is pi_old: nothing to re-check
-                reasons.append(_unchanged_reason(refined, settings))
-                figures.update(passed=False, unchanged=reasons[-1])
-                continue
-            tried = [check("pi_new", refined.policy, iteration, figures, attempt=attempt)]
-            pi_c = refined.subpolicy_policy
-            if not tried[0].passed and pi_c is not None:
-                rewards = {run.nodeid: reward(run.spec, pi_c) for run in runs}
-                why = reward_shortfall(rewards, before, settings.reward_kept, "pi_c's")
-                figures["pi_c"] = {"passed": False, "skipped": why} if why else {}
-                if not why:
-                    tried.append(check("pi_c", pi_c, iteration, figures["pi_c"], rewards, attempt))
-            figures["wall_s"] = (
-                refined.wall_s + figures["recheck_s"] + figures.get("pi_c", {}).get("recheck_s", 0.0)
-            )
-            round_ += tried
-            if any(c.passed for c in tried):
-                break
-        if settings.tries > 1:  # the round's wall time is its tries'
-            record["round_wall_s"] = record["wall_s"] + sum(t["wall_s"] for t in record.get("tries", []))
+        done: list[dict[str, Any]] = []  # the figures of the round's finished tries
+        try:
+            for attempt in range(settings.tries):
+                name = "pi_old" if refined_from is None else _candidate_named(refined_from)
+                failing = sum(len(group.failures) for group in groups)
+                say(
+                    f"{_round_named(iteration, iterations, attempt, settings.tries)}: refining {name} on "
+                    f"{failing} failing rollouts (pi_c: {steps} steps)"
+                )
+                refined = refine_policy(
+                    current,
+                    groups,
+                    dataclasses.replace(
+                        settings, seed=try_seed(settings.seed, iteration, attempt), subpolicy_steps=steps
+                    ),
+                )
+                figures: dict[str, Any] = {
+                    "iteration": iteration,
+                    "refined_from": refined_from,
+                    "subpolicy_steps": refined.subpolicy_steps,
+                    "subpolicy_ppo": refined.subpolicy_ppo,
+                    "corrected_trajectories": refined.corrected_trajectories,
+                    "corrected_states": refined.corrected_states,
+                    "correction_epochs": int(refined.stats.get("epochs", 0)),
+                    "correction_kept_epoch": refined.stats.get("best_epoch"),
+                    "correction_failing": refined.stats.get("failing"),
+                    "subpolicy_s": refined.subpolicy_s,
+                    "correction_s": refined.correction_s,
+                    "wall_s": refined.wall_s,
+                }
+                if attempt:
+                    figures["try"] = attempt + 1
+                if not refined.corrected_trajectories:  # pi_new is pi_old: nothing to re-check
+                    reasons.append(_unchanged_reason(refined, settings))
+                    figures.update(passed=False, unchanged=reasons[-1])
+                    say(f"{_round_named(iteration, iterations, attempt, settings.tries)}: {reasons[-1]}")
+                    done.append(figures)
+                    continue
+                tried = [check("pi_new", refined.policy, iteration, figures, attempt=attempt)]
+                pi_c = refined.subpolicy_policy
+                if not tried[0].passed and pi_c is not None:
+                    rewards = {run.nodeid: reward(run.spec, pi_c) for run in runs}
+                    why = reward_shortfall(rewards, before, settings.reward_kept, "pi_c's")
+                    figures["pi_c"] = {"passed": False, "skipped": why} if why else {}
+                    if not why:
+                        tried.append(check("pi_c", pi_c, iteration, figures["pi_c"], rewards, attempt))
+                figures["wall_s"] = (
+                    refined.wall_s + figures["recheck_s"] + figures.get("pi_c", {}).get("recheck_s", 0.0)
+                )
+                done.append(figures)
+                round_ += tried
+                if any(c.passed for c in tried):
+                    break
+        except KeyboardInterrupt:  # keep the finished tries of the round: the caller reports them
+            if done:
+                records.append({**_round_record(done, settings.tries), "interrupted": True})
+            raise
+        record = _round_record(done, settings.tries)
         records.append(record)
         if not round_:  # no try corrected anything (a try that did has a candidate)
             unchanged_rounds += 1
@@ -710,6 +737,7 @@ def refine_until_safe(
     if passing:
         best, after = passing[0], passing[0].after
     else:  # no round passed: judge every candidate on every failure known at the end
+        say(f"no round passed: judging its {len(candidates)} candidates on every failure known at the end")
         best = _best_on_all_known(candidates, runs, known, settings)
         after = {}
         for run in runs:  # pi_old on the same set, so that before -> after compares like with like
@@ -741,6 +769,35 @@ def refine_until_safe(
         reward_lost=best.reward_lost,
         best_try=best.attempt + 1,
     )
+
+
+def try_named(attempt: int | None, tries: int) -> str:
+    """How messages name a round's try ``attempt`` (1-based) after its round: ``", try j of
+    N"``, or "" with one try a round (``--refine-tries``)."""
+    return f", try {attempt} of {tries}" if tries > 1 else ""
+
+
+def _round_named(iteration: int, iterations: int, attempt: int, tries: int) -> str:
+    """``"round k of n"`` for the try ``attempt`` (0-based) of ``tries``, as :func:`try_named`."""
+    return f"round {iteration} of {iterations}{try_named(attempt + 1, tries)}"
+
+
+def _candidate_named(reference: Mapping[str, Any]) -> str:
+    """A ``refined_from`` reference as words: ``"round 2's pi_c"``, ``"round 1's pi_new (try 3)"``."""
+    named = f"round {reference['iteration']}'s {reference['candidate']}"
+    return named + (f" (try {reference['try']})" if "try" in reference else "")
+
+
+def _round_record(done: list[dict[str, Any]], tries: int) -> dict[str, Any]:
+    """A round's record from the figures of its finished tries (at least one): the first try's
+    own dict (the candidates' figures are filled in later through it), the others under
+    ``tries``, and with ``tries`` > 1 the round's whole cost in ``round_wall_s``."""
+    record = done[0]
+    if len(done) > 1:
+        record["tries"] = done[1:]
+    if tries > 1:
+        record["round_wall_s"] = sum(figures["wall_s"] for figures in done)
+    return record
 
 
 def reward_shortfall(

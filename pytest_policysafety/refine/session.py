@@ -12,11 +12,12 @@ from ..falsify import SearchInterrupted
 from ..known import misfit
 from ..options import Options
 from ..policies import TrustedSB3Policy, load_policy
+from ..progress import phase_lines
 from ..report import format_table, percent
 from ..spec import SafetySpec
 from ..spec_item import ORIGIN_KEY, RESULT_KEY, RUN_KEY
 from ..store import CounterexampleStore
-from .algorithm import Known, RefineSettings, SpecRun, refine_until_safe
+from .algorithm import Known, RefineSettings, SpecRun, refine_until_safe, try_named
 from .network import save
 
 
@@ -114,10 +115,12 @@ def refine_session(session: pytest.Session, options: Options) -> dict[str, Any] 
         )
         return section
     try:
-        outcome = refine_until_safe(policy, runs, settings, asked.iterations, section["iterations"])
+        say = phase_lines(session.config, "policysafety refinement")
+        outcome = refine_until_safe(policy, runs, settings, asked.iterations, section["iterations"], say)
     except KeyboardInterrupt as stop:  # Ctrl-C, or SIGTERM (interrupts.sigterm_as_interrupt)
         section.update(
-            interrupted=True, message=interrupted_message(stop, len(section["iterations"]), asked.iterations)
+            interrupted=True,
+            message=interrupted_message(stop, section["iterations"], asked.iterations, settings.tries),
         )
         stop.refinement = section  # type: ignore[attr-defined]  # the plugin reports it, then pytest stops
         raise
@@ -182,22 +185,23 @@ def refine_session(session: pytest.Session, options: Options) -> dict[str, Any] 
     return section
 
 
-def try_named(best_try: int | None, tries: int) -> str:
-    """How the summary names the best's try after its round: ``", try j of N"``, or "" with one
-    try a round (``--refine-tries``)."""
-    return f", try {best_try} of {tries}" if tries > 1 else ""
-
-
-def interrupted_message(stop: KeyboardInterrupt, done: int, iterations: int) -> str:
-    """The summary's one line for a refinement stopped by Ctrl-C or SIGTERM after ``done`` of
-    ``iterations`` rounds; an interrupt in a re-check search names that spec."""
+def interrupted_message(
+    stop: KeyboardInterrupt, records: list[dict[str, Any]], iterations: int, tries: int = 1
+) -> str:
+    """The summary's one line for a refinement stopped by Ctrl-C or SIGTERM, given the round
+    ``records`` kept so far (the last one marked ``interrupted`` when the stop came after its
+    first try) of ``iterations`` rounds of ``tries`` tries; an interrupt in a re-check search
+    names that spec."""
     if isinstance(stop, SearchInterrupted):
         by, where = stop.reason or "Ctrl-C", f" (in a re-check search of {stop.result.spec!r})"
     else:
         by, where = (stop.args[0] if stop.args else "Ctrl-C"), ""
+    done = sum(not record.get("interrupted") for record in records)
+    partial = records[-1] if records and records[-1].get("interrupted") else {}
+    at = try_named(2 + len(partial.get("tries", [])) if partial else 1, tries)
     finished = f" ({done} round{'' if done == 1 else 's'} finished, none passed)" if done else ""
     return (
-        f"refinement interrupted by {by} in round {done + 1} of {iterations}{where}, "
+        f"refinement interrupted by {by} in round {done + 1} of {iterations}{at}{where}, "
         f"so no policy was written{finished}"
     )
 
