@@ -740,6 +740,9 @@ def test_a_refined_policy_that_loses_reward_does_not_pass_and_is_not_written_unl
     result = pytester.runpytest(*args, "--safety-report=r.json")
     result.stdout.fnmatch_lines(
         [
+            "policysafety refinement: round 1 of 1: pi_new does not pass: it fails 0 of * known failures, and "
+            "its fresh searches found no failing rollouts; its nominal reward * is under 475 *",
+            "policysafety refinement: no round passed: judging its candidate on every failure known at the end *",
             "*refinement found no policy that keeps 95% of the input's nominal reward (--refine-reward-kept), "
             "so none was written: the best policy (iteration 1 of 1) fails 0 of the * failures known at the "
             "end (the input fails * of them), and its nominal reward * on test_lander.py::test_heavy_pole "

@@ -737,7 +737,8 @@ def refine_until_safe(
     if passing:
         best, after = passing[0], passing[0].after
     else:  # no round passed: judge every candidate on every failure known at the end
-        say(f"no round passed: judging its {len(candidates)} candidates on every failure known at the end")
+        judged = "its candidate" if len(candidates) == 1 else f"all {len(candidates)} candidates"
+        say(f"no round passed: judging {judged} on every failure known at the end")
         best = _best_on_all_known(candidates, runs, known, settings)
         after = {}
         for run in runs:  # pi_old on the same set, so that before -> after compares like with like
