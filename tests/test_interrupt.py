@@ -511,7 +511,8 @@ def test_heavy_pole(trajectory):
     assert section["interrupted"] is True and section["output"] is None
     # the first try's figures are kept, re-check included; the try in progress is not recorded
     (round_1,) = section["iterations"]
-    assert round_1["interrupted"] is True and round_1["passed"] is False and "tries" not in round_1
+    assert round_1["interrupted"] is True and round_1["interrupted_try"] == 2
+    assert round_1["passed"] is False and "tries" not in round_1
     (spec,) = round_1["specs"].values()
     assert spec["known_replayed"] > 0 and len(spec["fresh_searches"]) == 1
     assert round_1["corrected_trajectories"] > 0 and round_1["round_wall_s"] == round_1["wall_s"]

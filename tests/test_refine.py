@@ -107,10 +107,18 @@ def test_an_interrupt_in_a_re_check_search_is_reported_by_its_signal_and_spec(ca
         "refinement interrupted by SIGTERM in round 1 of 1, so no policy was written"
     )
     # with tries: a round kept after its first try names the try the stop came in
-    partial = [{"iteration": 1}, {"iteration": 2, "tries": [{"try": 2}], "interrupted": True}]
+    partial = [
+        {"iteration": 1},
+        {"iteration": 2, "tries": [{"try": 2}], "interrupted": True, "interrupted_try": 3},
+    ]
     assert interrupted_message(KeyboardInterrupt("SIGTERM"), partial, 3, tries=3) == (
         "refinement interrupted by SIGTERM in round 2 of 3, try 3 of 3, so no policy was written "
         "(1 round finished, none passed)"
+    )
+    # after every round: the candidates were being judged on every failure known at the end
+    assert interrupted_message(KeyboardInterrupt(), [{"iteration": 1}, {"iteration": 2}], 2, tries=2) == (
+        "refinement interrupted by Ctrl-C while judging the candidates on every failure known at the "
+        "end, so no policy was written (2 rounds finished, none passed)"
     )
     assert interrupted_message(KeyboardInterrupt(), [], 3, tries=2).startswith(
         "refinement interrupted by Ctrl-C in round 1 of 3, try 1 of 2, so"
@@ -705,10 +713,10 @@ def test_refine_tries_draws_more_refinements_per_round_each_judged_on_the_same_e
         [
             f"{phases} 1 of 2: refining pi_old on * failing rollouts (pi_c: 8000 steps) (* s)",
             f"{phases} 1 of 2: re-checking pi_new: * known failures replayed, 1 fresh search per spec (* s)",
-            f"{phases} 1 of 2: pi_new does not pass: it fails 1 of * known failures, and its fresh searches "
+            f"{phases} 1 of 2: pi_new does not pass: it fails 1 of * known failures, and its fresh search "
             "found 1 failing rollout (* s)",
             f"{phases} 2 of 2: refining pi_old on *",
-            f"{phases} 2 of 2: pi_new passes: it passes all * known failures, and its fresh searches found no "
+            f"{phases} 2 of 2: pi_new passes: it passes all * known failures, and its fresh search found no "
             "failing rollouts (* s)",
         ]
     )
@@ -742,7 +750,7 @@ def test_a_refined_policy_that_loses_reward_does_not_pass_and_is_not_written_unl
         [
             "policysafety refinement: round 1 of 1: pi_new does not pass: it fails 0 of * known failures, and "
             "its fresh searches found no failing rollouts; its nominal reward * is under 475 *",
-            "policysafety refinement: no round passed: judging its candidate on every failure known at the end *",
+            "policysafety refinement: no round passed: judging the one candidate on every failure known at the end *",
             "*refinement found no policy that keeps 95% of the input's nominal reward (--refine-reward-kept), "
             "so none was written: the best policy (iteration 1 of 1) fails 0 of the * failures known at the "
             "end (the input fails * of them), and its nominal reward * on test_lander.py::test_heavy_pole "
@@ -831,6 +839,10 @@ def test_a_refined_policy_that_fails_fewer_in_all_but_more_of_one_spec_than_the_
     )
     result.stdout.fnmatch_lines(
         [
+            # with several specs the phase line's verdict gives each spec's counts
+            "policysafety refinement: round 1 of 1: pi_new does not pass: it fails * of * known failures, "
+            "and its fresh searches found * failing rollout* (test_heavy_pole: 0 of * known, * fresh; "
+            "test_stays_on_the_track: * of * known, * fresh) (* s)",
             "*refinement found no policy better than the input, so none was written: the best policy "
             "(iteration 1 of 1) fails * of the * failures known at the end, its fresh searches' * among "
             "them, and the input fails * of them; it fails more of them than the input on "

@@ -578,9 +578,9 @@ def refine_until_safe(
         ``attempt``: the round's try it came from (0 for the first)."""
         checking = time.perf_counter()
         where = _round_named(iteration, iterations, attempt, settings.tries)
-        replaying = sum(len(known[run.nodeid]) for run in runs)
-        searches_ = f"{settings.checks} fresh search{'' if settings.checks == 1 else 'es'}"
-        say(f"{where}: re-checking {kind}: {replaying} known failures replayed, {searches_} per spec")
+        replaying = _counted(sum(len(known[run.nodeid]) for run in runs), "known failure")
+        fresh_searches = _counted(settings.checks, "fresh search", "fresh searches")
+        say(f"{where}: re-checking {kind}: {replaying} replayed, {fresh_searches} per spec")
         candidate = _Candidate(iteration, policy, record, {}, kind, attempt=attempt)
         for run in runs:
             replayed = known[run.nodeid]
@@ -626,14 +626,7 @@ def refine_until_safe(
         candidate.reward = float(np.mean([f["nominal_reward"] for f in candidate.after.values()]))
         if candidate.reward_lost:
             record["reward_lost"] = candidate.reward_lost
-        fresh = candidate.fresh_failing
-        found = f"its fresh searches found {fresh or 'no'} failing rollout{'' if fresh == 1 else 's'}"
-        if candidate.passed:
-            say(f"{where}: {kind} passes: it passes all {replaying} known failures, and {found}")
-        else:
-            lost = f"; {candidate.reward_lost}" if candidate.reward_lost else ""
-            fails = f"it fails {sum(candidate.failing.values())} of {replaying} known failures"
-            say(f"{where}: {kind} does not pass: {fails}, and {found}{lost}")
+        say(f"{where}: {_verdict(kind, candidate, settings.checks)}")
         record.update(
             passed=candidate.passed,
             known_failures=sum(candidate.failing.values()),
@@ -655,13 +648,16 @@ def refine_until_safe(
         ]
         round_: list[_Candidate] = []
         done: list[dict[str, Any]] = []  # the figures of the round's finished tries
+        running = 1  # the try in progress (1-based)
         try:
             for attempt in range(settings.tries):
+                running, where = attempt + 1, _round_named(iteration, iterations, attempt, settings.tries)
                 name = "pi_old" if refined_from is None else _candidate_named(refined_from)
-                failing = sum(len(group.failures) for group in groups)
+                grown = ", more than --refine-steps after a round that corrected nothing"
                 say(
-                    f"{_round_named(iteration, iterations, attempt, settings.tries)}: refining {name} on "
-                    f"{failing} failing rollouts (pi_c: {steps} steps)"
+                    f"{where}: refining {name} on "
+                    f"{_counted(sum(len(g.failures) for g in groups), 'failing rollout')} "
+                    f"(pi_c: {steps} steps{grown if steps != settings.subpolicy_steps else ''})"
                 )
                 refined = refine_policy(
                     current,
@@ -689,7 +685,7 @@ def refine_until_safe(
                 if not refined.corrected_trajectories:  # pi_new is pi_old: nothing to re-check
                     reasons.append(_unchanged_reason(refined, settings))
                     figures.update(passed=False, unchanged=reasons[-1])
-                    say(f"{_round_named(iteration, iterations, attempt, settings.tries)}: {reasons[-1]}")
+                    say(f"{where}: pi_new unchanged: {reasons[-1]}")
                     done.append(figures)
                     continue
                 tried = [check("pi_new", refined.policy, iteration, figures, attempt=attempt)]
@@ -698,7 +694,9 @@ def refine_until_safe(
                     rewards = {run.nodeid: reward(run.spec, pi_c) for run in runs}
                     why = reward_shortfall(rewards, before, settings.reward_kept, "pi_c's")
                     figures["pi_c"] = {"passed": False, "skipped": why} if why else {}
-                    if not why:
+                    if why:
+                        say(f"{where}: pi_c not re-checked: {why}")
+                    else:
                         tried.append(check("pi_c", pi_c, iteration, figures["pi_c"], rewards, attempt))
                 figures["wall_s"] = (
                     refined.wall_s + figures["recheck_s"] + figures.get("pi_c", {}).get("recheck_s", 0.0)
@@ -709,10 +707,11 @@ def refine_until_safe(
                     break
         except KeyboardInterrupt:  # keep the finished tries of the round: the caller reports them
             if done:
-                records.append({**_round_record(done, settings.tries), "interrupted": True})
+                records.append(_round_record(done, settings.tries))
+                records[-1].update(interrupted=True, interrupted_try=running)
             raise
-        record = _round_record(done, settings.tries)
-        records.append(record)
+        else:
+            records.append(_round_record(done, settings.tries))
         if not round_:  # no try corrected anything (a try that did has a candidate)
             unchanged_rounds += 1
             # pi_c found no safe continuation (every try has the round's starts): give the next one longer
@@ -737,7 +736,7 @@ def refine_until_safe(
     if passing:
         best, after = passing[0], passing[0].after
     else:  # no round passed: judge every candidate on every failure known at the end
-        judged = "its candidate" if len(candidates) == 1 else f"all {len(candidates)} candidates"
+        judged = "the one candidate" if len(candidates) == 1 else f"all {len(candidates)} candidates"
         say(f"no round passed: judging {judged} on every failure known at the end")
         best = _best_on_all_known(candidates, runs, known, settings)
         after = {}
@@ -770,6 +769,33 @@ def refine_until_safe(
         reward_lost=best.reward_lost,
         best_try=best.attempt + 1,
     )
+
+
+def _counted(count: int, singular: str, plural: str | None = None) -> str:
+    """``"1 known failure"``, ``"3 known failures"``: ``count`` and the noun in its number."""
+    return f"{count} {singular if count == 1 else plural or singular + 's'}"
+
+
+def _verdict(kind: str, candidate: _Candidate, checks: int) -> str:
+    """The phase line's verdict on a re-checked candidate: passes or not, its known failures
+    failed and its fresh searches' failing rollouts, per spec when there are several."""
+    known = sum(len(f) for f in candidate.failed.values())
+    fresh = candidate.fresh_failing
+    searches = "its fresh search" if checks == 1 else "its fresh searches"
+    found = f"{searches} found {_counted(fresh, 'failing rollout') if fresh else 'no failing rollouts'}"
+    if candidate.passed:
+        replayed = "the 1 known failure" if known == 1 else f"all {known} known failures"
+        return f"{kind} passes: it passes {replayed}, and {found}"
+    failing = sum(candidate.failing.values())
+    text = f"{kind} does not pass: it fails {failing} of {_counted(known, 'known failure')}, and {found}"
+    if len(candidate.after) > 1:
+        each = "; ".join(
+            f"{nodeid.rpartition('::')[2]}: {f['known_failures']} of {f['known_replayed']} known, "
+            f"{f['failing_evaluations']} fresh"
+            for nodeid, f in candidate.after.items()
+        )
+        text += f" ({each})"
+    return text + (f"; {candidate.reward_lost}" if candidate.reward_lost else "")
 
 
 def try_named(attempt: int | None, tries: int) -> str:

@@ -189,21 +189,21 @@ def interrupted_message(
     stop: KeyboardInterrupt, records: list[dict[str, Any]], iterations: int, tries: int = 1
 ) -> str:
     """The summary's one line for a refinement stopped by Ctrl-C or SIGTERM, given the round
-    ``records`` kept so far (the last one marked ``interrupted`` when the stop came after its
-    first try) of ``iterations`` rounds of ``tries`` tries; an interrupt in a re-check search
-    names that spec."""
+    ``records`` kept so far (the last one marked ``interrupted``, with its ``interrupted_try``,
+    when the stop came after its first try) of ``iterations`` rounds of ``tries`` tries; an
+    interrupt in a re-check search names that spec, one after every round the final judging."""
     if isinstance(stop, SearchInterrupted):
         by, where = stop.reason or "Ctrl-C", f" (in a re-check search of {stop.result.spec!r})"
     else:
         by, where = (stop.args[0] if stop.args else "Ctrl-C"), ""
     done = sum(not record.get("interrupted") for record in records)
     partial = records[-1] if records and records[-1].get("interrupted") else {}
-    at = try_named(2 + len(partial.get("tries", [])) if partial else 1, tries)
     finished = f" ({done} round{'' if done == 1 else 's'} finished, none passed)" if done else ""
-    return (
-        f"refinement interrupted by {by} in round {done + 1} of {iterations}{at}{where}, "
-        f"so no policy was written{finished}"
-    )
+    if done >= iterations:  # every round ran and none passed: the candidates were being judged
+        at = " while judging the candidates on every failure known at the end"
+    else:
+        at = f" in round {done + 1} of {iterations}{try_named(partial.get('interrupted_try', 1), tries)}"
+    return f"refinement interrupted by {by}{at}{where}, so no policy was written{finished}"
 
 
 def exit_status(section: dict[str, Any], status: int, failed: list[str]) -> int:
