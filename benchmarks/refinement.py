@@ -18,6 +18,7 @@ import json
 import sys
 import time
 from datetime import date
+from pathlib import Path
 
 import numpy as np
 from examples import example_module, example_policy_path, result_path
@@ -276,6 +277,8 @@ def main() -> None:
     )
     parser.add_argument("--out", default="summary.json", help="file name in benchmarks/results/refinement/")
     args = parser.parse_args()
+    if Path(args.out).name != args.out:  # found before the hours of refinement, not when writing
+        parser.error(f"--out {args.out!r}: give a file name; it is written in benchmarks/results/refinement/")
     rows = []
     for env in args.envs:
         for init in args.init:
