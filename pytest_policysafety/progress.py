@@ -11,7 +11,7 @@ from __future__ import annotations
 import shutil
 import time
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager, nullcontext
+from contextlib import AbstractContextManager, contextmanager, nullcontext
 from typing import Any
 
 import pytest
@@ -72,7 +72,7 @@ class LiveProgress:
     def _show(self) -> None:
         assert self.state is not None
         line = self.text(*self.state)
-        with self._uncaptured():
+        with _uncaptured(self.capture):
             if self.last_shown is None:
                 self.reporter.ensure_newline()  # leave pytest's current line as it is
                 self.reporter.write(line, flush=True)
@@ -90,7 +90,7 @@ class LiveProgress:
             return
         if self.state != self.shown_state:
             self._show()
-        with self._uncaptured():
+        with _uncaptured(self.capture):
             if self.reporter.verbosity <= 0 and self.reporter.showfspath:
                 # pytest writes the result letter after the file name it wrote at the test's start
                 self.reporter.write_fspath_result(self.nodeid, "")
@@ -98,24 +98,30 @@ class LiveProgress:
                 self.reporter.ensure_newline()
             self.reporter.flush()
 
-    @contextmanager
-    def _uncaptured(self) -> Iterator[None]:
-        if self.capture is None:
-            yield
-        else:
-            with self.capture.global_and_fixture_disabled():
-                yield
+
+def _uncaptured(capture: Any) -> AbstractContextManager[Any]:
+    """Output capturing suspended (``capture``: pytest's capture manager, or None)."""
+    return capture.global_and_fixture_disabled() if capture is not None else nullcontext()
+
+
+def _shown(config: pytest.Config) -> tuple[Any, Any] | None:
+    """(terminal reporter, capture manager) when progress is shown; None under ``-q``, without
+    a terminal reporter, and in an xdist worker (the controller owns the terminal there)."""
+    reporter = config.pluginmanager.get_plugin("terminalreporter")
+    if reporter is None or config.get_verbosity() < 0 or hasattr(config, "workerinput"):
+        return None
+    return reporter, config.pluginmanager.get_plugin("capturemanager")
 
 
 @contextmanager
 def live_progress(config: pytest.Config, nodeid: str) -> Iterator[LiveProgress | None]:
     """A :class:`LiveProgress` for the spec ``nodeid``, or None when progress is not shown
-    (``-q``, no terminal reporter, an xdist worker); closed when the block ends."""
-    reporter = config.pluginmanager.get_plugin("terminalreporter")
-    if reporter is None or config.get_verbosity() < 0 or hasattr(config, "workerinput"):
+    (:func:`_shown`); closed when the block ends."""
+    shown = _shown(config)
+    if shown is None:
         yield None
         return
-    capture = config.pluginmanager.get_plugin("capturemanager")
+    reporter, capture = shown
     progress = LiveProgress(reporter, capture, nodeid, tty=bool(reporter.isatty()))
     try:
         yield progress
@@ -126,17 +132,17 @@ def live_progress(config: pytest.Config, nodeid: str) -> Iterator[LiveProgress |
 def phase_lines(config: pytest.Config, prefix: str) -> Callable[[str], None] | None:
     """``say(text)``: writes ``"<prefix>: <text> (<s> s)"`` as its own terminal line, with output
     capturing suspended, the seconds counted from this call; None when progress is not shown
-    (``-q``, no terminal reporter, an xdist worker). For phases of minutes, such as the rounds
-    of ``--refine``, so that a CI log is never silent for long."""
-    reporter = config.pluginmanager.get_plugin("terminalreporter")
-    if reporter is None or config.get_verbosity() < 0 or hasattr(config, "workerinput"):
+    (:func:`_shown`). For phases of minutes, such as the rounds of ``--refine``, so that a CI
+    log is never silent for long."""
+    shown = _shown(config)
+    if shown is None:
         return None
-    capture = config.pluginmanager.get_plugin("capturemanager")
+    reporter, capture = shown
     started = time.monotonic()
 
     def say(text: str) -> None:
         line = f"{prefix}: {text} ({time.monotonic() - started:.0f} s)"
-        with capture.global_and_fixture_disabled() if capture is not None else nullcontext():
+        with _uncaptured(capture):
             reporter.write_line(line)
             reporter.flush()
 

@@ -637,7 +637,7 @@ def refine_until_safe(
         return candidate
 
     records = [] if records is None else records
-    current, reasons, steps, unchanged_rounds = original, [], settings.subpolicy_steps, 0
+    current, reasons, steps = original, [], settings.subpolicy_steps
     refined_from: dict[str, Any] | None = None  # None: pi_old itself
     candidates: list[_Candidate] = []
     for iteration in range(1, iterations + 1):
@@ -648,10 +648,9 @@ def refine_until_safe(
         ]
         round_: list[_Candidate] = []
         done: list[dict[str, Any]] = []  # the figures of the round's finished tries
-        running = 1  # the try in progress (1-based)
         try:
             for attempt in range(settings.tries):
-                running, where = attempt + 1, _round_named(iteration, iterations, attempt, settings.tries)
+                where = _round_named(iteration, iterations, attempt, settings.tries)
                 name = "pi_old" if refined_from is None else _candidate_named(refined_from)
                 grown = ", more than --refine-steps after a round that corrected nothing"
                 say(
@@ -706,14 +705,13 @@ def refine_until_safe(
                 if any(c.passed for c in tried):
                     break
         except KeyboardInterrupt:  # keep the finished tries of the round: the caller reports them
-            if done:
+            if done:  # the loop reached try ``attempt``, the one in progress
                 records.append(_round_record(done, settings.tries))
-                records[-1].update(interrupted=True, interrupted_try=running)
+                records[-1].update(interrupted=True, interrupted_try=attempt + 1)
             raise
         else:
             records.append(_round_record(done, settings.tries))
         if not round_:  # no try corrected anything (a try that did has a candidate)
-            unchanged_rounds += 1
             # pi_c found no safe continuation (every try has the round's starts): give the next one longer
             if refined.starts:
                 steps = min(2 * steps, MAX_STEP_GROWTH * settings.subpolicy_steps)
@@ -728,7 +726,7 @@ def refine_until_safe(
             base = min(kept, key=lambda c: (sum(c.failing.values()) + c.fresh_failing, -c.reward))
             current, refined_from = base.policy, base.reference
     if not candidates:
-        rounds = f"{unchanged_rounds} round{'' if unchanged_rounds == 1 else 's'}"
+        rounds = _counted(iterations, "round")  # no round had a candidate, so none ended the loop
         why = reasons[0] if len(set(reasons)) == 1 else "; ".join(dict.fromkeys(reasons))
         message = f"refinement changed nothing in {rounds}, so no policy was written: {why}"
         return Outcome(None, None, False, 0, before, {}, records, time.perf_counter() - started, message)
