@@ -193,6 +193,9 @@ def run(
                 {
                     "known_failures": t.get("known_failures", "-"),
                     "failing_evaluations": t.get("failing_evaluations", "-"),
+                    "known_replayed": next(iter(t.get("specs", {}).values()), {}).get("known_replayed"),
+                    # every candidate of the round on the failures known at its end (no pass)
+                    "known_failures_at_round_end": t.get("known_failures_at_round_end"),
                     "known_failures_at_end": t.get("known_failures_at_end"),
                     "nominal_reward": next(iter(t.get("specs", {}).values()), {}).get("nominal_reward"),
                     "pi_c": _pi_c_figures(t.get("pi_c")),
@@ -219,6 +222,8 @@ def _pi_c_figures(figures: dict | None) -> dict | None:
     return {
         "known_failures": figures["known_failures"],
         "failing_evaluations": figures["failing_evaluations"],
+        "known_replayed": spec["known_replayed"],
+        "known_failures_at_round_end": figures.get("known_failures_at_round_end"),
         "known_failures_at_end": figures.get("known_failures_at_end"),
         "nominal_reward": spec["nominal_reward"],
         "passed": figures["passed"],

@@ -606,6 +606,22 @@ def test_a_refinement_no_better_than_its_input_on_the_evidence_writes_nothing_sa
     # both rounds are judged on every failure known at the end: pi_old's and both rounds' searches'
     found = spec["before"]["known_failures"] + sum(r["failing_evaluations"] for r in rounds)
     assert after["known_replayed"] == found
+    # round 1's pi_new is scored at its round's end on its own search's finds too (it fails
+    # each again: rollouts are deterministic), the score the next round's input is chosen by;
+    # round 2 replays them from the start
+    first = next(iter(rounds[0]["specs"].values()))
+    assert (
+        rounds[0]["known_failures_at_round_end"] == first["known_failures"] + first["fresh_failures_distinct"]
+    )
+    assert next(iter(rounds[1]["specs"].values()))["known_replayed"] == (
+        first["known_replayed"] + first["fresh_failures_distinct"]
+    )
+    result.stdout.fnmatch_lines(
+        [
+            "policysafety refinement: round 1 of 2: round 2 refines round 1's pi_new: it fails "
+            f"{rounds[0]['known_failures_at_round_end']} of the * failures known at the round's end (* s)"
+        ]
+    )
     # round 1 met round 2's findings only at the end, so it fails at least what it failed then
     assert (
         rounds[0]["known_failures_at_end"] >= rounds[0]["known_failures"] + rounds[0]["failing_evaluations"]
@@ -694,9 +710,13 @@ def test_refine_tries_draws_more_refinements_per_round_each_judged_on_the_same_e
     (second,) = round_1["tries"]  # the round's record is its first try's
     assert second["try"] == 2 and second["iteration"] == 1 and second["refined_from"] is None
     assert round_1["round_wall_s"] == round_1["wall_s"] + second["wall_s"]
-    # both tries are judged on the same evidence: the same known failures replayed, the same search seed
+    # both tries are judged on the same search seed, and the second replays every failure known
+    # as its check begins: the first try's known failures and what the first try's search found
     first_spec, second_spec = (next(iter(r["specs"].values())) for r in (round_1, second))
-    assert first_spec["known_replayed"] == second_spec["known_replayed"] > 0
+    assert first_spec["fresh_failures_distinct"] > 0
+    assert (
+        second_spec["known_replayed"] == first_spec["known_replayed"] + first_spec["fresh_failures_distinct"]
+    )
     assert [f["seed"] for f in first_spec["fresh_searches"]] == [
         f["seed"] for f in second_spec["fresh_searches"]
     ]
@@ -802,6 +822,12 @@ def test_a_round_whose_candidates_all_lost_the_reward_is_followed_by_refining_it
     assert round_1["known_failures"] == 0 and round_1["reward_lost"] and not round_1["passed"]
     # round 2 refines pi_old again, with its own seed: another pi_c, another correction
     assert round_2["refined_from"] is None
+    result.stdout.fnmatch_lines(
+        [
+            "policysafety refinement: round 1 of 2: round 2 refines pi_old again: no candidate of this "
+            "round keeps the reward (* s)"
+        ]
+    )
     # round 1 corrected something (else round 2's pi_c would train for twice the steps)
     assert round_2["subpolicy_steps"] == round_1["subpolicy_steps"]
     rewards = [next(iter(r["specs"].values()))["nominal_reward"] for r in (round_1, round_2)]
@@ -868,7 +894,7 @@ def test_a_refined_policy_that_fails_fewer_in_all_but_more_of_one_spec_than_the_
     assert broken["fresh_failures_distinct"] == broken["known_failures"] < broken["failing_evaluations"]
 
 
-def test_box_mode_checks_pi_c_itself_when_pi_new_fails_on_the_same_evidence(pytester, heavy_pole_project):
+def test_box_mode_checks_pi_c_itself_when_pi_new_fails_also_on_pi_new_s_finds(pytester, heavy_pole_project):
     policy = heavy_pole_project
     # a correction with this learning rate leaves pi_new at pi_old, so pi_new fails its re-check
     result = pytester.runpytest(
@@ -883,12 +909,13 @@ def test_box_mode_checks_pi_c_itself_when_pi_new_fails_on_the_same_evidence(pyte
     section = json.loads((pytester.path / "r.json").read_text())["refinement"]
     round_1 = section["iterations"][0]
     assert not round_1["passed"] and round_1["known_failures"] > 0
-    pi_c = round_1["pi_c"]  # checked on the same evidence: the same known failures and search seeds
+    # pi_c is checked with pi_new's search seeds, on pi_new's known failures and on what pi_new's
+    # searches found (pi_new is pi_old: it fails each of them again when judged at the end)
+    pi_c, pi_new = round_1["pi_c"], next(iter(round_1["specs"].values()))
     spec = next(iter(pi_c["specs"].values()))
-    assert spec["known_replayed"] == next(iter(round_1["specs"].values()))["known_replayed"]
-    assert [f["seed"] for f in spec["fresh_searches"]] == [
-        f["seed"] for f in next(iter(round_1["specs"].values()))["fresh_searches"]
-    ]
+    assert pi_new["fresh_failures_distinct"] > 0
+    assert spec["known_replayed"] == pi_new["known_replayed"] + pi_new["fresh_failures_distinct"]
+    assert [f["seed"] for f in spec["fresh_searches"]] == [f["seed"] for f in pi_new["fresh_searches"]]
     assert pi_c["known_failures"] < round_1["known_failures"]  # pi_c learnt over the box
     assert section["best_candidate"] == "pi_c"
     result.stdout.fnmatch_lines(

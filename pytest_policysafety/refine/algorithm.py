@@ -503,9 +503,10 @@ def refine_until_safe(
     passes or ``iterations`` are spent.
 
     A round passes when, for every spec, pi_new (a) passes every known failure, replayed: every
-    failing rollout of pi_old, the store's entries and every failure the earlier rounds' searches
-    found, (b) passes ``settings.checks`` fresh searches in the same world (reset seed) with
-    distinct seeds, and (c) keeps ``settings.reward_kept`` of pi_old's nominal reward
+    failing rollout of pi_old, the store's entries and every failure a search found before its
+    check began (the earlier rounds', and those of the round's earlier candidates), (b) passes
+    ``settings.checks`` fresh searches in the same world (reset seed) with distinct seeds, and (c)
+    keeps ``settings.reward_kept`` of pi_old's nominal reward
     (:func:`reward_shortfall`). A round that corrected nothing (pi_new is its pi_old) is not
     re-checked and is no candidate, and the next round trains pi_c for twice its steps (at most
     ``MAX_STEP_GROWTH`` times ``settings.subpolicy_steps``).
@@ -516,12 +517,15 @@ def refine_until_safe(
     if it does; the next round refines the one of the two that failed less, of those that keep
     the reward (if neither does, it refines the round's own input again, with its own seed).
     Each round's record names its input in ``refined_from``: ``None`` for pi_old, else the
-    round and kind of the candidate (and its try, when not the round's first).
+    round and kind of the candidate (and its try, when not the round's first). The round's
+    candidates are compared on the same evidence: each is replayed on the failures the later
+    checks of its round found, so that every one is scored on all the failures known at the
+    round's end (its record's ``known_failures_at_round_end``).
 
     With ``settings.tries`` N > 1 a round refines its input N times on the same failures, each
     with its own seed (:func:`try_seed`; the first try is the one-try round), and checks each
-    try's candidates on the same evidence (the same known failures, the same search seeds)
-    until one passes; the next round refines the least failing of all of them, as above, and
+    try's candidates (the same search seeds, every failure known as the check begins) until one
+    passes; the next round refines the least failing of all of them, as above, and
     every one is judged at the end. The round's record is its first try's, with the others'
     (their ``try``, 2 to N) under ``tries`` and the round's whole cost in ``round_wall_s``; a
     round changed nothing only if none of its tries did.
@@ -578,15 +582,15 @@ def refine_until_safe(
         ``attempt``: the round's try it came from (0 for the first)."""
         checking = time.perf_counter()
         where = _round_named(iteration, iterations, attempt, settings.tries)
-        replaying = _counted(sum(len(known[run.nodeid]) for run in runs), "known failure")
-        fresh_searches = _counted(settings.checks, "fresh search", "fresh searches")
+        replaying = counted(sum(len(known[run.nodeid]) for run in runs), "known failure")
+        fresh_searches = counted(settings.checks, "fresh search", "fresh searches")
         say(f"{where}: re-checking {kind}: {replaying} replayed, {fresh_searches} per spec")
         candidate = _Candidate(iteration, policy, record, {}, kind, attempt=attempt)
         for run in runs:
-            replayed = known[run.nodeid]
-            failed = replay_known(run.spec, policy, replayed, run.fixtures, settings.rollout_timeout)
+            # every failure known as the check begins, the round's earlier candidates' finds included
+            failed = replay_known(run.spec, policy, known[run.nodeid], run.fixtures, settings.rollout_timeout)
             candidate.failed[run.nodeid] = list(failed)
-            searches, found = [], set()
+            searches, fresh = [], []
             for index in range(settings.checks):
                 # a fresh search seed, in the same world (reset seed) the failures were found in
                 search = find_counterexamples(
@@ -603,7 +607,9 @@ def refine_until_safe(
                 )
                 searches.append(_search_figures(search))
                 failures[run.nodeid].extend(search.failures)  # nothing found is lost
-                found.update(_known_key(k) for k in _known_of(search.failures))
+                fresh += _known_of(search.failures)
+            found = {_known_key(k) for k in fresh}
+            _merge_known(known[run.nodeid], fresh)  # the next candidate's check replays them
             distance = paired_distance(
                 run.spec, original, policy, run.result.failures, settings.paired_rollouts, 0
             )
@@ -612,7 +618,7 @@ def refine_until_safe(
             candidate.reward_lost = candidate.reward_lost or lost
             safe = not any(failed) and not any(f["failing_evaluations"] for f in searches)
             candidate.after[run.nodeid] = {
-                "known_replayed": len(replayed),
+                "known_replayed": len(failed),
                 "known_failures": sum(failed),
                 "fresh_searches": searches,
                 "failing_evaluations": sum(f["failing_evaluations"] for f in searches),
@@ -655,7 +661,7 @@ def refine_until_safe(
                 grown = ", more than --refine-steps after a round that corrected nothing"
                 say(
                     f"{where}: refining {name} on "
-                    f"{_counted(sum(len(g.failures) for g in groups), 'failing rollout')} "
+                    f"{counted(sum(len(g.failures) for g in groups), 'failing rollout')} "
                     f"(pi_c: {steps} steps{grown if steps != settings.subpolicy_steps else ''})"
                 )
                 refined = refine_policy(
@@ -716,17 +722,21 @@ def refine_until_safe(
             if refined.starts:
                 steps = min(2 * steps, MAX_STEP_GROWTH * settings.subpolicy_steps)
             continue
-        for run in runs:  # the next round's pi_new must also pass what this round's searches found
-            _merge_known(known[run.nodeid], _known_of(failures[run.nodeid]))
         candidates += round_
         if any(c.passed for c in round_):
             break
+        # every candidate of the round on the same evidence: the failures known at its end
+        for candidate in round_:
+            _replay_unseen(candidate, runs, known, settings)
+            candidate.record["known_failures_at_round_end"] = sum(candidate.failing.values())
         kept = [c for c in round_ if not c.reward_lost]  # none: refine the same policy again
-        if kept:
-            base = min(kept, key=lambda c: (sum(c.failing.values()) + c.fresh_failing, -c.reward))
+        base = min(kept, key=lambda c: (sum(c.failing.values()), -c.reward)) if kept else None
+        if base is not None:
             current, refined_from = base.policy, base.reference
+        if iteration < iterations:
+            say(f"round {iteration} of {iterations}: {_next_round(iteration, round_, base, refined_from)}")
     if not candidates:
-        rounds = _counted(iterations, "round")  # no round had a candidate, so none ended the loop
+        rounds = counted(iterations, "round")  # no round had a candidate, so none ended the loop
         why = reasons[0] if len(set(reasons)) == 1 else "; ".join(dict.fromkeys(reasons))
         message = f"refinement changed nothing in {rounds}, so no policy was written: {why}"
         return Outcome(None, None, False, 0, before, {}, records, time.perf_counter() - started, message)
@@ -769,7 +779,7 @@ def refine_until_safe(
     )
 
 
-def _counted(count: int, singular: str, plural: str | None = None) -> str:
+def counted(count: int, singular: str, plural: str | None = None) -> str:
     """``"1 known failure"``, ``"3 known failures"``: ``count`` and the noun in its number."""
     return f"{count} {singular if count == 1 else plural or singular + 's'}"
 
@@ -780,12 +790,12 @@ def _verdict(kind: str, candidate: _Candidate, checks: int) -> str:
     known = sum(len(f) for f in candidate.failed.values())
     fresh = candidate.fresh_failing
     searches = "its fresh search" if checks == 1 else "its fresh searches"
-    found = f"{searches} found {_counted(fresh, 'failing rollout') if fresh else 'no failing rollouts'}"
+    found = f"{searches} found {counted(fresh, 'failing rollout') if fresh else 'no failing rollouts'}"
     if candidate.passed:
         replayed = "the 1 known failure" if known == 1 else f"all {known} known failures"
         return f"{kind} passes: it passes {replayed}, and {found}"
     failing = sum(candidate.failing.values())
-    text = f"{kind} does not pass: it fails {failing} of {_counted(known, 'known failure')}, and {found}"
+    text = f"{kind} does not pass: it fails {failing} of {counted(known, 'known failure')}, and {found}"
     if len(candidate.after) > 1:
         each = "; ".join(
             f"{nodeid.rpartition('::')[2]}: {f['known_failures']} of {f['known_replayed']} known, "
@@ -794,6 +804,34 @@ def _verdict(kind: str, candidate: _Candidate, checks: int) -> str:
         )
         text += f" ({each})"
     return text + (f"; {candidate.reward_lost}" if candidate.reward_lost else "")
+
+
+def _next_round(
+    iteration: int,
+    candidates: Sequence[_Candidate],
+    base: _Candidate | None,
+    refined_from: Mapping[str, Any] | None,
+) -> str:
+    """The phase line on what round ``iteration`` + 1 refines: ``base``, the least failing of the
+    round's ``candidates`` on the failures known at the round's end (each replayed on all of
+    them), or, with no ``base`` (none kept the reward), the round's own input again."""
+    following = f"round {iteration + 1} refines"
+    if base is None:
+        again = "pi_old" if refined_from is None else _candidate_named(refined_from)
+        return f"{following} {again} again: no candidate of this round keeps the reward"
+    total = sum(len(f) for f in base.failed.values())
+    text = (
+        f"{following} {_candidate_named(base.reference)}: it fails {sum(base.failing.values())} of the "
+        f"{counted(total, 'failure')} known at the round's end"
+    )
+    if len(candidates) == 1:
+        return text
+    keeping = [c for c in candidates if not c.reward_lost]
+    return (
+        text
+        + f", the fewest of its {len(candidates)} candidates"
+        + (" that keep the reward" if len(keeping) < len(candidates) else "")
+    )
 
 
 def try_named(attempt: int | None, tries: int) -> str:
@@ -892,6 +930,22 @@ class _Candidate:
         return sum(f["failing_evaluations"] for f in self.after.values())
 
 
+def _replay_unseen(
+    candidate: _Candidate,
+    runs: Sequence[SpecRun],
+    known: Mapping[str, Sequence[Known]],
+    settings: RefineSettings,
+) -> None:
+    """Replay on ``candidate`` the known failures found since its check (``known`` only grows
+    at its end), so that its ``failed`` covers every one of them, in ``known``'s order."""
+    for run in runs:
+        nodeid = run.nodeid
+        unseen = known[nodeid][len(candidate.failed[nodeid]) :]
+        candidate.failed[nodeid] += replay_known(
+            run.spec, candidate.policy, unseen, run.fixtures, settings.rollout_timeout
+        )
+
+
 def _best_on_all_known(
     candidates: Sequence[_Candidate],
     runs: Sequence[SpecRun],
@@ -905,12 +959,7 @@ def _best_on_all_known(
     known set, and its record's ``known_failures_at_end``.
     """
     for candidate in candidates:
-        for run in runs:
-            nodeid = run.nodeid
-            unseen = known[nodeid][len(candidate.failed[nodeid]) :]
-            candidate.failed[nodeid] += replay_known(
-                run.spec, candidate.policy, unseen, run.fixtures, settings.rollout_timeout
-            )
+        _replay_unseen(candidate, runs, known, settings)
         candidate.record["known_failures_at_end"] = sum(candidate.failing.values())
     return min(
         candidates,

@@ -17,7 +17,7 @@ from ..report import format_table, percent
 from ..spec import SafetySpec
 from ..spec_item import ORIGIN_KEY, RESULT_KEY, RUN_KEY
 from ..store import CounterexampleStore
-from .algorithm import Known, RefineSettings, SpecRun, refine_until_safe, try_named
+from .algorithm import Known, RefineSettings, SpecRun, counted, refine_until_safe, try_named
 from .network import save
 
 
@@ -198,7 +198,7 @@ def interrupted_message(
         by, where = (stop.args[0] if stop.args else "Ctrl-C"), ""
     done = sum(not record.get("interrupted") for record in records)
     partial = records[-1] if records and records[-1].get("interrupted") else {}
-    finished = f" ({done} round{'' if done == 1 else 's'} finished, none passed)" if done else ""
+    finished = f" ({counted(done, 'round')} finished, none passed)" if done else ""
     if done >= iterations:  # every round ran and none passed: the candidates were being judged
         at = " while judging the candidates on every failure known at the end"
     else:
