@@ -161,8 +161,8 @@ OPTIONS: tuple[Option, ...] = (
            "(the searches keep theirs)", default=_REFINE.seed, minimum=0, maximum=MAX_REFINE_SEED,
            metavar="N"),
     Option("--refine-tries", "refine_tries", "refine.tries", "int",
-           "refinements per round, each with its own seed, every one checked on the same evidence; "
-           "the next round refines the best (costs N times a round)",
+           "refinements per round, each with its own seed, every one checked on every failure known so "
+           "far (the earlier tries' finds too); the next round refines the best (costs N times a round)",
            default=_REFINE.tries, minimum=1, maximum=MAX_TRIES, metavar="N"),
 )  # fmt: skip
 

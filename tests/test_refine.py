@@ -619,7 +619,7 @@ def test_a_refinement_no_better_than_its_input_on_the_evidence_writes_nothing_sa
     result.stdout.fnmatch_lines(
         [
             "policysafety refinement: round 1 of 2: round 2 refines round 1's pi_new: it fails "
-            f"{rounds[0]['known_failures_at_round_end']} of the * failures known at the round's end (* s)"
+            f"{rounds[0]['known_failures_at_round_end']} of * failures known at the round's end (* s)"
         ]
     )
     # round 1 met round 2's findings only at the end, so it fails at least what it failed then

@@ -518,9 +518,10 @@ def refine_until_safe(
     the reward (if neither does, it refines the round's own input again, with its own seed).
     Each round's record names its input in ``refined_from``: ``None`` for pi_old, else the
     round and kind of the candidate (and its try, when not the round's first). The round's
-    candidates are compared on the same evidence: each is replayed on the failures the later
-    checks of its round found, so that every one is scored on all the failures known at the
-    round's end (its record's ``known_failures_at_round_end``).
+    candidates are compared on the same evidence: each is replayed on the failures found since
+    its check began (its own searches' and its round's later checks'), so that every one is
+    scored on all the failures known at the round's end (its record's
+    ``known_failures_at_round_end``).
 
     With ``settings.tries`` N > 1 a round refines its input N times on the same failures, each
     with its own seed (:func:`try_seed`; the first try is the one-try round), and checks each
@@ -821,17 +822,18 @@ def _next_round(
         return f"{following} {again} again: no candidate of this round keeps the reward"
     total = sum(len(f) for f in base.failed.values())
     text = (
-        f"{following} {_candidate_named(base.reference)}: it fails {sum(base.failing.values())} of the "
+        f"{following} {_candidate_named(base.reference)}: it fails {sum(base.failing.values())} of "
         f"{counted(total, 'failure')} known at the round's end"
     )
     if len(candidates) == 1:
         return text
-    keeping = [c for c in candidates if not c.reward_lost]
-    return (
-        text
-        + f", the fewest of its {len(candidates)} candidates"
-        + (" that keep the reward" if len(keeping) < len(candidates) else "")
-    )
+    keeping = sum(not c.reward_lost for c in candidates)
+    if keeping == len(candidates):
+        return f"{text}, the fewest of the round's {len(candidates)} candidates"
+    if keeping == 1:
+        return f"{text}, the only one of the round's {len(candidates)} candidates that keeps the reward"
+    of_them = f"the {keeping} of the round's {len(candidates)} candidates that keep the reward"
+    return f"{text}, the fewest of {of_them}"
 
 
 def try_named(attempt: int | None, tries: int) -> str:
@@ -936,8 +938,8 @@ def _replay_unseen(
     known: Mapping[str, Sequence[Known]],
     settings: RefineSettings,
 ) -> None:
-    """Replay on ``candidate`` the known failures found since its check (``known`` only grows
-    at its end), so that its ``failed`` covers every one of them, in ``known``'s order."""
+    """Replay on ``candidate`` the known failures found since its check began (``known`` only
+    grows, by appending), so that its ``failed`` covers every one of them, in ``known``'s order."""
     for run in runs:
         nodeid = run.nodeid
         unseen = known[nodeid][len(candidate.failed[nodeid]) :]

@@ -60,8 +60,9 @@ class RefineSettings:
         unless it keeps it. 0: no line.
     tries: refinements of the round's input per round, each with its own seed (round k's try j,
         0-based, seed + k + ``TRY_SEED_STRIDE`` x j; the first is the one-try round's); each of
-        their candidates is checked on the same evidence (the same known failures, the same search
-        seeds) until one passes, and the next round refines the least failing of them all.
+        their candidates is checked with the same search seeds, on every failure known as its
+        check begins (the earlier tries' finds too), until one passes, and the next round refines
+        the one failing fewest of the failures known at the round's end.
     workers: processes for the re-checks' rollouts (results do not depend on it).
     rollout_timeout: seconds one re-check rollout may take (None: no limit); a slower one is a
         fault of that re-check, as in any search.
