@@ -518,3 +518,65 @@ def test_heavy_pole(trajectory):
     assert round_1["corrected_trajectories"] > 0 and round_1["round_wall_s"] == round_1["wall_s"]
     assert _record(report, "test_heavy_pole")["outcome"] == "failed"
     assert sorted(p.name for p in pytester.path.glob("*.zip")) == ["cartpole.zip"]
+
+
+def test_sigterm_as_a_finished_round_is_scored_keeps_the_round_and_says_where(
+    pytester, cartpole_policy_path, tmp_path
+):
+    policy = pytester.path / "cartpole.zip"
+    policy.write_bytes(cartpole_policy_path.read_bytes())
+    # the real refinement, with the signal sent as round 1's candidates are replayed on every
+    # failure known at the round's end, for round 2's choice
+    pytester.makeconftest(
+        """
+import os
+import signal
+
+import pytest_policysafety.refine.algorithm as algorithm
+
+real = algorithm._replay_unseen
+
+
+def replay_unseen(*args, **kwargs):
+    os.kill(os.getpid(), signal.SIGTERM)
+    return real(*args, **kwargs)
+
+
+algorithm._replay_unseen = replay_unseen
+"""
+    )
+    pytester.makepyfile(
+        test_specs="""
+import numpy as np
+from pytest_policysafety import safety_spec
+
+@safety_spec(env="CartPole-v1", bounds={"masspole": (0.05, 0.25), "length": (0.4, 0.75),
+             "force_mag": (7.0, 12.0), "state": [(-0.05, 0.05)] * 4}, budget=40, shrink_budget=5)
+def test_heavy_pole(trajectory):
+    return 0.2 - np.abs(trajectory.signal("theta")).max()
+"""
+    )
+    report = tmp_path / "report.json"
+    # a correction with this learning rate leaves pi_new at pi_old: round 1 does not pass
+    refine = [
+        "--refine",
+        "--refine-steps=8000",
+        "--refine-lr=1e-9",
+        "--refine-iterations=2",
+        "--refine-checks=1",
+    ]
+    process = _start(
+        pytester, f"--policy={policy}", *refine, "--safety-store=none", f"--safety-report={report}"
+    )
+    status, out = _finish(process, [], seconds=300)
+    assert status == 2, out
+    assert (
+        "refinement interrupted by SIGTERM after round 1 of 2, while scoring its candidates on every failure "
+        "known at its end, so no policy was written (1 round finished, none passed)\n"
+    ) in out
+    section = json.loads(report.read_text())["refinement"]
+    assert section["interrupted"] is True and section["output"] is None
+    (round_1,) = section["iterations"]  # the finished round is kept, with its re-check
+    assert round_1["interrupted_scoring"] is True and "interrupted" not in round_1
+    assert round_1["passed"] is False and round_1["known_failures"] > 0
+    assert sorted(p.name for p in pytester.path.glob("*.zip")) == ["cartpole.zip"]

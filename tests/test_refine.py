@@ -120,6 +120,12 @@ def test_an_interrupt_in_a_re_check_search_is_reported_by_its_signal_and_spec(ca
         "refinement interrupted by Ctrl-C while judging the candidates on every failure known at the "
         "end, so no policy was written (2 rounds finished, none passed)"
     )
+    # between two rounds, as the finished round's candidates are scored for the next one's choice
+    scoring = [{"iteration": 1, "interrupted_scoring": True}]
+    assert interrupted_message(KeyboardInterrupt("SIGTERM"), scoring, 3) == (
+        "refinement interrupted by SIGTERM after round 1 of 3, while scoring its candidates on every "
+        "failure known at its end, so no policy was written (1 round finished, none passed)"
+    )
     assert interrupted_message(KeyboardInterrupt(), [], 3, tries=2).startswith(
         "refinement interrupted by Ctrl-C in round 1 of 3, try 1 of 2, so"
     )

@@ -726,10 +726,13 @@ def refine_until_safe(
         candidates += round_
         if any(c.passed for c in round_):
             break
-        # every candidate of the round on the same evidence: the failures known at its end
-        for candidate in round_:
-            _replay_unseen(candidate, runs, known, settings)
-            candidate.record["known_failures_at_round_end"] = sum(candidate.failing.values())
+        try:  # every candidate of the round on the same evidence: the failures known at its end
+            for candidate in round_:
+                _replay_unseen(candidate, runs, known, settings)
+                candidate.record["known_failures_at_round_end"] = sum(candidate.failing.values())
+        except KeyboardInterrupt:  # the round's tries are done and kept: say where the stop came
+            records[-1]["interrupted_scoring"] = True
+            raise
         kept = [c for c in round_ if not c.reward_lost]  # none: refine the same policy again
         base = min(kept, key=lambda c: (sum(c.failing.values()), -c.reward)) if kept else None
         if base is not None:

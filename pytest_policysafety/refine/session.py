@@ -190,8 +190,10 @@ def interrupted_message(
 ) -> str:
     """The summary's one line for a refinement stopped by Ctrl-C or SIGTERM, given the round
     ``records`` kept so far (the last one marked ``interrupted``, with its ``interrupted_try``,
-    when the stop came after its first try) of ``iterations`` rounds of ``tries`` tries; an
-    interrupt in a re-check search names that spec, one after every round the final judging."""
+    when the stop came after its first try; marked ``interrupted_scoring`` when it came as the
+    finished round's candidates were replayed for the next round's choice) of ``iterations``
+    rounds of ``tries`` tries; an interrupt in a re-check search names that spec, one after every
+    round the final judging."""
     if isinstance(stop, SearchInterrupted):
         by, where = stop.reason or "Ctrl-C", f" (in a re-check search of {stop.result.spec!r})"
     else:
@@ -201,6 +203,9 @@ def interrupted_message(
     finished = f" ({counted(done, 'round')} finished, none passed)" if done else ""
     if done >= iterations:  # every round ran and none passed: the candidates were being judged
         at = " while judging the candidates on every failure known at the end"
+    elif records and records[-1].get("interrupted_scoring"):  # between two rounds
+        scoring = "while scoring its candidates on every failure known at its end"
+        at = f" after round {done} of {iterations}, {scoring}"
     else:
         at = f" in round {done + 1} of {iterations}{try_named(partial.get('interrupted_try', 1), tries)}"
     return f"refinement interrupted by {by}{at}{where}, so no policy was written{finished}"
