@@ -456,34 +456,7 @@ def test_heavy_pole(trajectory):
     assert sorted(p.name for p in pytester.path.glob("*.zip")) == ["cartpole.zip"]
 
 
-def test_sigterm_in_a_rounds_second_try_keeps_the_first_tries_figures(
-    pytester, cartpole_policy_path, tmp_path
-):
-    policy = pytester.path / "cartpole.zip"
-    policy.write_bytes(cartpole_policy_path.read_bytes())
-    # the real refinement, with the signal sent (to this process) as the round's second try begins
-    pytester.makeconftest(
-        """
-import os
-import signal
-
-import pytest_policysafety.refine.algorithm as algorithm
-
-real, calls = algorithm.refine_policy, []
-
-
-def refine_policy(*args, **kwargs):
-    calls.append(1)
-    if len(calls) == 2:
-        os.kill(os.getpid(), signal.SIGTERM)
-    return real(*args, **kwargs)
-
-
-algorithm.refine_policy = refine_policy
-"""
-    )
-    pytester.makepyfile(
-        test_specs="""
+HEAVY_POLE_SPEC = """
 import numpy as np
 from pytest_policysafety import safety_spec
 
@@ -492,19 +465,49 @@ from pytest_policysafety import safety_spec
 def test_heavy_pole(trajectory):
     return 0.2 - np.abs(trajectory.signal("theta")).max()
 """
+
+
+def _refinement_signalled(pytester, policy_path, report, name, when, *refine):
+    """Run ``pytest --refine`` with ``refine``'s options on a project with the heavy-pole spec and
+    pi_old, whose conftest wraps ``pytest_policysafety.refine.algorithm.<name>`` to send SIGTERM
+    to its own process on the calls for which ``when`` (a Python expression in ``calls``, the
+    calls so far) is true; return its exit status and output."""
+    policy = pytester.path / "cartpole.zip"
+    policy.write_bytes(policy_path.read_bytes())
+    pytester.makeconftest(
+        f"""
+import os
+import signal
+
+import pytest_policysafety.refine.algorithm as algorithm
+
+real, calls = algorithm.{name}, []
+
+
+def wrapped(*args, **kwargs):
+    calls.append(1)
+    if {when}:
+        os.kill(os.getpid(), signal.SIGTERM)
+    return real(*args, **kwargs)
+
+
+algorithm.{name} = wrapped
+"""
     )
+    pytester.makepyfile(test_specs=HEAVY_POLE_SPEC)
+    options = [f"--policy={policy}", "--refine", *refine, "--safety-store=none", f"--safety-report={report}"]
+    return _finish(_start(pytester, *options), [], seconds=300)
+
+
+def test_sigterm_in_a_rounds_second_try_keeps_the_first_tries_figures(
+    pytester, cartpole_policy_path, tmp_path
+):
+    # the real refinement, with the signal sent (to this process) as the round's second try begins
     report = tmp_path / "report.json"
-    refine = [
-        "--refine",
-        "--refine-steps=8000",
-        "--refine-iterations=1",
-        "--refine-checks=1",
-        "--refine-tries=2",
-    ]
-    process = _start(
-        pytester, f"--policy={policy}", *refine, "--safety-store=none", f"--safety-report={report}"
-    )
-    status, out = _finish(process, [], seconds=300)
+    status, out = _refinement_signalled(
+        pytester, cartpole_policy_path, report, "refine_policy", "len(calls) == 2",
+        "--refine-steps=8000", "--refine-iterations=1", "--refine-checks=1", "--refine-tries=2",
+    )  # fmt: skip
     assert status == 2, out
     assert "refinement interrupted by SIGTERM in round 1 of 1, try 2 of 2, so no policy was written\n" in out
     section = json.loads(report.read_text())["refinement"]
@@ -523,52 +526,14 @@ def test_heavy_pole(trajectory):
 def test_sigterm_as_a_finished_round_is_scored_keeps_the_round_and_says_where(
     pytester, cartpole_policy_path, tmp_path
 ):
-    policy = pytester.path / "cartpole.zip"
-    policy.write_bytes(cartpole_policy_path.read_bytes())
     # the real refinement, with the signal sent as round 1's candidates are replayed on every
     # failure known at the round's end, for round 2's choice
-    pytester.makeconftest(
-        """
-import os
-import signal
-
-import pytest_policysafety.refine.algorithm as algorithm
-
-real = algorithm._replay_unseen
-
-
-def replay_unseen(*args, **kwargs):
-    os.kill(os.getpid(), signal.SIGTERM)
-    return real(*args, **kwargs)
-
-
-algorithm._replay_unseen = replay_unseen
-"""
-    )
-    pytester.makepyfile(
-        test_specs="""
-import numpy as np
-from pytest_policysafety import safety_spec
-
-@safety_spec(env="CartPole-v1", bounds={"masspole": (0.05, 0.25), "length": (0.4, 0.75),
-             "force_mag": (7.0, 12.0), "state": [(-0.05, 0.05)] * 4}, budget=40, shrink_budget=5)
-def test_heavy_pole(trajectory):
-    return 0.2 - np.abs(trajectory.signal("theta")).max()
-"""
-    )
+    # (a correction with this learning rate leaves pi_new at pi_old: round 1 does not pass)
     report = tmp_path / "report.json"
-    # a correction with this learning rate leaves pi_new at pi_old: round 1 does not pass
-    refine = [
-        "--refine",
-        "--refine-steps=8000",
-        "--refine-lr=1e-9",
-        "--refine-iterations=2",
-        "--refine-checks=1",
-    ]
-    process = _start(
-        pytester, f"--policy={policy}", *refine, "--safety-store=none", f"--safety-report={report}"
-    )
-    status, out = _finish(process, [], seconds=300)
+    status, out = _refinement_signalled(
+        pytester, cartpole_policy_path, report, "_replay_unseen", "len(calls) == 1",
+        "--refine-steps=8000", "--refine-lr=1e-9", "--refine-iterations=2", "--refine-checks=1",
+    )  # fmt: skip
     assert status == 2, out
     assert (
         "refinement interrupted by SIGTERM after round 1 of 2, while scoring its candidates on every failure "
