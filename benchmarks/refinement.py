@@ -188,22 +188,7 @@ def run(
         ),
         # --tries: every try of every round, the first the figures above (pi_new's known failing
         # then fresh failing, and pi_c's figures)
-        "tries_per_iteration": [
-            [
-                {
-                    "known_failures": t.get("known_failures", "-"),
-                    "failing_evaluations": t.get("failing_evaluations", "-"),
-                    "known_replayed": next(iter(t.get("specs", {}).values()), {}).get("known_replayed"),
-                    # every candidate of the round on the failures known at its end (no pass)
-                    "known_failures_at_round_end": t.get("known_failures_at_round_end"),
-                    "known_failures_at_end": t.get("known_failures_at_end"),
-                    "nominal_reward": next(iter(t.get("specs", {}).values()), {}).get("nominal_reward"),
-                    "pi_c": _pi_c_figures(t.get("pi_c")),
-                }
-                for t in _every_try([r])
-            ]
-            for r in outcome.iterations
-        ],
+        "tries_per_iteration": [[_try_figures(t) for t in _every_try([r])] for r in outcome.iterations],
         # what each round refined: None for pi_old, else {"iteration": k, "candidate": "pi_new"|"pi_c"}
         "refined_from_per_iteration": [r.get("refined_from") for r in outcome.iterations],
     }
@@ -213,6 +198,21 @@ def _every_try(rounds: list[dict]) -> list[dict]:
     """The records of every try of ``rounds``: a round's record is its first try's, the others
     are under its ``tries`` (--tries)."""
     return [t for r in rounds for t in [r, *r.get("tries", [])]]
+
+
+def _try_figures(figures: dict) -> dict:
+    """A try's pi_new figures (its one spec's) and its pi_c's."""
+    spec = next(iter(figures.get("specs", {}).values()), {})  # none: the try changed nothing
+    return {
+        "known_failures": figures.get("known_failures", "-"),
+        "failing_evaluations": figures.get("failing_evaluations", "-"),
+        "known_replayed": spec.get("known_replayed"),
+        # every candidate of the round on the failures known at its end (no pass)
+        "known_failures_at_round_end": figures.get("known_failures_at_round_end"),
+        "known_failures_at_end": figures.get("known_failures_at_end"),
+        "nominal_reward": spec.get("nominal_reward"),
+        "pi_c": _pi_c_figures(figures.get("pi_c")),
+    }
 
 
 def _pi_c_figures(figures: dict | None) -> dict | None:

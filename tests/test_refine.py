@@ -916,7 +916,7 @@ def test_box_mode_checks_pi_c_itself_when_pi_new_fails_also_on_pi_new_s_finds(py
     round_1 = section["iterations"][0]
     assert not round_1["passed"] and round_1["known_failures"] > 0
     # pi_c is checked with pi_new's search seeds, on pi_new's known failures and on what pi_new's
-    # searches found (pi_new is pi_old: it fails each of them again when judged at the end)
+    # searches found
     pi_c, pi_new = round_1["pi_c"], next(iter(round_1["specs"].values()))
     spec = next(iter(pi_c["specs"].values()))
     assert pi_new["fresh_failures_distinct"] > 0

@@ -791,7 +791,7 @@ def counted(count: int, singular: str, plural: str | None = None) -> str:
 def _verdict(kind: str, candidate: _Candidate, checks: int) -> str:
     """The phase line's verdict on a re-checked candidate: passes or not, its known failures
     failed and its fresh searches' failing rollouts, per spec when there are several."""
-    known = sum(len(f) for f in candidate.failed.values())
+    known = sum(candidate.replayed.values())
     fresh = candidate.fresh_failing
     searches = "its fresh search" if checks == 1 else "its fresh searches"
     found = f"{searches} found {counted(fresh, 'failing rollout') if fresh else 'no failing rollouts'}"
@@ -823,7 +823,7 @@ def _next_round(
     if base is None:
         again = "pi_old" if refined_from is None else _candidate_named(refined_from)
         return f"{following} {again} again: no candidate of this round keeps the reward"
-    total = sum(len(f) for f in base.failed.values())
+    total = sum(base.replayed.values())
     text = (
         f"{following} {_candidate_named(base.reference)}: it fails {sum(base.failing.values())} of "
         f"{counted(total, 'failure')} known at the round's end"
