@@ -74,6 +74,7 @@ def run(
     subpolicy: str = RefineSettings.subpolicy,
     reward_kept: float = RefineSettings.reward_kept,
     tries: int = RefineSettings.tries,
+    checkpoints: int = RefineSettings.subpolicy_checkpoints,
 ) -> dict:
     spec = load_spec(env)
     policy = load_policy(example_policy_path(env))
@@ -94,6 +95,7 @@ def run(
         subpolicy=subpolicy,
         reward_kept=reward_kept,
         tries=tries,
+        subpolicy_checkpoints=checkpoints,
     )
     started = time.monotonic()
     outcome = refine_until_safe(
@@ -129,6 +131,7 @@ def run(
         "subpolicy": subpolicy,
         "reward_kept": reward_kept,
         "tries": tries,
+        "checkpoints": checkpoints,
         "budget": spec.budget,
         "iterations_run": len(outcome.iterations),
         "best_iteration": outcome.best_iteration,
@@ -212,6 +215,8 @@ def _try_figures(figures: dict) -> dict:
         "known_failures_at_end": figures.get("known_failures_at_end"),
         "nominal_reward": spec.get("nominal_reward"),
         "pi_c": _pi_c_figures(figures.get("pi_c")),
+        # --checkpoints: pi_c's judged checkpoints, the kept one marked
+        "subpolicy_checkpoints": figures.get("subpolicy_checkpoints"),
     }
 
 
@@ -280,6 +285,12 @@ def main() -> None:
         default=RefineSettings.tries,
         help="as --refine-tries: refinements per round, each with its own seed",
     )
+    parser.add_argument(
+        "--checkpoints",
+        type=int,
+        default=RefineSettings.subpolicy_checkpoints,
+        help="box mode: judge this many evenly spaced checkpoints of pi_c and keep the least failing",
+    )
     parser.add_argument("--out", default="summary.json", help="file name in benchmarks/results/refinement/")
     args = parser.parse_args()
     if Path(args.out).name != args.out:  # found before the hours of refinement, not when writing
@@ -303,6 +314,7 @@ def main() -> None:
                     args.subpolicy,
                     args.reward_kept,
                     args.tries,
+                    args.checkpoints,
                 )
             )
             print(json.dumps(rows[-1]), flush=True)
@@ -317,7 +329,8 @@ def main() -> None:
         + (f" --seed {args.seed}" if args.seed else "")
         + (f" --subpolicy {args.subpolicy}" if args.subpolicy != RefineSettings.subpolicy else "")
         + (f" --reward-kept {args.reward_kept:g}" if args.reward_kept != RefineSettings.reward_kept else "")
-        + (f" --tries {args.tries}" if args.tries != RefineSettings.tries else ""),
+        + (f" --tries {args.tries}" if args.tries != RefineSettings.tries else "")
+        + (f" --checkpoints {args.checkpoints}" if args.checkpoints != 1 else ""),
         "recheck_seeds": RECHECK_SEEDS,
         "results": rows,
     }

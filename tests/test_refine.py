@@ -313,6 +313,39 @@ def test_refine_policy_corrects_towards_a_given_pi_c_deterministically_and_leave
     assert not same(first.policy, cartpole_policy) and not same(first.policy, towards_other.policy)
 
 
+def test_box_mode_keeps_pi_c_s_least_failing_checkpoint_and_taking_them_changes_no_training(
+    failures, cartpole_policy
+):
+    starts = [Start(upright.safety_spec, c.trajectory, c.saddle_step) for c in failures]
+    envs = [StartsBeforeSaddle(starts, beta=1.0, window=5) for _ in range(SUBPOLICY_ENVS)]
+    init = to_network(cartpole_policy, envs[0].action_space)
+    snapshots = []
+    taken = train_subpolicy(envs, 1024, 0, init=init, rollout=256, critic_warmup=256, snapshots=snapshots)
+    plain = train_subpolicy(envs, 1024, 0, init=init, rollout=256, critic_warmup=256)
+    final = taken.policy.state_dict()
+    assert all(torch.equal(v, plain.policy.state_dict()[k]) for k, v in final.items())
+    # one after each actor update but the last: none during the warm-up, each its own weights
+    assert [steps for steps, _ in snapshots] == [512, 768]
+    assert not any(all(torch.equal(v, state[k]) for k, v in final.items()) for _, state in snapshots)
+
+    groups = [SpecFailures(upright.safety_spec, failures)]
+    box = {"subpolicy": "box", "subpolicy_steps": 1024, "box_draws": 50, "box_corrected": 40, "epochs": 2}
+    judged_run = refine_policy(cartpole_policy, groups, RefineSettings(**box, subpolicy_checkpoints=3))
+    last_run = refine_policy(cartpole_policy, groups, RefineSettings(**box))
+    judged = judged_run.subpolicy_checkpoints
+    assert [f["steps"] for f in judged] == [512, 768, 1024] and last_run.subpolicy_checkpoints == []
+    assert all(f["judged"] == judged[0]["judged"] > len(failures) for f in judged)  # failures and box draws
+    keeping = [f for f in judged if f["keeps_reward"]]
+    (kept,) = [f for f in judged if f["kept"]]
+    assert kept is min(keeping, key=lambda f: (f["failing"], f["steps"]))
+    # pi_c is the kept checkpoint: the last one, as without judging, only if that one is kept
+    same = all(
+        np.array_equal(a[0], b[0])
+        for a, b in zip(judged_run.subpolicy_policy.layers, last_run.subpolicy_policy.layers, strict=True)
+    )
+    assert same == (kept is judged[-1])
+
+
 @safety_spec(
     env="CartPole-v1",
     bounds={

@@ -68,6 +68,9 @@ class Refinement:
     #: Box mode, pi_c trained here from pi_old's weights: pi_c's actor in pi_old's format (its
     #: deterministic actions; pi_old's std), a candidate beside pi_new. None otherwise.
     subpolicy_policy: Policy | None = None
+    #: ``settings.subpolicy_checkpoints`` > 1: each of pi_c's judged checkpoints (``steps``,
+    #: ``failing`` of ``judged``, ``reward`` per spec, ``kept``), the one kept marked.
+    subpolicy_checkpoints: list[dict[str, Any]] = field(default_factory=list)
 
 
 @contextlib.contextmanager
@@ -138,6 +141,64 @@ def _subpolicy_ppo(policy: Policy, settings: RefineSettings) -> dict[str, Any]:
     trained = dict(getattr(policy, "trained_with", None) or {})
     rollout = int(trained.pop("n_steps", SUBPOLICY_ROLLOUT // SUBPOLICY_ENVS)) * SUBPOLICY_ENVS
     return {"rollout": rollout, "critic_warmup": rollout, **trained}
+
+
+def _keep_best_checkpoint(
+    model: Any,
+    snapshots: Sequence[tuple[int, dict[str, Any]]],
+    policy: MlpPolicy,
+    groups: Sequence[SpecFailures],
+    checked: Sequence[Start],
+    settings: RefineSettings,
+) -> list[dict[str, Any]]:
+    """Leave ``model`` (pi_c, trained from ``policy``'s weights) at the best of
+    ``settings.subpolicy_checkpoints`` evenly spaced of its ``snapshots`` and its final weights
+    (the last always among them): the one whose actor fails fewest of the groups' failures and of
+    the box draws ``checked``, each replayed once, among those whose nominal reward on every spec
+    keeps ``settings.reward_kept`` of ``policy``'s (the earliest on a tie; the final one if none
+    keeps it). Returns each judged checkpoint's figures, in training order."""
+    final = (int(model.num_timesteps), {k: v.detach().clone() for k, v in model.policy.state_dict().items()})
+    every = [*snapshots, final]
+    picks = np.unique(np.linspace(0, len(every) - 1, settings.subpolicy_checkpoints).round().astype(int))
+    judged: list[tuple[SafetySpec, Mapping[str, Any] | None, list[Known], float]] = []
+    for group in groups:
+        known: list[Known] = []
+        _merge_known(known, _known_of(group.failures))
+        _merge_known(
+            known, [(s.trajectory.params, int(s.trajectory.seed)) for s in checked if s.spec is group.spec]
+        )
+        old = nominal_states_and_reward(group.spec, policy, settings.reward_rollouts, 0)[1]
+        judged.append((group.spec, group.fixtures, known, old - (1.0 - settings.reward_kept) * abs(old)))
+    figures = []
+    for index in picks:
+        steps, state = every[index]
+        model.policy.load_state_dict(state)
+        actor = dataclasses.replace(policy, layers=subpolicy_as_policy(model).layers)
+        failing = sum(
+            sum(replay_known(spec, actor, known, fixtures, settings.rollout_timeout))
+            for spec, fixtures, known, _ in judged
+        )
+        rewards = [
+            nominal_states_and_reward(spec, actor, settings.reward_rollouts, 0)[1] for spec, *_ in judged
+        ]
+        keeps = settings.reward_kept <= 0 or all(r >= j[3] for r, j in zip(rewards, judged, strict=True))
+        figures.append(
+            {
+                "steps": steps,
+                "failing": failing,
+                "judged": sum(len(j[2]) for j in judged),
+                "rewards": rewards,
+                "keeps_reward": keeps,
+                "index": int(index),
+            }
+        )
+    keeping = [f for f in figures if f["keeps_reward"]]
+    best = min(keeping, key=lambda f: (f["failing"], f["steps"])) if keeping else figures[-1]
+    model.policy.load_state_dict(every[best["index"]][1])
+    for f in figures:
+        f["kept"] = f is best
+        del f["index"]
+    return figures
 
 
 def _corrected_data(
@@ -232,7 +293,7 @@ def refine_policy(
     if not starts:  # every failure violates the spec in its initial state: nothing to learn
         return Refinement(policy, 0, 0, 0, 0, time.perf_counter() - started)
     checked: list[Start] = []  # box starts of the corrected rollouts, whose kept ones are checked too
-    train_starts, pi_c = starts, None
+    train_starts, pi_c, checkpoints = starts, None, []
     if settings.subpolicy == "box":
         train_starts, checked = _box_starts(groups, starts, settings, train_pi_c=subpolicy is None)
     env = StartsBeforeSaddle(starts + checked, settings.beta, settings.window)
@@ -243,7 +304,13 @@ def refine_policy(
             StartsBeforeSaddle(train_starts, settings.beta, settings.window) for _ in range(SUBPOLICY_ENVS)
         ]
         ppo = _subpolicy_ppo(policy, settings)
-        model = train_subpolicy(envs, settings.subpolicy_steps, settings.seed, init=init, **ppo)
+        judge = settings.subpolicy == "box" and init is not None and settings.subpolicy_checkpoints > 1
+        snapshots: list[tuple[int, dict[str, Any]]] | None = [] if judge else None
+        model = train_subpolicy(
+            envs, settings.subpolicy_steps, settings.seed, init=init, snapshots=snapshots, **ppo
+        )
+        if snapshots is not None:
+            checkpoints = _keep_best_checkpoint(model, snapshots, policy, groups, checked, settings)
         steps = settings.subpolicy_steps
         if settings.subpolicy == "box" and init is not None:  # pi_c has pi_old's layers: a candidate
             pi_c = dataclasses.replace(policy, layers=subpolicy_as_policy(model).layers)
@@ -304,6 +371,7 @@ def refine_policy(
         wall_s - subpolicy_s,
         ppo,
         pi_c,
+        checkpoints,
     )
 
 
@@ -636,7 +704,7 @@ def refine_until_safe(
         say(f"{where}: {_verdict(kind, candidate, settings.checks)}")
         record.update(
             passed=candidate.passed,
-            known_failures=sum(candidate.failing.values()),
+            known_failures=candidate.known_failing,
             failing_evaluations=candidate.fresh_failing,
             specs=candidate.after,
             recheck_s=time.perf_counter() - checking,
@@ -686,6 +754,8 @@ def refine_until_safe(
                     "correction_s": refined.correction_s,
                     "wall_s": refined.wall_s,
                 }
+                if refined.subpolicy_checkpoints:
+                    figures["subpolicy_checkpoints"] = refined.subpolicy_checkpoints
                 if attempt:
                     figures["try"] = attempt + 1
                 if not refined.corrected_trajectories:  # pi_new is pi_old: nothing to re-check
@@ -729,16 +799,17 @@ def refine_until_safe(
         try:  # every candidate of the round on the same evidence: the failures known at its end
             for candidate in round_:
                 _replay_unseen(candidate, runs, known, settings)
-                candidate.record["known_failures_at_round_end"] = sum(candidate.failing.values())
+                candidate.record["known_failures_at_round_end"] = candidate.known_failing
         except KeyboardInterrupt:  # the round's tries are done and kept: say where the stop came
             records[-1]["interrupted_scoring"] = True
             raise
         kept = [c for c in round_ if not c.reward_lost]  # none: refine the same policy again
-        base = min(kept, key=lambda c: (sum(c.failing.values()), -c.reward)) if kept else None
+        base = min(kept, key=lambda c: (c.known_failing, -c.reward)) if kept else None
         if base is not None:
             current, refined_from = base.policy, base.reference
         if iteration < iterations:
-            say(f"round {iteration} of {iterations}: {_next_round(iteration, round_, base, refined_from)}")
+            following = _next_round(iteration, round_, len(kept), base, refined_from)
+            say(f"round {iteration} of {iterations}: {following}")
     if not candidates:
         rounds = counted(iterations, "round")  # no round had a candidate, so none ended the loop
         why = reasons[0] if len(set(reasons)) == 1 else "; ".join(dict.fromkeys(reasons))
@@ -798,7 +869,7 @@ def _verdict(kind: str, candidate: _Candidate, checks: int) -> str:
     if candidate.passed:
         replayed = "the 1 known failure" if known == 1 else f"all {known} known failures"
         return f"{kind} passes: it passes {replayed}, and {found}"
-    failing = sum(candidate.failing.values())
+    failing = candidate.known_failing
     text = f"{kind} does not pass: it fails {failing} of {counted(known, 'known failure')}, and {found}"
     if len(candidate.after) > 1:
         each = "; ".join(
@@ -813,24 +884,25 @@ def _verdict(kind: str, candidate: _Candidate, checks: int) -> str:
 def _next_round(
     iteration: int,
     candidates: Sequence[_Candidate],
+    keeping: int,
     base: _Candidate | None,
     refined_from: Mapping[str, Any] | None,
 ) -> str:
     """The phase line on what round ``iteration`` + 1 refines: ``base``, the least failing of the
-    round's ``candidates`` on the failures known at the round's end (each replayed on all of
-    them), or, with no ``base`` (none kept the reward), the round's own input again."""
+    ``keeping`` of the round's ``candidates`` that keep the reward, on the failures known at the
+    round's end (each replayed on all of them), or, with no ``base`` (none kept the reward), the
+    round's own input again."""
     following = f"round {iteration + 1} refines"
     if base is None:
         again = "pi_old" if refined_from is None else _candidate_named(refined_from)
         return f"{following} {again} again: no candidate of this round keeps the reward"
     total = sum(base.replayed.values())
     text = (
-        f"{following} {_candidate_named(base.reference)}: it fails {sum(base.failing.values())} of "
+        f"{following} {_candidate_named(base.reference)}: it fails {base.known_failing} of "
         f"{counted(total, 'failure')} known at the round's end"
     )
     if len(candidates) == 1:
         return text
-    keeping = sum(not c.reward_lost for c in candidates)
     if keeping == len(candidates):
         return f"{text}, the fewest of the round's {len(candidates)} candidates"
     if keeping == 1:
@@ -923,8 +995,9 @@ class _Candidate:
         return {nodeid: len(f) for nodeid, f in self.failed.items()}
 
     @property
-    def failing(self) -> dict[str, int]:
-        return {nodeid: sum(f) for nodeid, f in self.failed.items()}
+    def known_failing(self) -> int:
+        """The known failures it fails, over every spec (of those replayed on it so far)."""
+        return sum(sum(f) for f in self.failed.values())
 
     @property
     def passed(self) -> bool:
@@ -965,12 +1038,12 @@ def _best_on_all_known(
     """
     for candidate in candidates:
         _replay_unseen(candidate, runs, known, settings)
-        candidate.record["known_failures_at_end"] = sum(candidate.failing.values())
+        candidate.record["known_failures_at_end"] = candidate.known_failing
     return min(
         candidates,
         key=lambda c: (
             bool(c.reward_lost),
-            sum(c.failing.values()),
+            c.known_failing,
             -c.reward,
             c.iteration,
             c.attempt,

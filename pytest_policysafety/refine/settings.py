@@ -36,6 +36,11 @@ class RefineSettings:
         the rollout is its ``n_steps`` per environment) and its first rollout trains only the
         critic; pi_c's corrected rollouts also start from ``box_corrected`` other draws, and the
         correction's stop rule also counts those of them pi_c passes that pi_theta fails.
+    subpolicy_checkpoints: box mode with ``init`` "old": 1 takes pi_c at its training's end; N
+        > 1 judges N evenly spaced of its updates (the last among them) on the failures it trains
+        on and the ``box_corrected`` draws, replayed, with the nominal reward line of
+        ``reward_kept`` against the round's input, and keeps the one failing fewest (the earliest
+        on a tie) as pi_c.
     clip, learning_rate, epochs, retention: the correction (see ``correction``); ``epochs`` is
         at most how many passes it makes; ``learning_rate`` None takes
         :data:`CORRECTION_LEARNING_RATES` of ``subpolicy`` (:attr:`correction_learning_rate`).
@@ -75,6 +80,7 @@ class RefineSettings:
     subpolicy: str = "windows"
     box_draws: int = 2_000
     box_corrected: int = 100
+    subpolicy_checkpoints: int = 1
     clip: float = 0.2
     learning_rate: float | None = None
     epochs: int = 30

@@ -239,6 +239,7 @@ def train_subpolicy(
     init: Any = None,
     rollout: int = SUBPOLICY_ROLLOUT,
     critic_warmup: int = 0,
+    snapshots: list[tuple[int, dict[str, Any]]] | None = None,
     **ppo: Any,
 ) -> Any:
     """Train pi_c with Stable-Baselines3 PPO on ``envs`` (copies of one
@@ -250,11 +251,14 @@ def train_subpolicy(
     defaults but ``batch_size=64, n_epochs=10`` otherwise). ``critic_warmup``: steps
     (counted in ``steps``) during which only pi_c's value function learns, the actor held at
     pi_old's weights, so the first actor updates follow advantages of a fitted critic rather
-    than of a fresh one. Returns the SB3 model.
+    than of a fresh one. ``snapshots``: if given, gets ``(steps, state_dict)`` of the SB3 policy
+    after each update of the actor but the last (the model returned is the last), a copy that
+    training does not touch; taking them changes nothing in the training. Returns the SB3 model.
     Deterministic for a given ``seed`` and number of environments.
     """
     import torch
     from stable_baselines3 import PPO
+    from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.vec_env import DummyVecEnv
 
     torch.set_num_threads(1)
@@ -283,8 +287,18 @@ def train_subpolicy(
         model.learn(total_timesteps=warmup)
         for p in actor:
             p.requires_grad_(True)
+
+    class Snapshots(BaseCallback):
+        def _on_rollout_start(self) -> None:  # the actor's update of the rollout before is done
+            if snapshots is not None and self.model.num_timesteps > warmup:
+                state = {k: v.detach().clone() for k, v in self.model.policy.state_dict().items()}
+                snapshots.append((int(self.model.num_timesteps), state))
+
+        def _on_step(self) -> bool:
+            return True
+
     if steps > warmup:
-        model.learn(total_timesteps=steps - warmup, reset_num_timesteps=not warmup)
+        model.learn(total_timesteps=steps - warmup, reset_num_timesteps=not warmup, callback=Snapshots())
     return model
 
 
