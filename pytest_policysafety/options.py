@@ -13,7 +13,13 @@ from typing import Any
 
 import pytest
 
-from .refine.settings import CORRECTION_LEARNING_RATES, MAX_TRIES, RECHECK_SEED_STRIDE, RefineSettings
+from .refine.settings import (
+    CORRECTION_LEARNING_RATES,
+    MAX_CHECKPOINTS,
+    MAX_TRIES,
+    RECHECK_SEED_STRIDE,
+    RefineSettings,
+)
 from .search import DEFAULT_BATCH, MAX_BATCH, SEARCH_NAMES
 
 #: The refinement's defaults, which the ``--refine-*`` options take.
@@ -164,6 +170,11 @@ OPTIONS: tuple[Option, ...] = (
            "refinements per round, each with its own seed, every one checked on every failure known so "
            "far (the earlier tries' finds too); the next round refines the best (costs N times a round)",
            default=_REFINE.tries, minimum=1, maximum=MAX_TRIES, metavar="N"),
+    Option("--refine-checkpoints", "refine_checkpoints", "refine.checkpoints", "int",
+           "with --refine-subpolicy box: judge N evenly spaced checkpoints of pi_c's training on the "
+           "failures and box draws it learns from, replayed, and keep the least failing that keeps "
+           "the reward (1: its last)", default=_REFINE.subpolicy_checkpoints, minimum=1,
+           maximum=MAX_CHECKPOINTS, metavar="N"),
 )  # fmt: skip
 
 _BY_FIELD = {o.field: o for o in OPTIONS}
@@ -211,6 +222,7 @@ class RefineOptions:
     reward_kept: float = _REFINE.reward_kept
     seed: int = _REFINE.seed
     tries: int = _REFINE.tries
+    checkpoints: int = _REFINE.subpolicy_checkpoints
 
 
 @dataclass(frozen=True)
@@ -445,6 +457,11 @@ def read_options(config: pytest.Config) -> Options:
     values = {option.field: _value(config, option) for option in OPTIONS}
     refine = {f.split(".", 1)[1]: v for f, v in values.items() if f.startswith("refine.")}
     plain = {f: v for f, v in values.items() if not f.startswith("refine.")}
+    if plain["refine"] and refine["checkpoints"] > 1 and refine["subpolicy"] != "box":
+        raise pytest.UsageError(
+            f"--refine-checkpoints {refine['checkpoints']} judges pi_c's checkpoints in box mode only: "
+            "give --refine-subpolicy box, or leave it at 1"
+        )
     if plain["refine"] and plain["policy"] is not None:
         refine["out"] = refined_output(plain["policy"], refine["out"])
     plain["refine"] = RefineOptions(**refine) if plain["refine"] else None

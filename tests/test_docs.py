@@ -1,6 +1,7 @@
 """The docs name real options, link to real files, and the CI recipe is a well-formed workflow."""
 
 import re
+from collections import Counter
 from pathlib import Path
 
 import pytest
@@ -29,6 +30,25 @@ def test_the_docs_mention_only_real_options_and_link_to_real_files(page):
     assert set(MENTION.findall(text)) <= set(OPTIONS)
     for target in re.findall(r"\]\(([^)#]+\.md)\)", text):
         assert (page.parent / target).is_file(), target
+
+
+def _anchors(page: Path) -> set[str]:
+    """The anchors GitHub gives ``page``'s headings: lower case, punctuation dropped but ``-``
+    and ``_``, spaces as ``-``, a repeated one suffixed ``-1``, ``-2``, ...; code blocks skipped."""
+    text = re.sub(r"```.*?```", "", page.read_text(), flags=re.S)
+    anchors, seen = set(), Counter()
+    for heading in re.findall(r"^#+\s+(.*)$", text, flags=re.M):
+        slug = re.sub(r"[^\w\- ]", "", heading.strip().lower()).replace(" ", "-")
+        anchors.add(f"{slug}-{seen[slug]}" if seen[slug] else slug)
+        seen[slug] += 1
+    return anchors
+
+
+@pytest.mark.parametrize("page", DOCS, ids=lambda p: p.name)
+def test_every_link_to_a_section_names_a_heading_of_its_page(page):
+    for target, anchor in re.findall(r"\]\(([^)#\s]*)#([^)\s]+)\)", page.read_text()):
+        linked = page.parent / target if target else page
+        assert anchor in _anchors(linked), f"{target or page.name}#{anchor}"
 
 
 def test_the_ci_recipe_is_a_workflow_that_gates_uploads_and_refines():

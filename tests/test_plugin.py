@@ -246,6 +246,18 @@ def test_an_ini_value_is_checked_by_the_same_rule_and_named_by_its_flag(specs):
     result.stderr.fnmatch_lines(["ERROR: --refine-checks must be at most 1000, got 1001"])
 
 
+def test_refine_checkpoints_outside_box_mode_is_a_usage_error_naming_both_options(
+    specs, cartpole_policy_path
+):
+    result = specs.runpytest(f"--policy={cartpole_policy_path}", "--refine", "--refine-checkpoints=4")
+    assert result.ret == pytest.ExitCode.USAGE_ERROR
+    result.stderr.fnmatch_lines(
+        [
+            "ERROR: --refine-checkpoints 4 judges pi_c's checkpoints in box mode only: give --refine-subpolicy box*"
+        ]
+    )
+
+
 @pytest.mark.parametrize(
     ("out", "problem"),
     [

@@ -968,6 +968,35 @@ def test_box_mode_checks_pi_c_itself_when_pi_new_fails_also_on_pi_new_s_finds(py
     )
 
 
+def test_refine_checkpoints_judges_pi_c_s_checkpoints_and_reports_each(pytester, heavy_pole_project):
+    result = pytester.runpytest(
+        f"--policy={heavy_pole_project}",
+        "--refine",
+        "--refine-subpolicy=box",
+        "--refine-steps=2048",
+        "--refine-checkpoints=3",
+        "--refine-iterations=1",
+        "--refine-checks=1",
+        "--safety-store=none",
+        "--safety-report=r.json",
+    )
+    assert result.ret in (pytest.ExitCode.OK, pytest.ExitCode.TESTS_FAILED)
+    section = json.loads((pytester.path / "r.json").read_text())["refinement"]
+    assert section["settings"]["subpolicy_checkpoints"] == 3
+    judged = section["iterations"][0]["subpolicy_checkpoints"]
+    steps = [c["steps"] for c in judged]
+    assert len(judged) == 3 and steps == sorted(steps) and steps[-1] >= 2048
+    assert sum(c["kept"] for c in judged) == 1 and all(c["judged"] > 0 for c in judged)
+    (kept,) = [c for c in judged if c["kept"]]
+    result.stdout.fnmatch_lines(
+        [
+            f"policysafety refinement: round 1 of 1: pi_c kept at {kept['steps']:,} of {steps[-1]:,} steps: "
+            f"it fails {kept['failing']} of the {kept['judged']} failures and box draws it learns from, the "
+            "fewest of the * checkpoints judged* (* s)"
+        ]
+    )
+
+
 PUSH_SPEC = """
 import numpy as np
 from pytest_policysafety import piecewise_constant, safety_spec

@@ -69,7 +69,8 @@ class Refinement:
     #: deterministic actions; pi_old's std), a candidate beside pi_new. None otherwise.
     subpolicy_policy: Policy | None = None
     #: ``settings.subpolicy_checkpoints`` > 1: each of pi_c's judged checkpoints (``steps``,
-    #: ``failing`` of ``judged``, ``reward`` per spec, ``kept``), the one kept marked.
+    #: ``failing`` of ``judged``, ``rewards`` per spec, ``keeps_reward``, ``judge_s``), the one
+    #: kept marked ``kept``.
     subpolicy_checkpoints: list[dict[str, Any]] = field(default_factory=list)
 
 
@@ -160,7 +161,7 @@ def _keep_best_checkpoint(
     final = (int(model.num_timesteps), {k: v.detach().clone() for k, v in model.policy.state_dict().items()})
     every = [*snapshots, final]
     picks = np.unique(np.linspace(0, len(every) - 1, settings.subpolicy_checkpoints).round().astype(int))
-    judged: list[tuple[SafetySpec, Mapping[str, Any] | None, list[Known], float]] = []
+    judged: list[tuple[SpecFailures, list[Known], float]] = []  # each spec's replays and reward line
     for group in groups:
         known: list[Known] = []
         _merge_known(known, _known_of(group.failures))
@@ -168,36 +169,39 @@ def _keep_best_checkpoint(
             known, [(s.trajectory.params, int(s.trajectory.seed)) for s in checked if s.spec is group.spec]
         )
         old = nominal_states_and_reward(group.spec, policy, settings.reward_rollouts, 0)[1]
-        judged.append((group.spec, group.fixtures, known, old - (1.0 - settings.reward_kept) * abs(old)))
+        judged.append((group, known, old - (1.0 - settings.reward_kept) * abs(old)))
+    replays = sum(len(known) for _, known, _ in judged)
     figures = []
     for index in picks:
+        judging = time.perf_counter()
         steps, state = every[index]
         model.policy.load_state_dict(state)
         actor = dataclasses.replace(policy, layers=subpolicy_as_policy(model).layers)
         failing = sum(
-            sum(replay_known(spec, actor, known, fixtures, settings.rollout_timeout))
-            for spec, fixtures, known, _ in judged
+            sum(replay_known(g.spec, actor, known, g.fixtures, settings.rollout_timeout))
+            for g, known, _ in judged
         )
         rewards = [
-            nominal_states_and_reward(spec, actor, settings.reward_rollouts, 0)[1] for spec, *_ in judged
+            nominal_states_and_reward(g.spec, actor, settings.reward_rollouts, 0)[1] for g, _, _ in judged
         ]
-        keeps = settings.reward_kept <= 0 or all(r >= j[3] for r, j in zip(rewards, judged, strict=True))
+        keeps = settings.reward_kept <= 0 or all(
+            r >= line for r, (_, _, line) in zip(rewards, judged, strict=True)
+        )
         figures.append(
             {
                 "steps": steps,
                 "failing": failing,
-                "judged": sum(len(j[2]) for j in judged),
+                "judged": replays,
                 "rewards": rewards,
                 "keeps_reward": keeps,
-                "index": int(index),
+                "judge_s": time.perf_counter() - judging,
             }
         )
     keeping = [f for f in figures if f["keeps_reward"]]
     best = min(keeping, key=lambda f: (f["failing"], f["steps"])) if keeping else figures[-1]
-    model.policy.load_state_dict(every[best["index"]][1])
+    model.policy.load_state_dict(every[int(picks[figures.index(best)])][1])
     for f in figures:
         f["kept"] = f is best
-        del f["index"]
     return figures
 
 
@@ -284,7 +288,9 @@ def refine_policy(
     action spaces) to correct towards instead; ``settings.subpolicy_steps`` is then not used.
     Returns pi_new in the same format as ``policy``; ``policy`` itself is not modified. In box
     mode with pi_c trained here from pi_old's weights, also pi_c's actor in that format
-    (``subpolicy_policy``). ``settings`` default: ``RefineSettings()``.
+    (``subpolicy_policy``), at the checkpoint :func:`_keep_best_checkpoint` keeps when
+    ``settings.subpolicy_checkpoints`` > 1 (``subpolicy_checkpoints``: the figures of each
+    judged). ``settings`` default: ``RefineSettings()``.
     """
     settings = settings or RefineSettings()
     started = time.perf_counter()
@@ -756,6 +762,7 @@ def refine_until_safe(
                 }
                 if refined.subpolicy_checkpoints:
                     figures["subpolicy_checkpoints"] = refined.subpolicy_checkpoints
+                    say(f"{where}: {_checkpoint_kept(refined.subpolicy_checkpoints)}")
                 if attempt:
                     figures["try"] = attempt + 1
                 if not refined.corrected_trajectories:  # pi_new is pi_old: nothing to re-check
@@ -909,6 +916,21 @@ def _next_round(
         return f"{text}, the only one of the round's {len(candidates)} candidates that keeps the reward"
     of_them = f"the {keeping} of the round's {len(candidates)} candidates that keep the reward"
     return f"{text}, the fewest of {of_them}"
+
+
+def _checkpoint_kept(judged: Sequence[Mapping[str, Any]]) -> str:
+    """The phase line on which of pi_c's ``judged`` checkpoints was kept, and why."""
+    (kept,) = [c for c in judged if c["kept"]]
+    text = (
+        f"pi_c kept at {kept['steps']:,} of {judged[-1]['steps']:,} steps: it fails {kept['failing']} of "
+        f"the {counted(kept['judged'], 'failure and box draw', 'failures and box draws')} it learns from"
+    )
+    keeping, of = sum(c["keeps_reward"] for c in judged), len(judged)
+    if not keeping:
+        return f"{text}; none of the {of} checkpoints judged keeps the reward, so the last is kept"
+    if keeping == of:
+        return f"{text}, the fewest of the {of} checkpoints judged"
+    return f"{text}, the fewest of the {keeping} of the {of} checkpoints judged that keep the reward"
 
 
 def try_named(attempt: int | None, tries: int) -> str:

@@ -80,6 +80,7 @@ def refine_session(session: pytest.Session, options: Options) -> dict[str, Any] 
         reward_kept=asked.reward_kept,
         seed=asked.seed,
         tries=asked.tries,
+        subpolicy_checkpoints=asked.checkpoints,
         workers=options.workers,
         rollout_timeout=options.rollout_timeout,
     )

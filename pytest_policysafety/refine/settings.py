@@ -20,6 +20,10 @@ TRY_SEED_STRIDE = 1_000_000
 #: Most refinements per round (``tries``).
 MAX_TRIES = 100
 
+#: Most of pi_c's checkpoints judged (``subpolicy_checkpoints``): each costs a replay of the
+#: failures and box draws and the nominal episodes.
+MAX_CHECKPOINTS = 100
+
 
 @dataclass(frozen=True)
 class RefineSettings:
