@@ -169,7 +169,7 @@ def _keep_best_checkpoint(
             known, [(s.trajectory.params, int(s.trajectory.seed)) for s in checked if s.spec is group.spec]
         )
         old = nominal_states_and_reward(group.spec, policy, settings.reward_rollouts, 0)[1]
-        judged.append((group, known, old - (1.0 - settings.reward_kept) * abs(old)))
+        judged.append((group, known, reward_line(old, settings.reward_kept)))
     replays = sum(len(known) for _, known, _ in judged)
     figures = []
     for index in picks:
@@ -962,6 +962,12 @@ def _round_record(done: list[dict[str, Any]], tries: int) -> dict[str, Any]:
     return record
 
 
+def reward_line(old: float, reward_kept: float) -> float:
+    """The nominal reward a candidate must reach to keep ``reward_kept`` of ``old``:
+    ``old - (1 - reward_kept) * |old|``, so negative rewards too."""
+    return old - (1.0 - reward_kept) * abs(old)
+
+
 def reward_shortfall(
     rewards: Mapping[str, float],
     before: Mapping[str, Mapping[str, Any]],
@@ -976,7 +982,7 @@ def reward_shortfall(
         return ""
     for nodeid, new in rewards.items():
         old = before[nodeid]["nominal_reward"]
-        line = old - (1.0 - reward_kept) * abs(old)
+        line = reward_line(old, reward_kept)
         if new < line:
             share = (
                 f"{percent(reward_kept)} of pi_old's {old:.4g}"

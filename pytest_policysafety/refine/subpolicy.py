@@ -290,7 +290,7 @@ def train_subpolicy(
 
     class Snapshots(BaseCallback):
         def _on_rollout_start(self) -> None:  # the actor's update of the rollout before is done
-            if snapshots is not None and self.model.num_timesteps > warmup:
+            if self.model.num_timesteps > warmup:
                 state = {k: v.detach().clone() for k, v in self.model.policy.state_dict().items()}
                 snapshots.append((int(self.model.num_timesteps), state))
 
@@ -298,7 +298,11 @@ def train_subpolicy(
             return True
 
     if steps > warmup:
-        model.learn(total_timesteps=steps - warmup, reset_num_timesteps=not warmup, callback=Snapshots())
+        model.learn(
+            total_timesteps=steps - warmup,
+            reset_num_timesteps=not warmup,
+            callback=None if snapshots is None else Snapshots(),
+        )
     return model
 
 
