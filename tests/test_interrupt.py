@@ -545,3 +545,26 @@ def test_sigterm_as_a_finished_round_is_scored_keeps_the_round_and_says_where(
     assert round_1["interrupted_scoring"] is True and "interrupted" not in round_1
     assert round_1["passed"] is False and round_1["known_failures"] > 0
     assert sorted(p.name for p in pytester.path.glob("*.zip")) == ["cartpole.zip"]
+
+
+def test_sigterm_as_pi_c_s_checkpoints_are_judged_stops_the_round_and_writes_no_policy(
+    pytester, cartpole_policy_path, tmp_path
+):
+    # the real refinement, with the signal sent at the first replay that judges one of pi_c's
+    # checkpoints (--refine-checkpoints), after its training and before the correction
+    report = tmp_path / "report.json"
+    status, out = _refinement_signalled(
+        pytester, cartpole_policy_path, report, "replay_known",
+        "any(f.name == '_keep_best_checkpoint' for f in __import__('traceback').extract_stack())",
+        "--refine-subpolicy=box", "--refine-steps=2048", "--refine-checkpoints=3",
+        "--refine-iterations=1", "--refine-checks=1",
+    )  # fmt: skip
+    assert status == 2, out
+    assert "refinement interrupted by SIGTERM in round 1 of 1, so no policy was written\n" in out
+    assert "Traceback" not in out and "interrupts.py" not in out
+    assert "pi_c kept at" not in out  # the judging did not finish
+    section = json.loads(report.read_text())["refinement"]
+    assert section["interrupted"] is True and section["output"] is None and section["iterations"] == []
+    record = _record(report, "test_heavy_pole")
+    assert record["outcome"] == "failed" and record["counterexamples"]  # the search's findings are kept
+    assert sorted(p.name for p in pytester.path.glob("*.zip")) == ["cartpole.zip"]

@@ -997,6 +997,44 @@ def test_refine_checkpoints_judges_pi_c_s_checkpoints_and_reports_each(pytester,
     )
 
 
+@pytest.mark.filterwarnings("ignore:`torch.jit:DeprecationWarning")
+def test_refine_checkpoints_on_a_torchscript_policy_says_they_are_not_used(
+    pytester, heavy_pole_project, cartpole_policy
+):
+    # pi_c starts from pi_old's weights only for an MlpPolicy: from TorchScript it trains from
+    # scratch, is no candidate, and has no checkpoints to judge; the user hears so
+    module = to_network(cartpole_policy, gym.make("CartPole-v1").action_space).body
+    path = pytester.path / "policy.pt"
+    torch.jit.trace(module, torch.zeros(1, 4)).save(str(path))
+    result = pytester.runpytest(
+        f"--policy={path}",
+        "--policy-trust",
+        "--refine",
+        "--refine-subpolicy=box",
+        "--refine-steps=2048",
+        "--refine-checkpoints=3",
+        "--refine-iterations=1",
+        "--refine-checks=1",
+        "--safety-store=none",
+        "--safety-report=r.json",
+        "-W",
+        "ignore:`torch.jit:DeprecationWarning",  # the refined policy is saved as TorchScript
+    )
+    assert result.ret in (pytest.ExitCode.OK, pytest.ExitCode.TESTS_FAILED)
+    unused = (
+        "--refine-checkpoints 3 is not used: pi_c has checkpoints to judge only when it starts from "
+        f"pi_old's weights, as from an SB3 PPO or A2C archive; {path} is torchscript, so pi_c trains "
+        "from scratch"
+    )
+    result.stdout.fnmatch_lines(
+        [f"policysafety refinement: {unused} (* s)", "*policysafety refinement*", unused]
+    )
+    section = json.loads((pytester.path / "r.json").read_text())["refinement"]
+    assert section["checkpoints_unused"] == unused
+    (round_1,) = section["iterations"]
+    assert "subpolicy_checkpoints" not in round_1 and "pi_c" not in round_1
+
+
 PUSH_SPEC = """
 import numpy as np
 from pytest_policysafety import piecewise_constant, safety_spec

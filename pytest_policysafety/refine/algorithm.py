@@ -165,9 +165,7 @@ def _keep_best_checkpoint(
     for group in groups:
         known: list[Known] = []
         _merge_known(known, _known_of(group.failures))
-        _merge_known(
-            known, [(s.trajectory.params, int(s.trajectory.seed)) for s in checked if s.spec is group.spec]
-        )
+        _merge_known(known, [s.episode for s in checked if s.spec is group.spec])
         old = nominal_states_and_reward(group.spec, policy, settings.reward_rollouts, 0)[1]
         judged.append((group, known, reward_line(old, settings.reward_kept)))
     replays = sum(len(known) for _, known, _ in judged)
@@ -332,7 +330,7 @@ def refine_policy(
     for start in starts + [s for s in kept_starts if id(s) in box]:
         # the failures with a state before their saddle step, and the box draws pi_c passes
         entry = correctable.setdefault(id(start.spec), (start.spec, start.fixtures, []))
-        entry[2].append((start.trajectory.params, int(start.trajectory.seed)))
+        entry[2].append(start.episode)
 
     def still_failing(candidate: PolicyNetwork) -> int:
         """How many of the failures pi_theta is corrected on (and of the box draws pi_c passes)
@@ -869,7 +867,7 @@ def counted(count: int, singular: str, plural: str | None = None) -> str:
 def _verdict(kind: str, candidate: _Candidate, checks: int) -> str:
     """The phase line's verdict on a re-checked candidate: passes or not, its known failures
     failed and its fresh searches' failing rollouts, per spec when there are several."""
-    known = sum(candidate.replayed.values())
+    known = candidate.known_replayed
     fresh = candidate.fresh_failing
     searches = "its fresh search" if checks == 1 else "its fresh searches"
     found = f"{searches} found {counted(fresh, 'failing rollout') if fresh else 'no failing rollouts'}"
@@ -903,7 +901,7 @@ def _next_round(
     if base is None:
         again = "pi_old" if refined_from is None else _candidate_named(refined_from)
         return f"{following} {again} again: no candidate of this round keeps the reward"
-    total = sum(base.replayed.values())
+    total = base.known_replayed
     text = (
         f"{following} {_candidate_named(base.reference)}: it fails {base.known_failing} of "
         f"{counted(total, 'failure')} known at the round's end"
@@ -1019,8 +1017,9 @@ class _Candidate:
         return {**named, "try": self.attempt + 1} if self.attempt else named
 
     @property
-    def replayed(self) -> dict[str, int]:
-        return {nodeid: len(f) for nodeid, f in self.failed.items()}
+    def known_replayed(self) -> int:
+        """The known failures replayed on it so far, over every spec."""
+        return sum(len(f) for f in self.failed.values())
 
     @property
     def known_failing(self) -> int:

@@ -11,7 +11,7 @@ from ..errors import SpecError
 from ..falsify import SearchInterrupted
 from ..known import misfit
 from ..options import Options
-from ..policies import TrustedSB3Policy, load_policy
+from ..policies import MlpPolicy, TrustedSB3Policy, load_policy
 from ..progress import phase_lines
 from ..report import format_table, percent
 from ..spec import SafetySpec
@@ -115,8 +115,16 @@ def refine_session(session: pytest.Session, options: Options) -> dict[str, Any] 
             f"{options.policy} is read as {policy.format}"
         )
         return section
+    say = phase_lines(session.config, "policysafety refinement")
+    if settings.subpolicy_checkpoints > 1 and not isinstance(policy, MlpPolicy):
+        section["checkpoints_unused"] = (
+            f"--refine-checkpoints {settings.subpolicy_checkpoints} is not used: pi_c has checkpoints to "
+            f"judge only when it starts from pi_old's weights, as from an SB3 PPO or A2C archive; "
+            f"{options.policy} is {policy.format}, so pi_c trains from scratch"
+        )
+        if say is not None:
+            say(section["checkpoints_unused"])
     try:
-        say = phase_lines(session.config, "policysafety refinement")
         outcome = refine_until_safe(policy, runs, settings, asked.iterations, section["iterations"], say)
     except KeyboardInterrupt as stop:  # Ctrl-C, or SIGTERM (interrupts.sigterm_as_interrupt)
         section.update(
@@ -227,8 +235,10 @@ def summary_lines(section: dict[str, Any]) -> list[str]:
     """The before/after table per spec (known failures replayed; when no round passed, how many
     of them pi_old fails, how many of the best's it passes, "new", and how many of pi_old's own
     the best still fails; fresh searches, failure modes, nominal reward, D_v), and where pi_new
-    went."""
+    went; an option the run could not use."""
     lines = [section.get("message", "")]
+    if section.get("checkpoints_unused"):
+        lines.append(section["checkpoints_unused"])
     if section.get("specs"):
         rows = [("spec", "known failures", "fresh searches", "modes", "reward", "D_v")]
         for s in section["specs"]:

@@ -44,6 +44,11 @@ class Start:
         """Steps whose states precede the saddle point, at most ``window`` of them."""
         return range(max(0, self.saddle_step - window), max(self.saddle_step, 1))
 
+    @property
+    def episode(self) -> tuple[Mapping[str, Any], int]:
+        """The recorded episode as (params, reset seed): what a replay of it runs."""
+        return self.trajectory.params, int(self.trajectory.seed)
+
 
 def episode_starts(
     spec: SafetySpec,
