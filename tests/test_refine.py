@@ -968,18 +968,21 @@ def test_box_mode_checks_pi_c_itself_when_pi_new_fails_also_on_pi_new_s_finds(py
     )
 
 
+#: One box-mode round judging 3 of pi_c's checkpoints, its report in r.json.
+CHECKPOINTS_RUN = (
+    "--refine",
+    "--refine-subpolicy=box",
+    "--refine-steps=2048",
+    "--refine-checkpoints=3",
+    "--refine-iterations=1",
+    "--refine-checks=1",
+    "--safety-store=none",
+    "--safety-report=r.json",
+)
+
+
 def test_refine_checkpoints_judges_pi_c_s_checkpoints_and_reports_each(pytester, heavy_pole_project):
-    result = pytester.runpytest(
-        f"--policy={heavy_pole_project}",
-        "--refine",
-        "--refine-subpolicy=box",
-        "--refine-steps=2048",
-        "--refine-checkpoints=3",
-        "--refine-iterations=1",
-        "--refine-checks=1",
-        "--safety-store=none",
-        "--safety-report=r.json",
-    )
+    result = pytester.runpytest(f"--policy={heavy_pole_project}", *CHECKPOINTS_RUN)
     assert result.ret in (pytest.ExitCode.OK, pytest.ExitCode.TESTS_FAILED)
     section = json.loads((pytester.path / "r.json").read_text())["refinement"]
     assert section["settings"]["subpolicy_checkpoints"] == 3
@@ -1009,14 +1012,7 @@ def test_refine_checkpoints_on_a_torchscript_policy_says_they_are_not_used(
     result = pytester.runpytest(
         f"--policy={path}",
         "--policy-trust",
-        "--refine",
-        "--refine-subpolicy=box",
-        "--refine-steps=2048",
-        "--refine-checkpoints=3",
-        "--refine-iterations=1",
-        "--refine-checks=1",
-        "--safety-store=none",
-        "--safety-report=r.json",
+        *CHECKPOINTS_RUN,
         "-W",
         "ignore:`torch.jit:DeprecationWarning",  # the refined policy is saved as TorchScript
     )
