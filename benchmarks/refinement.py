@@ -34,6 +34,7 @@ from pytest_policysafety.refine.algorithm import (
     replay_known,
     replay_robustness,
 )
+from pytest_policysafety.refine.network import save
 
 SPECS = {
     "cartpole": "test_pole_upright_with_heavier_pole",
@@ -75,7 +76,10 @@ def run(
     reward_kept: float = RefineSettings.reward_kept,
     tries: int = RefineSettings.tries,
     checkpoints: int = RefineSettings.subpolicy_checkpoints,
+    save_to: Path | None = None,
 ) -> dict:
+    """One refinement of ``env``'s example spec and its evidence; ``save_to``: where the best
+    refined policy is written, as ``pytest --refine`` writes it (nothing when none changed)."""
     spec = load_spec(env)
     policy = load_policy(example_policy_path(env))
     before = find_counterexamples(spec, policy)
@@ -108,6 +112,7 @@ def run(
         ),
     )
     refined = outcome.policy if outcome.policy is not None else policy  # unchanged: nothing written
+    saved = save(outcome.policy, example_policy_path(env), save_to) if save_to and outcome.policy else None
     final = [find_counterexamples(spec, refined, seed=s, episode_seed=spec.seed) for s in RECHECK_SEEDS]
     # the same searches of pi_old: BO leaves a found mode, so a search's failing count is not a
     # failure rate, and only the same search of both policies compares them
@@ -194,6 +199,8 @@ def run(
         "tries_per_iteration": [[_try_figures(t) for t in _every_try([r])] for r in outcome.iterations],
         # what each round refined: None for pi_old, else {"iteration": k, "candidate": "pi_new"|"pi_c"}
         "refined_from_per_iteration": [r.get("refined_from") for r in outcome.iterations],
+        # --save-policy: the best policy, to re-judge later (beside this file)
+        "saved_policy": saved.name if saved else None,
     }
 
 
@@ -291,6 +298,11 @@ def main() -> None:
         default=RefineSettings.subpolicy_checkpoints,
         help="box mode: judge this many evenly spaced checkpoints of pi_c and keep the least failing",
     )
+    parser.add_argument(
+        "--save-policy",
+        action="store_true",
+        help="write each run's best policy beside --out, as <out stem>.<env>.<init>.refined.zip",
+    )
     parser.add_argument("--out", default="summary.json", help="file name in benchmarks/results/refinement/")
     args = parser.parse_args()
     if Path(args.out).name != args.out:  # found before the hours of refinement, not when writing
@@ -315,6 +327,9 @@ def main() -> None:
                     args.reward_kept,
                     args.tries,
                     args.checkpoints,
+                    result_path(__file__, f"{Path(args.out).stem}.{env}.{init}.refined.zip")
+                    if args.save_policy
+                    else None,
                 )
             )
             print(json.dumps(rows[-1]), flush=True)
