@@ -112,7 +112,11 @@ def run(
         ),
     )
     refined = outcome.policy if outcome.policy is not None else policy  # unchanged: nothing written
-    saved = save(outcome.policy, example_policy_path(env), save_to) if save_to and outcome.policy else None
+    saved = (
+        save(outcome.policy, example_policy_path(env), save_to)
+        if save_to and outcome.policy is not None
+        else None
+    )
     final = [find_counterexamples(spec, refined, seed=s, episode_seed=spec.seed) for s in RECHECK_SEEDS]
     # the same searches of pi_old: BO leaves a found mode, so a search's failing count is not a
     # failure rate, and only the same search of both policies compares them
@@ -307,6 +311,10 @@ def main() -> None:
     args = parser.parse_args()
     if Path(args.out).name != args.out:  # found before the hours of refinement, not when writing
         parser.error(f"--out {args.out!r}: give a file name; it is written in benchmarks/results/refinement/")
+    if args.checkpoints > 1 and (args.subpolicy != "box" or "fresh" in args.init):
+        parser.error(
+            f"--checkpoints {args.checkpoints} judges pi_c's checkpoints with --subpolicy box --init old only"
+        )
     rows = []
     for env in args.envs:
         for init in args.init:
@@ -345,7 +353,8 @@ def main() -> None:
         + (f" --subpolicy {args.subpolicy}" if args.subpolicy != RefineSettings.subpolicy else "")
         + (f" --reward-kept {args.reward_kept:g}" if args.reward_kept != RefineSettings.reward_kept else "")
         + (f" --tries {args.tries}" if args.tries != RefineSettings.tries else "")
-        + (f" --checkpoints {args.checkpoints}" if args.checkpoints != 1 else ""),
+        + (f" --checkpoints {args.checkpoints}" if args.checkpoints != 1 else "")
+        + (" --save-policy" if args.save_policy else ""),
         "recheck_seeds": RECHECK_SEEDS,
         "results": rows,
     }

@@ -1018,12 +1018,13 @@ def test_refine_checkpoints_on_a_torchscript_policy_says_they_are_not_used(
     )
     assert result.ret in (pytest.ExitCode.OK, pytest.ExitCode.TESTS_FAILED)
     unused = (
-        "--refine-checkpoints 3 is not used: pi_c has checkpoints to judge only when it starts from "
-        f"pi_old's weights, as from an SB3 PPO or A2C archive; {path} is torchscript, so pi_c trains "
-        "from scratch"
+        "--refine-checkpoints 3 is not used: pi_c's checkpoints are judged only when it starts from "
+        f"pi_old's weights (an SB3 PPO or A2C archive); {path} is a TorchScript module, so pi_c "
+        "trains from scratch"
     )
+    # the phase line as the refinement begins, then the summary's line
     result.stdout.fnmatch_lines(
-        [f"policysafety refinement: {unused} (* s)", "*policysafety refinement*", unused]
+        [f"policysafety refinement: {unused} (* s)", "*= policysafety refinement =*", unused]
     )
     section = json.loads((pytester.path / "r.json").read_text())["refinement"]
     assert section["checkpoints_unused"] == unused

@@ -144,6 +144,18 @@ def _subpolicy_ppo(policy: Policy, settings: RefineSettings) -> dict[str, Any]:
     return {"rollout": rollout, "critic_warmup": rollout, **trained}
 
 
+def judges_checkpoints(policy: Policy, settings: RefineSettings) -> bool:
+    """Whether :func:`refine_policy` judges pi_c's checkpoints (:func:`_keep_best_checkpoint`):
+    box mode, ``settings.subpolicy_checkpoints`` > 1, and pi_c trained from ``policy``'s weights
+    (``init`` "old" and an :class:`MlpPolicy`; from any other it trains from scratch)."""
+    return (
+        settings.subpolicy == "box"
+        and settings.subpolicy_checkpoints > 1
+        and settings.init == "old"
+        and isinstance(policy, MlpPolicy)
+    )
+
+
 def _keep_best_checkpoint(
     model: Any,
     snapshots: Sequence[tuple[int, dict[str, Any]]],
@@ -308,8 +320,9 @@ def refine_policy(
             StartsBeforeSaddle(train_starts, settings.beta, settings.window) for _ in range(SUBPOLICY_ENVS)
         ]
         ppo = _subpolicy_ppo(policy, settings)
-        judge = settings.subpolicy == "box" and init is not None and settings.subpolicy_checkpoints > 1
-        snapshots: list[tuple[int, dict[str, Any]]] | None = [] if judge else None
+        snapshots: list[tuple[int, dict[str, Any]]] | None = (
+            [] if judges_checkpoints(policy, settings) else None
+        )
         model = train_subpolicy(
             envs, settings.subpolicy_steps, settings.seed, init=init, snapshots=snapshots, **ppo
         )

@@ -11,13 +11,21 @@ from ..errors import SpecError
 from ..falsify import SearchInterrupted
 from ..known import misfit
 from ..options import Options
-from ..policies import MlpPolicy, TrustedSB3Policy, load_policy
+from ..policies import TorchScriptPolicy, TrustedSB3Policy, load_policy
 from ..progress import phase_lines
 from ..report import format_table, percent
 from ..spec import SafetySpec
 from ..spec_item import ORIGIN_KEY, RESULT_KEY, RUN_KEY
 from ..store import CounterexampleStore
-from .algorithm import Known, RefineSettings, SpecRun, counted, refine_until_safe, try_named
+from .algorithm import (
+    Known,
+    RefineSettings,
+    SpecRun,
+    counted,
+    judges_checkpoints,
+    refine_until_safe,
+    try_named,
+)
 from .network import save
 
 
@@ -116,11 +124,12 @@ def refine_session(session: pytest.Session, options: Options) -> dict[str, Any] 
         )
         return section
     say = phase_lines(session.config, "policysafety refinement")
-    if settings.subpolicy_checkpoints > 1 and not isinstance(policy, MlpPolicy):
+    if settings.subpolicy_checkpoints > 1 and not judges_checkpoints(policy, settings):
+        kind = "a TorchScript module" if isinstance(policy, TorchScriptPolicy) else f"read as {policy.format}"
         section["checkpoints_unused"] = (
-            f"--refine-checkpoints {settings.subpolicy_checkpoints} is not used: pi_c has checkpoints to "
-            f"judge only when it starts from pi_old's weights, as from an SB3 PPO or A2C archive; "
-            f"{options.policy} is {policy.format}, so pi_c trains from scratch"
+            f"--refine-checkpoints {settings.subpolicy_checkpoints} is not used: pi_c's checkpoints are "
+            f"judged only when it starts from pi_old's weights (an SB3 PPO or A2C archive); "
+            f"{options.policy} is {kind}, so pi_c trains from scratch"
         )
         if say is not None:
             say(section["checkpoints_unused"])
