@@ -79,7 +79,8 @@ def run(
     save_to: Path | None = None,
 ) -> dict:
     """One refinement of ``env``'s example spec and its evidence; ``save_to``: where the best
-    refined policy is written, as ``pytest --refine`` writes it (nothing when none changed)."""
+    refined policy is written, as ``pytest --refine`` writes it (when none changed, nothing, and a
+    file already there from an earlier run is removed)."""
     spec = load_spec(env)
     policy = load_policy(example_policy_path(env))
     before = find_counterexamples(spec, policy)
@@ -112,11 +113,12 @@ def run(
         ),
     )
     refined = outcome.policy if outcome.policy is not None else policy  # unchanged: nothing written
-    saved = (
-        save(outcome.policy, example_policy_path(env), save_to)
-        if save_to and outcome.policy is not None
-        else None
-    )
+    saved = None
+    if save_to and outcome.policy is not None:
+        saved = save(outcome.policy, example_policy_path(env), save_to)
+    elif save_to:
+        # a re-run that writes nothing must not leave an earlier run's policy beside its result
+        save_to.unlink(missing_ok=True)
     final = [find_counterexamples(spec, refined, seed=s, episode_seed=spec.seed) for s in RECHECK_SEEDS]
     # the same searches of pi_old: BO leaves a found mode, so a search's failing count is not a
     # failure rate, and only the same search of both policies compares them
