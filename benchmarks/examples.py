@@ -9,6 +9,9 @@ from __future__ import annotations
 import gzip
 import importlib.util
 import json
+import os
+import platform
+from importlib import metadata
 from pathlib import Path
 from types import ModuleType
 from typing import Any
@@ -34,6 +37,43 @@ def save_json(path: Path, data: Any) -> Path:
     else:
         path.write_text(text)
     return path
+
+
+#: The libraries whose floating point a rollout, a GP fit or a PPO update runs through.
+LIBRARIES = ("numpy", "scipy", "torch", "gymnasium", "box2d", "stable-baselines3")
+
+
+def machine() -> dict[str, Any]:
+    """What a result's figures hold for: the processor (model name, family and model, which
+    tell processor generations apart where the name does not), its core count, Python and the
+    installed versions of ``LIBRARIES`` (None for one not installed). A search is bit for bit
+    the same only on the same processor type with the same versions."""
+    cpu: dict[str, str] = {}
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                key = key.strip()
+                if key in ("model name", "cpu family", "model") and key not in cpu:
+                    cpu[key] = value.strip()
+                if not line.strip() and cpu:  # the first processor's block is enough
+                    break
+    except OSError:
+        pass
+    versions: dict[str, str | None] = {}
+    for name in LIBRARIES:
+        try:
+            versions[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            versions[name] = None
+    return {
+        "processor": cpu.get("model name") or platform.processor() or platform.machine(),
+        "cpu_family": cpu.get("cpu family"),
+        "cpu_model": cpu.get("model"),
+        "cores": os.cpu_count(),
+        "python": platform.python_version(),
+        "versions": versions,
+    }
 
 
 def load_json(path: Path) -> Any:

@@ -21,7 +21,7 @@ from datetime import date
 from pathlib import Path
 
 import numpy as np
-from examples import example_module, example_policy_path, result_path
+from examples import example_module, example_policy_path, machine, result_path
 
 from pytest_policysafety import find_counterexamples, load_policy
 from pytest_policysafety.refine.algorithm import (
@@ -358,6 +358,7 @@ def main() -> None:
         + (f" --checkpoints {args.checkpoints}" if args.checkpoints != 1 else "")
         + (" --save-policy" if args.save_policy else ""),
         "recheck_seeds": RECHECK_SEEDS,
+        "machine": machine(),
         "results": rows,
     }
     result_path(__file__, args.out).write_text(json.dumps(out, indent=1) + "\n")
