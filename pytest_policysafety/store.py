@@ -9,9 +9,11 @@ from the test's node id, not from the spec's body, so entries survive editing th
 Each file is ``{"format": 1, "nodeid", "spec", "counterexamples": [entry, ...]}``, pretty-printed
 with sorted keys, entries in the order they were first found. An entry is one failing rollout:
 ``params``, ``episode_seed``, ``robustness`` and ``saddle_step`` as found, ``kind`` (``mode``: a
-failure mode's representative, ``shrunk``, ``most_severe``; files written before failure modes
-also hold ``distinct``), ``mode`` (the index of its failure mode in the run that found it: the
-entries of one run with one ``mode`` replay as one known mode), ``found_by`` (search and seed),
+failure mode's representative, ``shrunk``, ``most_severe``; ``refinement``: a failure known at
+the end of ``pytest --refine`` that the policy it wrote still fails; files written before failure
+modes also hold ``distinct``), ``mode`` (the index of its failure mode in the run that found it:
+the entries of one run with one ``mode`` replay as one known mode), ``found_by`` (search and seed;
+``{"search": "refinement", "seed": <--refine-seed>}`` for the refinement's),
 ``policy`` (file name and sha256, or ``{"fixture": "<file>::safety_policy"}`` for a policy given
 in code), the spec's ``bounds`` at the time and ``first_seen`` (UTC; files written by earlier
 versions also hold a ``last_seen``, kept as it was). Entries with the same params and episode
@@ -33,7 +35,7 @@ import json
 import os
 import re
 import warnings
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator, Mapping, Sequence
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -182,40 +184,55 @@ class CounterexampleStore:
         if result.passed or known.findings:  # still-failing and faulting replays are stored already
             return
         found = [c for c in [*result.counterexamples, result.shrunk, result.most_severe] if c is not None]
-        now = datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
-        policy = _policy_identity(self.policy)
+        entries = [
+            _entry(
+                c,
+                "shrunk" if c is result.shrunk else "most_severe" if c is result.most_severe else "mode",
+                {"search": result.search, "seed": result.seed}
+                | ({"batch": result.named_batch} if result.named_batch is not None else {}),
+            )
+            for c in found
+        ]
         try:
-            with _locked(self.root):
-                entries = self.entries(spec.name)
-                stored = {_key(e) for e in entries}
-                for c in found:
-                    kind = (
-                        "shrunk"
-                        if c is result.shrunk
-                        else "most_severe"
-                        if c is result.most_severe
-                        else "mode"
-                    )
-                    entry = _entry(c, kind, result, spec, policy, now)
-                    if _key(entry) not in stored:  # the most severe may be a mode's representative
-                        entries.append(entry)
-                        stored.add(_key(entry))
-                        known.added += 1
-                if not known.added:
-                    return
-                known.new_modes = len(result.failure_modes)
-                document = {
-                    "format": FORMAT,
-                    "nodeid": self.nodeid,
-                    "spec": spec.name,
-                    "counterexamples": entries,
-                }
-                write_atomic(self.path, dumps(document) + "\n")
+            known.added = self.add(spec, entries)
         except OSError as exc:
             known.write_error = f"{self.shown_path}: {exc}"
             warnings.warn(
                 StoreWarning(f"could not write the counterexample store {known.write_error}"), stacklevel=2
             )
+            return
+        if known.added:
+            known.new_modes = len(result.failure_modes)
+
+    def add(self, spec: SafetySpec, entries: Sequence[Mapping[str, Any]]) -> int:
+        """Append the ``entries`` (``params``, ``episode_seed``, ``robustness``, ``saddle_step``,
+        ``kind``, ``mode``, ``found_by``) that the file does not hold yet (same params and episode
+        seed; the first of equal ones), each with this store's ``policy``, the spec's ``bounds``
+        and ``first_seen`` now; returns how many were added.
+
+        The file is written (atomically, under the store's lock) only when one is added. Raises
+        :class:`SpecError` when the file is not a store file, ``OSError`` when it cannot be written.
+        """
+        now = datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
+        extra = {"policy": _policy_identity(self.policy), "bounds": _bounds(spec), "first_seen": now}
+        with _locked(self.root):
+            stored = self.entries(spec.name)
+            keys = {_key(e) for e in stored}
+            added = 0
+            for entry in entries:
+                if _key(entry) not in keys:  # the most severe may be a mode's representative
+                    stored.append({**entry, **extra})
+                    keys.add(_key(entry))
+                    added += 1
+            if added:
+                document = {
+                    "format": FORMAT,
+                    "nodeid": self.nodeid,
+                    "spec": spec.name,
+                    "counterexamples": stored,
+                }
+                write_atomic(self.path, dumps(document) + "\n")
+            return added
 
 
 def dumps(value: Any, indent: str = "") -> str:
@@ -244,9 +261,7 @@ def _bounds(spec: SafetySpec) -> dict[str, Any]:
     }
 
 
-def _entry(
-    c: Counterexample, kind: str, result: SpecResult, spec: SafetySpec, policy: dict[str, Any], now: str
-) -> dict[str, Any]:
+def _entry(c: Counterexample, kind: str, found_by: dict[str, Any]) -> dict[str, Any]:
     return {
         "params": c.params,
         "episode_seed": int(c.trajectory.seed),
@@ -254,11 +269,7 @@ def _entry(
         "saddle_step": c.saddle_step,
         "kind": kind,
         "mode": c.region,
-        "found_by": {"search": result.search, "seed": result.seed}
-        | ({"batch": result.named_batch} if result.named_batch is not None else {}),
-        "policy": policy,
-        "bounds": _bounds(spec),
-        "first_seen": now,
+        "found_by": found_by,
     }
 
 

@@ -685,7 +685,6 @@ def test_a_refinement_better_than_its_input_that_does_not_pass_writes_its_best_a
         "--refine-steps=8000",
         "--refine-iterations=1",
         "--refine-out=out/best.zip",
-        "--safety-store=none",
         "--safety-report=r.json",
     )
     result.stdout.fnmatch_lines(
@@ -693,6 +692,8 @@ def test_a_refinement_better_than_its_input_that_does_not_pass_writes_its_best_a
             "*refinement could not remove every failure: the best policy (iteration 1 of 1) still fails * "
             "of the * failures known at the end, its fresh searches' * among them (the input fails * of them)",
             "*written to*out/best.zip",
+            "* failures that *out/best.zip still fails were added to the counterexample store "
+            "(.policysafety/test_lander/test_heavy_pole.json): pytest --policy=*out/best.zip replays them first",
         ]
     )
     assert result.ret == pytest.ExitCode.TESTS_FAILED
@@ -703,6 +704,21 @@ def test_a_refinement_better_than_its_input_that_does_not_pass_writes_its_best_a
     spec = section["specs"][0]
     assert section["output"] == str(out) and not section["passed"]
     assert 0 < spec["after"]["known_failures"] < spec["before"]["known_failures_at_end"]
+    # the store holds what the written policy still fails, so a later run of it fails on them
+    # first instead of passing where --refine said it fails (a search with the spec's seed may
+    # well find nothing on it)
+    entries = json.loads((pytester.path / ".policysafety/test_lander/test_heavy_pole.json").read_text())
+    left = [e for e in entries["counterexamples"] if e["kind"] == "refinement"]
+    assert section["stored"]["added"] == len(left) > 0
+    assert {e["policy"]["file"] for e in left} == {"best.zip"}
+    assert all(min(e["robustness"].values()) < 0 and e["saddle_step"] is not None for e in left)
+    again = pytester.runpytest("--policy=out/best.zip", "--safety-report=again.json")
+    assert again.ret == pytest.ExitCode.TESTS_FAILED
+    record = json.loads((pytester.path / "again.json").read_text())["specs"][0]
+    assert record["evaluations"] == record["store"]["replayed"]  # the replay's verdict: no search ran
+    # every stored entry is among the failures known at the end: the replay fails exactly those
+    assert record["store"]["still_failing"] == spec["after"]["known_failures"]
+    assert record["store"]["added"] == 0  # a replay that finds them again adds nothing
 
 
 def test_refine_seed_draws_another_refinement_and_is_recorded(pytester, heavy_pole_project):
@@ -768,12 +784,13 @@ def test_refine_tries_draws_more_refinements_per_round_each_judged_on_the_same_e
     result.stdout.fnmatch_lines(["*refined policy (iteration 1 of 1, try 2 of 2) written*"])
     # a line as each phase begins or ends, so a CI log is not silent for the refinement's minutes
     phases = "policysafety refinement: round 1 of 1, try"
+    found = first_spec["fresh_searches"][0]["failing_evaluations"]  # 1 on one processor type, 3 on another
     result.stdout.fnmatch_lines(
         [
             f"{phases} 1 of 2: refining pi_old on * failing rollouts (pi_c: 8000 steps) (* s)",
             f"{phases} 1 of 2: re-checking pi_new: * known failures replayed, 1 fresh search per spec (* s)",
-            f"{phases} 1 of 2: pi_new does not pass: it fails 1 of * known failures, and its fresh search "
-            "found 1 failing rollout (* s)",
+            f"{phases} 1 of 2: pi_new does not pass: it fails {first_spec['known_failures']} of * known "
+            f"failures, and its fresh search found {found} failing rollout{'' if found == 1 else 's'} (* s)",
             f"{phases} 2 of 2: refining pi_old on *",
             f"{phases} 2 of 2: pi_new passes: it passes all * known failures, and its fresh search found no "
             "failing rollouts (* s)",

@@ -439,18 +439,26 @@ def replay_robustness(
 ) -> list[float]:
     """The spec's lowest robustness for ``policy`` on each of ``known``, replayed once with its
     params and episode seed; ``-inf`` for a replay that is an :class:`EnvironmentFault`."""
+    return [
+        float("-inf") if trajectory is None else min(spec.robustness(trajectory, fixtures).values())
+        for trajectory in replay_trajectories(spec, policy, known, timeout)
+    ]
+
+
+def replay_trajectories(
+    spec: SafetySpec, policy: Policy, known: Sequence[Known], timeout: float | None = None
+) -> Iterator[Trajectory | None]:
+    """``policy``'s rollout of each of ``known`` with its params and episode seed, in order, one
+    at a time (a caller keeps only what it needs); None for a replay that is an
+    :class:`EnvironmentFault`. The simulator is closed when the iterator ends or is dropped."""
     simulator = spec.simulator()
     try:
         actor = policy.bind(simulator.env.observation_space, simulator.env.action_space)
-        scores = []
         for params, seed in known:
             try:
-                trajectory = simulator.rollout(actor, params, seed, timeout)
+                yield simulator.rollout(actor, params, seed, timeout)
             except EnvironmentFault:
-                scores.append(float("-inf"))
-                continue
-            scores.append(min(spec.robustness(trajectory, fixtures).values()))
-        return scores
+                yield None
     finally:
         simulator.close()
 
@@ -518,6 +526,9 @@ class Outcome:
     reward_lost: str = ""
     #: The best's try within its round, 1-based (``RefineSettings.tries``); None when no policy.
     best_try: int | None = None
+    #: Per spec, every failure known at the end (params, episode seed: pi_old's, the store's,
+    #: every round's searches'), in the order they became known; ``after``'s counts are of them.
+    known: dict[str, list[Known]] = field(default_factory=dict)
 
     @property
     def input_failing(self) -> int:
@@ -869,6 +880,7 @@ def refine_until_safe(
         best_kind=best.kind,
         reward_lost=best.reward_lost,
         best_try=best.attempt + 1,
+        known=known,
     )
 
 

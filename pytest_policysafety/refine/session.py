@@ -2,21 +2,25 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 
 from ..errors import SpecError
 from ..falsify import SearchInterrupted
 from ..known import misfit
 from ..options import Options
-from ..policies import TorchScriptPolicy, TrustedSB3Policy, load_policy
+from ..policies import Policy, TorchScriptPolicy, TrustedSB3Policy, load_policy
 from ..progress import phase_lines
 from ..report import format_table, percent
+from ..search.regions import group_failures
 from ..spec import SafetySpec
 from ..spec_item import ORIGIN_KEY, RESULT_KEY, RUN_KEY
 from ..store import CounterexampleStore
+from ..trajectory import Trajectory
 from .algorithm import (
     Known,
     RefineSettings,
@@ -24,6 +28,7 @@ from .algorithm import (
     counted,
     judges_checkpoints,
     refine_until_safe,
+    replay_trajectories,
     try_named,
 )
 from .network import save
@@ -45,13 +50,65 @@ def stored_known(store: str | None, nodeid: str, spec: SafetySpec) -> list[Known
     ]
 
 
+def store_left(
+    store: CounterexampleStore,
+    run: SpecRun,
+    policy: Policy,
+    known: Sequence[Known],
+    seed: int,
+    timeout: float | None,
+) -> int:
+    """Add to ``store`` (whose ``policy`` is the written file) the failures of ``known`` (every
+    one known at the end of the refinement) that ``policy``, the written one, fails, so that
+    ``pytest --policy=<written file>`` replays them first and fails on them as ``--refine`` said.
+
+    Each of ``known`` is replayed on ``policy`` once; the failing ones are grouped into failure
+    modes by the search's rule over all the replays (the replays that fault: one mode more), and
+    stored with their robustness and saddle step as entries of ``kind`` ``refinement``, found by
+    ``{"search": "refinement", "seed": seed}``. Returns how many were added (one the store
+    holds already is not). Raises what :meth:`CounterexampleStore.add` raises.
+    """
+    spec = run.spec
+    rolled: list[tuple[Known, Trajectory, dict[str, float]]] = []
+    faulted: list[Known] = []
+    for k, trajectory in zip(known, replay_trajectories(spec, policy, known, timeout), strict=True):
+        if trajectory is None:
+            faulted.append(k)
+        else:
+            rolled.append((k, trajectory, spec.robustness(trajectory, run.fixtures)))
+    points = np.array([spec.space.to_unit(spec.space.to_vector(k[0])) for k, _, _ in rolled])
+    groups = group_failures(points.reshape(len(rolled), spec.space.dim), [r for _, _, r in rolled], seed)
+
+    def entry(k: Known, mode: int, robustness: dict[str, float] | None, saddle: int | None) -> dict[str, Any]:
+        return {
+            "params": spec.space.to_params(spec.space.to_vector(k[0])),
+            "episode_seed": int(k[1]),
+            "robustness": robustness,
+            "saddle_step": saddle,
+            "kind": "refinement",
+            "mode": mode,
+            "found_by": {"search": "refinement", "seed": seed},
+        }
+
+    mode_of = {int(row): mode for mode, group in enumerate(groups) for row in group}
+    entries = [  # in the order they became known
+        entry(k, mode_of[row], robustness, spec.saddle_step(trajectory, run.fixtures))
+        for row, (k, trajectory, robustness) in enumerate(rolled)
+        if row in mode_of
+    ]
+    entries += [entry(k, len(groups), None, None) for k in faulted]
+    return store.add(spec, entries)
+
+
 def refine_session(session: pytest.Session, options: Options) -> dict[str, Any] | None:
     """Refine ``--policy`` on every spec's failures, accept pi_new only on evidence, save the best.
 
     Returns the report's ``refinement`` section, or None when no spec ran. The input file is never
     written to; the output is written atomically, with the input's permission bits, and only when
     a round changed the policy and the best policy passed, or keeps the input's reward and is
-    better than the input on the failures known at the end (``Outcome.improved``). An interrupt
+    better than the input on the failures known at the end (``Outcome.improved``); a written
+    policy that did not pass leaves the failures it still fails in ``--safety-store`` (unless it
+    is off: :func:`store_left`), so that a run of the written file fails on them. An interrupt
     re-raises with the section, marked ``interrupted`` and holding the rounds that finished, as
     the exception's ``refinement`` attribute.
     """
@@ -200,6 +257,44 @@ def refine_session(session: pytest.Session, options: Options) -> dict[str, Any] 
         ],
         message=message,
     )
+    if outcome.improved and not outcome.passed and options.store is not None:
+        stores = [
+            (
+                run,
+                CounterexampleStore(
+                    options.store, run.nodeid, session.config.invocation_params.dir, str(out)
+                ),
+            )
+            for run in runs
+        ]
+        added, where = 0, []
+        try:
+            for run, store in stores:
+                new = store_left(
+                    store,
+                    run,
+                    outcome.policy,
+                    outcome.known[run.nodeid],
+                    settings.seed,
+                    settings.rollout_timeout,
+                )
+                added += new
+                if new:
+                    where.append(store.shown_path)
+        except KeyboardInterrupt as stop:  # the policy is written: say what the store holds of it
+            section.update(
+                interrupted=True,
+                message=f"{message}; interrupted while adding its failures to the counterexample store "
+                f"({added} added so far), so pytest --policy={out} may pass where it fails",
+            )
+            stop.refinement = section  # type: ignore[attr-defined]
+            raise
+        except (OSError, SpecError) as exc:
+            problem = exc.problem if isinstance(exc, SpecError) else str(exc)
+            section["store_error"] = (
+                f"the failures {out} still fails were not added to the counterexample store: {problem}"
+            )
+        section["stored"] = {"added": added, "files": where, "kind": "refinement"}
     return section
 
 
@@ -277,5 +372,15 @@ def summary_lines(section: dict[str, Any]) -> list[str]:
         lines.append(
             f"refined policy (iteration {section['best_iteration']} of {len(section['iterations'])}{which}) "
             f"written to {section['output']}"
+        )
+    if section.get("store_error"):
+        lines.append(section["store_error"])
+    elif section.get("stored", {}).get("added"):
+        added = section["stored"]["added"]
+        lines.append(
+            f"{counted(added, 'failure')} that {section['output']} still fails "
+            f"{'was' if added == 1 else 'were'} added to the counterexample store "
+            f"({', '.join(section['stored']['files'])}): pytest --policy={section['output']} replays "
+            f"{'it' if added == 1 else 'them'} first"
         )
     return lines
