@@ -100,12 +100,18 @@ def provenance(entry: Mapping[str, Any]) -> str:
         if "fixture" in policy
         else f"{policy.get('file')} (sha256 {digest}...)"
     )
+    if found.get("search") == "refinement":  # left failing by the policy pytest --refine wrote
+        by = f"left failing by pytest --refine (--refine-seed {found.get('seed')}) in policy {source}"
+    else:
+        by = (
+            f"found by {found.get('search')} search"
+            + (f" (batch {found['batch']})" if "batch" in found else "")
+            + f" with seed {found.get('seed')} on policy {source}"
+        )
     return (
         f"first seen {entry.get('first_seen')}, "
         + (f"last seen {entry['last_seen']}, " if "last_seen" in entry else "")
-        + f"found by {found.get('search')} search"
-        + (f" (batch {found['batch']})" if "batch" in found else "")
-        + f" with seed {found.get('seed')} on policy {source}"
+        + by
     )
 
 
@@ -214,15 +220,22 @@ class CounterexampleStore:
         :class:`SpecError` when the file is not a store file, ``OSError`` when it cannot be written.
         """
         now = datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
-        extra = {"policy": _policy_identity(self.policy), "bounds": _bounds(spec), "first_seen": now}
+        try:
+            identity = _policy_identity(self.policy)
+        except OSError as exc:  # the policy file went away during the run
+            raise OSError(
+                f"cannot read the policy file {self.policy} for the entries' provenance: {exc}"
+            ) from None
+        extra = {"policy": identity, "bounds": _bounds(spec), "first_seen": now}
         with _locked(self.root):
             stored = self.entries(spec.name)
-            keys = {_key(e) for e in stored}
+            keys = {_key(e, spec) for e in stored}
             added = 0
             for entry in entries:
-                if _key(entry) not in keys:  # the most severe may be a mode's representative
+                key = _key(entry, spec)
+                if key not in keys:  # the most severe may be a mode's representative
                     stored.append({**entry, **extra})
-                    keys.add(_key(entry))
+                    keys.add(key)
                     added += 1
             if added:
                 document = {
@@ -248,8 +261,14 @@ def dumps(value: Any, indent: str = "") -> str:
     return json.dumps(value)
 
 
-def _key(entry: Mapping[str, Any]) -> tuple[str, int]:
-    return json.dumps(entry["params"], sort_keys=True), int(entry["episode_seed"])
+def _key(entry: Mapping[str, Any], spec: SafetySpec) -> tuple[Any, int]:
+    """An entry's identity: its params as the spec's point (``12`` and ``12.0`` are one value),
+    or as their JSON when they do not fit the spec (another version's bounds), and its seed."""
+    try:
+        params: Any = tuple(float(v) for v in spec.space.to_vector(entry["params"]))
+    except (SpecError, TypeError, ValueError):
+        params = json.dumps(entry["params"], sort_keys=True)
+    return params, int(entry["episode_seed"])
 
 
 def _bounds(spec: SafetySpec) -> dict[str, Any]:

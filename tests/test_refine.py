@@ -711,6 +711,7 @@ def test_a_refinement_better_than_its_input_that_does_not_pass_writes_its_best_a
     left = [e for e in entries["counterexamples"] if e["kind"] == "refinement"]
     assert section["stored"]["added"] == len(left) > 0
     assert {e["policy"]["file"] for e in left} == {"best.zip"}
+    assert all(e["found_by"] == {"search": "refinement", "seed": 0} for e in left)
     assert all(min(e["robustness"].values()) < 0 and e["saddle_step"] is not None for e in left)
     again = pytester.runpytest("--policy=out/best.zip", "--safety-report=again.json")
     assert again.ret == pytest.ExitCode.TESTS_FAILED

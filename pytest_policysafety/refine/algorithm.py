@@ -439,10 +439,11 @@ def replay_robustness(
 ) -> list[float]:
     """The spec's lowest robustness for ``policy`` on each of ``known``, replayed once with its
     params and episode seed; ``-inf`` for a replay that is an :class:`EnvironmentFault`."""
-    return [
-        float("-inf") if trajectory is None else min(spec.robustness(trajectory, fixtures).values())
-        for trajectory in replay_trajectories(spec, policy, known, timeout)
-    ]
+    with contextlib.closing(replay_trajectories(spec, policy, known, timeout)) as rollouts:
+        return [
+            float("-inf") if trajectory is None else min(spec.robustness(trajectory, fixtures).values())
+            for trajectory in rollouts
+        ]
 
 
 def replay_trajectories(
@@ -450,7 +451,8 @@ def replay_trajectories(
 ) -> Iterator[Trajectory | None]:
     """``policy``'s rollout of each of ``known`` with its params and episode seed, in order, one
     at a time (a caller keeps only what it needs); None for a replay that is an
-    :class:`EnvironmentFault`. The simulator is closed when the iterator ends or is dropped."""
+    :class:`EnvironmentFault`. The simulator is closed when the iterator ends or is closed
+    (``contextlib.closing``, so that an exception in the caller's loop closes it at once)."""
     simulator = spec.simulator()
     try:
         actor = policy.bind(simulator.env.observation_space, simulator.env.action_space)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -20,7 +21,6 @@ from ..search.regions import group_failures
 from ..spec import SafetySpec
 from ..spec_item import ORIGIN_KEY, RESULT_KEY, RUN_KEY
 from ..store import CounterexampleStore
-from ..trajectory import Trajectory
 from .algorithm import (
     Known,
     RefineSettings,
@@ -69,15 +69,18 @@ def store_left(
     holds already is not). Raises what :meth:`CounterexampleStore.add` raises.
     """
     spec = run.spec
-    rolled: list[tuple[Known, Trajectory, dict[str, float]]] = []
+    rolled: list[tuple[Known, dict[str, float], int | None]] = []  # (known, robustness, saddle step)
     faulted: list[Known] = []
-    for k, trajectory in zip(known, replay_trajectories(spec, policy, known, timeout), strict=True):
-        if trajectory is None:
-            faulted.append(k)
-        else:
-            rolled.append((k, trajectory, spec.robustness(trajectory, run.fixtures)))
+    with contextlib.closing(replay_trajectories(spec, policy, known, timeout)) as rollouts:
+        for k, trajectory in zip(known, rollouts, strict=True):
+            if trajectory is None:
+                faulted.append(k)
+                continue
+            robustness = spec.robustness(trajectory, run.fixtures)
+            failing = min(robustness.values()) < 0
+            rolled.append((k, robustness, spec.saddle_step(trajectory, run.fixtures) if failing else None))
     points = np.array([spec.space.to_unit(spec.space.to_vector(k[0])) for k, _, _ in rolled])
-    groups = group_failures(points.reshape(len(rolled), spec.space.dim), [r for _, _, r in rolled], seed)
+    groups = group_failures(points.reshape(len(rolled), spec.space.dim), [r for _, r, _ in rolled], seed)
 
     def entry(k: Known, mode: int, robustness: dict[str, float] | None, saddle: int | None) -> dict[str, Any]:
         return {
@@ -92,8 +95,8 @@ def store_left(
 
     mode_of = {int(row): mode for mode, group in enumerate(groups) for row in group}
     entries = [  # in the order they became known
-        entry(k, mode_of[row], robustness, spec.saddle_step(trajectory, run.fixtures))
-        for row, (k, trajectory, robustness) in enumerate(rolled)
+        entry(k, mode_of[row], robustness, saddle)
+        for row, (k, robustness, saddle) in enumerate(rolled)
         if row in mode_of
     ]
     entries += [entry(k, len(groups), None, None) for k in faulted]
@@ -258,19 +261,19 @@ def refine_session(session: pytest.Session, options: Options) -> dict[str, Any] 
         message=message,
     )
     if outcome.improved and not outcome.passed and options.store is not None:
-        stores = [
-            (
-                run,
-                CounterexampleStore(
-                    options.store, run.nodeid, session.config.invocation_params.dir, str(out)
-                ),
+        section["stored"] = {"added": 0, "files": [], "kind": "refinement"}
+        errors = []
+        for run in runs:
+            store = CounterexampleStore(
+                options.store, run.nodeid, session.config.invocation_params.dir, str(out)
             )
-            for run in runs
-        ]
-        added, where = 0, []
-        try:
-            for run, store in stores:
-                new = store_left(
+            if say is not None:
+                say(
+                    f"adding to the counterexample store what {out.name} still fails: replaying the "
+                    f"{counted(len(outcome.known[run.nodeid]), 'failure')} known at the end of {run.nodeid}"
+                )
+            try:
+                added = store_left(
                     store,
                     run,
                     outcome.policy,
@@ -278,23 +281,25 @@ def refine_session(session: pytest.Session, options: Options) -> dict[str, Any] 
                     settings.seed,
                     settings.rollout_timeout,
                 )
-                added += new
-                if new:
-                    where.append(store.shown_path)
-        except KeyboardInterrupt as stop:  # the policy is written: say what the store holds of it
-            section.update(
-                interrupted=True,
-                message=f"{message}; interrupted while adding its failures to the counterexample store "
-                f"({added} added so far), so pytest --policy={out} may pass where it fails",
-            )
-            stop.refinement = section  # type: ignore[attr-defined]
-            raise
-        except (OSError, SpecError) as exc:
-            problem = exc.problem if isinstance(exc, SpecError) else str(exc)
+            except KeyboardInterrupt as stop:  # the policy is written: say what the store holds of it
+                section.update(
+                    interrupted=True,
+                    message=f"{message}; interrupted while adding its failures to the counterexample store "
+                    f"({section['stored']['added']} added), so pytest --policy={out} may pass where it fails",
+                )
+                stop.refinement = section  # type: ignore[attr-defined]
+                raise
+            except (OSError, SpecError) as exc:
+                errors.append(f"{store.shown_path}: {exc.problem if isinstance(exc, SpecError) else exc}")
+                continue
+            section["stored"]["added"] += added
+            if added:
+                section["stored"]["files"].append(store.shown_path)
+        if errors:
             section["store_error"] = (
-                f"the failures {out} still fails were not added to the counterexample store: {problem}"
+                f"the failures {out} still fails were not all added to the counterexample store: "
+                + "; ".join(errors)
             )
-        section["stored"] = {"added": added, "files": where, "kind": "refinement"}
     return section
 
 
@@ -375,7 +380,7 @@ def summary_lines(section: dict[str, Any]) -> list[str]:
         )
     if section.get("store_error"):
         lines.append(section["store_error"])
-    elif section.get("stored", {}).get("added"):
+    if section.get("stored", {}).get("added"):
         added = section["stored"]["added"]
         lines.append(
             f"{counted(added, 'failure')} that {section['output']} still fails "
