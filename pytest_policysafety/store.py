@@ -42,7 +42,7 @@ from typing import TYPE_CHECKING, Any
 
 from .errors import SpecError
 from .files import write_atomic
-from .result import Counterexample, SpecResult
+from .result import SpecResult
 from .spec import SafetySpec
 
 if TYPE_CHECKING:
@@ -190,12 +190,18 @@ class CounterexampleStore:
         if result.passed or known.findings:  # still-failing and faulting replays are stored already
             return
         found = [c for c in [*result.counterexamples, result.shrunk, result.most_severe] if c is not None]
+        found_by = {"search": result.search, "seed": result.seed} | (
+            {"batch": result.named_batch} if result.named_batch is not None else {}
+        )
         entries = [
-            _entry(
-                c,
+            new_entry(
+                c.params,
+                c.trajectory.seed,
+                c.robustness,
+                c.saddle_step,
                 "shrunk" if c is result.shrunk else "most_severe" if c is result.most_severe else "mode",
-                {"search": result.search, "seed": result.seed}
-                | ({"batch": result.named_batch} if result.named_batch is not None else {}),
+                c.region,
+                found_by,
             )
             for c in found
         ]
@@ -280,14 +286,25 @@ def _bounds(spec: SafetySpec) -> dict[str, Any]:
     }
 
 
-def _entry(c: Counterexample, kind: str, found_by: dict[str, Any]) -> dict[str, Any]:
+def new_entry(
+    params: Mapping[str, Any],
+    episode_seed: int,
+    robustness: Mapping[str, float] | None,
+    saddle_step: int | None,
+    kind: str,
+    mode: int,
+    found_by: Mapping[str, Any],
+) -> dict[str, Any]:
+    """One failing rollout as :meth:`CounterexampleStore.add` takes it (the module's fields
+    before ``policy``, ``bounds`` and ``first_seen``, which ``add`` fills in); ``robustness`` and
+    ``saddle_step`` None for a rollout that faulted."""
     return {
-        "params": c.params,
-        "episode_seed": int(c.trajectory.seed),
-        "robustness": c.robustness,
-        "saddle_step": c.saddle_step,
+        "params": params,
+        "episode_seed": int(episode_seed),
+        "robustness": robustness,
+        "saddle_step": saddle_step,
         "kind": kind,
-        "mode": c.region,
+        "mode": mode,
         "found_by": found_by,
     }
 

@@ -20,7 +20,7 @@ from ..report import format_table, percent
 from ..search.regions import group_failures
 from ..spec import SafetySpec
 from ..spec_item import ORIGIN_KEY, RESULT_KEY, RUN_KEY
-from ..store import CounterexampleStore
+from ..store import CounterexampleStore, new_entry
 from .algorithm import (
     Known,
     RefineSettings,
@@ -81,25 +81,14 @@ def store_left(
             rolled.append((k, robustness, spec.saddle_step(trajectory, run.fixtures) if failing else None))
     points = np.array([spec.space.to_unit(spec.space.to_vector(k[0])) for k, _, _ in rolled])
     groups = group_failures(points.reshape(len(rolled), spec.space.dim), [r for _, r, _ in rolled], seed)
-
-    def entry(k: Known, mode: int, robustness: dict[str, float] | None, saddle: int | None) -> dict[str, Any]:
-        return {
-            "params": spec.space.to_params(spec.space.to_vector(k[0])),
-            "episode_seed": int(k[1]),
-            "robustness": robustness,
-            "saddle_step": saddle,
-            "kind": "refinement",
-            "mode": mode,
-            "found_by": {"search": "refinement", "seed": seed},
-        }
-
     mode_of = {int(row): mode for mode, group in enumerate(groups) for row in group}
-    entries = [  # in the order they became known
-        entry(k, mode_of[row], robustness, saddle)
+    found_by = {"search": "refinement", "seed": seed}
+    entries = [  # in the order they became known; params as the searches and the store gave them
+        new_entry(k[0], k[1], robustness, saddle, "refinement", mode_of[row], found_by)
         for row, (k, robustness, saddle) in enumerate(rolled)
         if row in mode_of
     ]
-    entries += [entry(k, len(groups), None, None) for k in faulted]
+    entries += [new_entry(k[0], k[1], None, None, "refinement", len(groups), found_by) for k in faulted]
     return store.add(spec, entries)
 
 
