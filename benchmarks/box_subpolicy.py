@@ -29,16 +29,15 @@ from refinement import RECHECK_SEEDS, load_spec, uniform_failing
 from pytest_policysafety import find_counterexamples, load_policy
 from pytest_policysafety.policies import MlpPolicy
 from pytest_policysafety.refine import algorithm
-from pytest_policysafety.refine.algorithm import (
-    RefineSettings,
-    SpecFailures,
-    _known_of,
+from pytest_policysafety.refine.algorithm import SpecFailures, refine_policy
+from pytest_policysafety.refine.evidence import (
+    known_of,
     nominal_states_and_reward,
-    refine_policy,
     replay_known,
 )
 from pytest_policysafety.refine.network import save as save_policy
 from pytest_policysafety.refine.network import to_network
+from pytest_policysafety.refine.settings import RefineSettings
 from pytest_policysafety.refine.subpolicy import (
     SUBPOLICY_ENVS,
     Start,
@@ -97,9 +96,9 @@ def main() -> None:
     policy = load_policy(example_policy_path(args.env))
     assert isinstance(policy, MlpPolicy)
     before = find_counterexamples(spec, policy)
-    known = _known_of(before.failures)
+    known = known_of(before.failures)
     settings = RefineSettings()
-    failure_starts = algorithm._starts([SpecFailures(spec, before.failures)])
+    failure_starts = algorithm.saddle_starts([SpecFailures(spec, before.failures)])
     scale = failure_starts[0].scale
     box = train_draws(spec, TRAIN_DRAWS, scale)
     mixed = half_and_half(box, failure_starts)

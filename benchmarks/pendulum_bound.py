@@ -37,7 +37,7 @@ from examples import example_policy_path, load_json, result_path, save_json
 from refinement import load_spec
 
 from pytest_policysafety import find_counterexamples, load_policy
-from pytest_policysafety.refine.algorithm import RefineSettings
+from pytest_policysafety.refine.settings import RefineSettings
 
 DT, G, L, M, MAX_TORQUE, STEPS = 0.05, 10.0, 1.0, 1.0, 2.0, 200
 

@@ -28,7 +28,7 @@ from pathlib import Path
 from examples import ROOT, example_module, example_policy_path, result_path, save_json
 
 from pytest_policysafety import find_counterexamples, load_policy
-from pytest_policysafety.refine.algorithm import nominal_states_and_reward
+from pytest_policysafety.refine.evidence import nominal_states_and_reward
 
 SPEC = "test_pole_upright_with_heavier_pole"
 FINAL_SEEDS = (5000, 6000, 7000)

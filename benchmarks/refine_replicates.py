@@ -27,14 +27,13 @@ from examples import example_policy_path, parse_seeds, result_path
 from refinement import load_spec, uniform_failing
 
 from pytest_policysafety import find_counterexamples, load_policy
-from pytest_policysafety.refine.algorithm import (
-    RefineSettings,
-    SpecFailures,
-    _known_of,
+from pytest_policysafety.refine.algorithm import SpecFailures, refine_policy
+from pytest_policysafety.refine.evidence import (
+    known_of,
     nominal_states_and_reward,
-    refine_policy,
     replay_known,
 )
+from pytest_policysafety.refine.settings import RefineSettings
 
 
 def parse_variant(text: str) -> dict:
@@ -65,7 +64,7 @@ def main() -> None:
     spec = load_spec(args.env)
     policy = load_policy(example_policy_path(args.env))
     before = find_counterexamples(spec, policy)
-    known = _known_of(before.failures)
+    known = known_of(before.failures)
     old_failing = uniform_failing(spec, policy, args.draws)
     old_reward = nominal_states_and_reward(spec, policy, 20, 0)[1]
     print(

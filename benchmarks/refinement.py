@@ -24,17 +24,16 @@ import numpy as np
 from examples import example_module, example_policy_path, machine, result_path
 
 from pytest_policysafety import find_counterexamples, load_policy
-from pytest_policysafety.refine.algorithm import (
-    RefineSettings,
-    SpecRun,
-    _known_of,
+from pytest_policysafety.refine.evidence import (
+    known_of,
     nominal_states_and_reward,
     paired_distance,
-    refine_until_safe,
     replay_known,
     replay_robustness,
 )
 from pytest_policysafety.refine.network import save
+from pytest_policysafety.refine.rounds import SpecRun, refine_until_safe
+from pytest_policysafety.refine.settings import RefineSettings
 
 SPECS = {
     "cartpole": "test_pole_upright_with_heavier_pole",
@@ -127,8 +126,8 @@ def run(
     # which policy's failures are they: pi_new's further-search failures replayed on pi_old (how
     # many the correction created, pi_old passing them) and pi_old's replayed on pi_new (how many
     # it repaired)
-    new_failures = [_known_of(a.failures) for a in final]
-    old_failures = [_known_of(a.failures) for a in original]
+    new_failures = [known_of(a.failures) for a in final]
+    old_failures = [known_of(a.failures) for a in original]
     return {
         "env": env,
         "spec": spec.name,

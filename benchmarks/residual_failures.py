@@ -45,19 +45,18 @@ from examples import example_policy_path, result_path
 from refinement import RECHECK_SEEDS, load_spec, uniform_failing
 
 from pytest_policysafety import find_counterexamples, load_policy
-from pytest_policysafety.refine import algorithm
-from pytest_policysafety.refine.algorithm import (
-    RefineSettings,
-    SpecRun,
-    _known_of,
-    _merge_known,
+from pytest_policysafety.refine import rounds
+from pytest_policysafety.refine.correction import CorrectionData, correct, reference_samples
+from pytest_policysafety.refine.evidence import (
+    known_of,
+    merge_known,
     nominal_states_and_reward,
-    refine_until_safe,
     replay_known,
     replay_robustness,
 )
-from pytest_policysafety.refine.correction import CorrectionData, correct, reference_samples
 from pytest_policysafety.refine.network import export, to_network
+from pytest_policysafety.refine.rounds import SpecRun, refine_until_safe
+from pytest_policysafety.refine.settings import RefineSettings
 
 ENV = "lunarlander"
 AIMS = (0.0, 0.1, -0.1, 0.2, -0.2, 0.3, -0.3)
@@ -70,7 +69,7 @@ def refine(seed: int, work: Path) -> None:
     spec, old = load_spec(ENV), load_policy(example_policy_path(ENV))
     before = find_counterexamples(spec, old)
     candidates, found = [], []
-    refine_policy, search = algorithm.refine_policy, algorithm.find_counterexamples
+    refine_policy, search = rounds.refine_policy, rounds.find_counterexamples
 
     def keep_candidates(current, groups, settings):
         refined = refine_policy(current, groups, settings)
@@ -85,21 +84,21 @@ def refine(seed: int, work: Path) -> None:
 
     def keep_failures(*args, **kwargs):
         result = search(*args, **kwargs)
-        found.extend(_known_of(result.failures))
+        found.extend(known_of(result.failures))
         return result
 
-    algorithm.refine_policy, algorithm.find_counterexamples = keep_candidates, keep_failures
+    rounds.refine_policy, rounds.find_counterexamples = keep_candidates, keep_failures
     try:
         settings = RefineSettings(subpolicy_steps=100_000, subpolicy="box", seed=seed)
         outcome = refine_until_safe(
             old, [SpecRun(ENV, spec, before, None, spec.budget, spec.seed)], settings, 3
         )
     finally:
-        algorithm.refine_policy, algorithm.find_counterexamples = refine_policy, search
+        rounds.refine_policy, rounds.find_counterexamples = refine_policy, search
     work.mkdir(parents=True, exist_ok=True)
     record = {
         "seed": seed,
-        "before_known": _known_of(before.failures),
+        "before_known": known_of(before.failures),
         "found": found,
         "candidates": candidates,
         "best_iteration": outcome.best_iteration,
@@ -119,7 +118,7 @@ def _distinct(lists) -> list:
     """The known failures of ``lists`` in order, each (params, reset seed) once."""
     out: list = []
     for known in lists:
-        _merge_known(out, known)
+        merge_known(out, known)
     return out
 
 

@@ -28,7 +28,7 @@ from examples import example_policy_path, result_path
 from refinement import load_spec
 
 from pytest_policysafety import load_policy
-from pytest_policysafety.refine.algorithm import nominal_trajectories
+from pytest_policysafety.refine.evidence import nominal_trajectories
 
 ENV = "lunarlander"
 EPISODES = 100

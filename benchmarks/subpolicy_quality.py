@@ -23,13 +23,13 @@ from refinement import load_spec, uniform_failing
 
 from pytest_policysafety import find_counterexamples, load_policy
 from pytest_policysafety.refine.algorithm import (
-    RefineSettings,
     SpecFailures,
-    _starts,
     global_state_kept,
-    nominal_states_and_reward,
+    saddle_starts,
 )
+from pytest_policysafety.refine.evidence import nominal_states_and_reward
 from pytest_policysafety.refine.network import to_network
+from pytest_policysafety.refine.settings import RefineSettings
 from pytest_policysafety.refine.subpolicy import (
     SUBPOLICY_ENVS,
     StartsBeforeSaddle,
@@ -49,7 +49,7 @@ def main() -> None:
     spec = load_spec(args.env)
     old = load_policy(example_policy_path(args.env))
     before = find_counterexamples(spec, old)
-    starts = _starts([SpecFailures(spec, before.failures)])
+    starts = saddle_starts([SpecFailures(spec, before.failures)])
     rows = [
         {
             "policy": "pi_old",

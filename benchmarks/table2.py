@@ -64,14 +64,11 @@ from stable_baselines3.common.vec_env import VecNormalize
 
 from pytest_policysafety import SafetySpec, find_counterexamples, load_policy
 from pytest_policysafety.policies import Policy
-from pytest_policysafety.refine import algorithm
-from pytest_policysafety.refine.algorithm import (
-    RefineSettings,
-    SpecFailures,
-    SpecRun,
-    nominal_states_and_reward,
-    refine_until_safe,
-)
+from pytest_policysafety.refine import algorithm, rounds
+from pytest_policysafety.refine.algorithm import SpecFailures
+from pytest_policysafety.refine.evidence import nominal_params, nominal_states_and_reward
+from pytest_policysafety.refine.rounds import SpecRun, refine_until_safe
+from pytest_policysafety.refine.settings import RefineSettings
 from pytest_policysafety.refine.subpolicy import (
     SUBPOLICY_ENVS,
     Start,
@@ -100,7 +97,7 @@ def nominal_starts(spec: SafetySpec, count: int, scale: float) -> list[Start]:
     environment's own physics and reset distribution (the parameters nominal rollouts use)."""
 
     simulator = spec.simulator()
-    params = algorithm._nominal_params(spec, simulator)
+    params = nominal_params(spec, simulator)
     simulator.close()
     return episode_starts(spec, scale, ((params, NOMINAL_SEED + i) for i in range(count)))
 
@@ -244,35 +241,36 @@ def check(spec: SafetySpec, policy: Policy, seeds: Sequence[int], shipped_failur
 @contextlib.contextmanager
 def phase_timer() -> Iterator[dict[str, float]]:
     """Seconds spent in each phase of ``refine_until_safe``, by timing the functions of
-    ``pytest_policysafety.refine.algorithm`` it calls (restored on exit)."""
+    ``pytest_policysafety.refine.algorithm`` and ``.rounds`` it calls (restored on exit)."""
     spent: dict[str, float] = {}
     names = {
-        "train_subpolicy": "pi_c PPO",
-        "_corrected_data": "pi_c corrected rollouts",
-        "correct": "correction (PPO clip + retention)",
-        "find_counterexamples": "re-check searches",
-        "paired_distance": "variation distance",
-        "nominal_states_and_reward": "nominal rollouts",
+        (algorithm, "train_subpolicy"): "pi_c PPO",
+        (algorithm, "_corrected_data"): "pi_c corrected rollouts",
+        (algorithm, "correct"): "correction (PPO clip + retention)",
+        (rounds, "find_counterexamples"): "re-check searches",
+        (rounds, "paired_distance"): "variation distance",
+        (algorithm, "nominal_states_and_reward"): "nominal rollouts",
+        (rounds, "nominal_states_and_reward"): "nominal rollouts",
     }
-    originals = {name: getattr(algorithm, name) for name in names}
+    originals = {key: getattr(*key) for key in names}
 
-    def timed(name: str):
+    def timed(key: tuple[Any, str]):
         def call(*args: Any, **kwargs: Any) -> Any:
             started = time.perf_counter()
             try:
-                return originals[name](*args, **kwargs)
+                return originals[key](*args, **kwargs)
             finally:
-                spent[names[name]] = spent.get(names[name], 0.0) + time.perf_counter() - started
+                spent[names[key]] = spent.get(names[key], 0.0) + time.perf_counter() - started
 
         return call
 
-    for name in names:
-        setattr(algorithm, name, timed(name))
+    for key in names:
+        setattr(*key, timed(key))
     try:
         yield spent
     finally:
-        for name, original in originals.items():
-            setattr(algorithm, name, original)
+        for (module, name), original in originals.items():
+            setattr(module, name, original)
 
 
 def row_d(spec, env, shipped, before, settings, iterations, shipped_steps, seeds) -> dict:
@@ -323,7 +321,7 @@ def run(env: str, args: argparse.Namespace, save: Callable[[dict], None]) -> dic
     started = time.perf_counter()
     before = find_counterexamples(spec, shipped)
     first_search_s = time.perf_counter() - started
-    failure_starts = algorithm._starts([SpecFailures(spec, before.failures)])
+    failure_starts = algorithm.saddle_starts([SpecFailures(spec, before.failures)])
     scale = failure_starts[0].scale
     nominal = nominal_starts(spec, NOMINAL_STARTS, scale)
     mixed = half_and_half(nominal, failure_starts)

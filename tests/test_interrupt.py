@@ -12,6 +12,8 @@ import time
 import psutil
 import pytest
 
+from pytest_policysafety import load_policy
+
 SPEC = """
 import os
 import signal
@@ -467,11 +469,13 @@ def test_heavy_pole(trajectory):
 """
 
 
-def _refinement_signalled(pytester, policy_path, report, name, when, *refine):
+def _refinement_signalled(pytester, policy_path, report, where, when, *refine, store="none"):
     """Run ``pytest --refine`` with ``refine``'s options on a project with the heavy-pole spec and
-    pi_old, whose conftest wraps ``pytest_policysafety.refine.algorithm.<name>`` to send SIGTERM
-    to its own process on the calls for which ``when`` (a Python expression in ``calls``, the
-    calls so far) is true; return its exit status and output."""
+    pi_old, whose conftest wraps ``where`` ("module.name": the name as the module
+    ``pytest_policysafety.refine.<module>`` looks it up) to send SIGTERM to its own process on the
+    calls for which ``when`` (a Python expression in ``calls``, the calls so far) is true; return
+    its exit status and output. ``store``: ``--safety-store``."""
+    module, name = where.split(".")
     policy = pytester.path / "cartpole.zip"
     policy.write_bytes(policy_path.read_bytes())
     pytester.makeconftest(
@@ -479,9 +483,9 @@ def _refinement_signalled(pytester, policy_path, report, name, when, *refine):
 import os
 import signal
 
-import pytest_policysafety.refine.algorithm as algorithm
+import pytest_policysafety.refine.{module} as module
 
-real, calls = algorithm.{name}, []
+real, calls = module.{name}, []
 
 
 def wrapped(*args, **kwargs):
@@ -491,11 +495,17 @@ def wrapped(*args, **kwargs):
     return real(*args, **kwargs)
 
 
-algorithm.{name} = wrapped
+module.{name} = wrapped
 """
     )
     pytester.makepyfile(test_specs=HEAVY_POLE_SPEC)
-    options = [f"--policy={policy}", "--refine", *refine, "--safety-store=none", f"--safety-report={report}"]
+    options = [
+        f"--policy={policy}",
+        "--refine",
+        *refine,
+        f"--safety-store={store}",
+        f"--safety-report={report}",
+    ]
     return _finish(_start(pytester, *options), [], seconds=300)
 
 
@@ -505,7 +515,7 @@ def test_sigterm_in_a_rounds_second_try_keeps_the_first_tries_figures(
     # the real refinement, with the signal sent (to this process) as the round's second try begins
     report = tmp_path / "report.json"
     status, out = _refinement_signalled(
-        pytester, cartpole_policy_path, report, "refine_policy", "len(calls) == 2",
+        pytester, cartpole_policy_path, report, "rounds.refine_policy", "len(calls) == 2",
         "--refine-steps=8000", "--refine-iterations=1", "--refine-checks=1", "--refine-tries=2",
     )  # fmt: skip
     assert status == 2, out
@@ -531,7 +541,7 @@ def test_sigterm_as_a_finished_round_is_scored_keeps_the_round_and_says_where(
     # (a correction with this learning rate leaves pi_new at pi_old: round 1 does not pass)
     report = tmp_path / "report.json"
     status, out = _refinement_signalled(
-        pytester, cartpole_policy_path, report, "_replay_unseen", "len(calls) == 1",
+        pytester, cartpole_policy_path, report, "rounds._replay_unseen", "len(calls) == 1",
         "--refine-steps=8000", "--refine-lr=1e-9", "--refine-iterations=2", "--refine-checks=1",
     )  # fmt: skip
     assert status == 2, out
@@ -554,7 +564,7 @@ def test_sigterm_as_pi_c_s_checkpoints_are_judged_stops_the_round_and_writes_no_
     # checkpoints (--refine-checkpoints), after its training and before the correction
     report = tmp_path / "report.json"
     status, out = _refinement_signalled(
-        pytester, cartpole_policy_path, report, "replay_known",
+        pytester, cartpole_policy_path, report, "algorithm.replay_known",
         "any(f.name == '_keep_best_checkpoint' for f in __import__('traceback').extract_stack())",
         "--refine-subpolicy=box", "--refine-steps=2048", "--refine-checkpoints=3",
         "--refine-iterations=1", "--refine-checks=1",
@@ -568,3 +578,28 @@ def test_sigterm_as_pi_c_s_checkpoints_are_judged_stops_the_round_and_writes_no_
     record = _record(report, "test_heavy_pole")
     assert record["outcome"] == "failed" and record["counterexamples"]  # the search's findings are kept
     assert sorted(p.name for p in pytester.path.glob("*.zip")) == ["cartpole.zip"]
+
+
+def test_sigterm_as_the_written_policys_failures_are_stored_keeps_the_policy_and_says_so(
+    pytester, cartpole_policy_path, tmp_path
+):
+    # the real refinement, with the signal sent as the written policy's failures begin to be added
+    # to the counterexample store: the policy is written by then, and is kept
+    report = tmp_path / "report.json"
+    status, out = _refinement_signalled(
+        pytester, cartpole_policy_path, report, "session.store_left", "len(calls) == 1",
+        "--refine-steps=8000", "--refine-iterations=1", "--refine-out=out/best.zip", store=".policysafety",
+    )  # fmt: skip
+    assert status == 2, out
+    written = pytester.path / "out" / "best.zip"
+    assert (
+        f"; interrupted while adding its failures to the counterexample store (0 added), so pytest "
+        f"--policy={written} may pass where it fails\n"
+    ) in out
+    assert "Traceback" not in out and "interrupts.py" not in out
+    section = json.loads(report.read_text())["refinement"]
+    assert section["interrupted"] is True and section["output"] == str(written)
+    assert section["stored"] == {"added": 0, "files": [], "kind": "refinement"}
+    assert load_policy(written).format == "sb3"  # the written policy is whole
+    entries = json.loads((pytester.path / ".policysafety/test_specs/test_heavy_pole.json").read_text())
+    assert entries["counterexamples"] and all(e["kind"] != "refinement" for e in entries["counterexamples"])

@@ -18,14 +18,7 @@ from pytest_policysafety import (
     piecewise_constant,
     safety_spec,
 )
-from pytest_policysafety.refine.algorithm import (
-    RefineSettings,
-    SpecFailures,
-    nominal_states_and_reward,
-    refine_policy,
-    replay_known,
-    reward_shortfall,
-)
+from pytest_policysafety.refine.algorithm import SpecFailures, refine_policy
 from pytest_policysafety.refine.correction import (
     CorrectionData,
     clipped_objective,
@@ -33,9 +26,15 @@ from pytest_policysafety.refine.correction import (
     reference_samples,
 )
 from pytest_policysafety.refine.distance import trajectory_distance, variation_distance
+from pytest_policysafety.refine.evidence import (
+    nominal_states_and_reward,
+    replay_known,
+    reward_shortfall,
+)
 from pytest_policysafety.refine.network import export, save, to_network
 from pytest_policysafety.refine.replay import ReplayMismatch, replay_to
 from pytest_policysafety.refine.session import interrupted_message, stored_known
+from pytest_policysafety.refine.settings import RefineSettings
 from pytest_policysafety.refine.subpolicy import (
     SUBPOLICY_ENVS,
     Start,
@@ -720,6 +719,72 @@ def test_a_refinement_better_than_its_input_that_does_not_pass_writes_its_best_a
     # every stored entry is among the failures known at the end: the replay fails exactly those
     assert record["store"]["still_failing"] == spec["after"]["known_failures"]
     assert record["store"]["added"] == 0  # a replay that finds them again adds nothing
+
+
+ALWAYS_FAILING_SPEC = """
+
+@safety_spec(env="CartPole-v1", bounds={"masspole": (0.05, 0.25)}, budget=6, shrink_budget=0)
+def test_always_tilted(trajectory):
+    return -1.0 - 0.0 * np.abs(trajectory.signal("theta")).max()
+"""
+
+
+def test_a_store_file_that_cannot_be_written_is_named_and_the_other_specs_failures_are_still_added(
+    pytester, heavy_pole_project
+):
+    # a second spec that every policy fails (so the written policy leaves failures of both), and
+    # a conftest that turns the heavy-pole spec's store file into a directory just before the
+    # refinement adds to it: a real OSError from the filesystem, hit in the last step
+    policy = heavy_pole_project
+    pytester.makepyfile(test_lander=REFINE_SPEC + ALWAYS_FAILING_SPEC)
+    pytester.makeconftest(
+        """
+import pytest_policysafety.refine.session as session
+
+real = session.store_left
+
+
+def sabotaged(store, *args, **kwargs):
+    if store.path.name == "test_heavy_pole.json":
+        store.path.unlink()
+        store.path.mkdir()
+    return real(store, *args, **kwargs)
+
+
+session.store_left = sabotaged
+"""
+    )
+    result = pytester.runpytest(
+        f"--policy={policy}",
+        "--refine",
+        "--refine-steps=8000",
+        "--refine-iterations=1",
+        "--refine-out=out/best.zip",
+        "--safety-report=r.json",
+    )
+    result.stdout.fnmatch_lines(
+        [
+            "*written to*out/best.zip",
+            "the failures *out/best.zip still fails were not all added to the counterexample store: "
+            ".policysafety/test_lander/test_heavy_pole.json: Is a directory",
+            "* failures that *out/best.zip still fails were added to the counterexample store "
+            "(.policysafety/test_lander/test_always_tilted.json): pytest --policy=*out/best.zip replays them first",
+        ]
+    )
+    assert "Traceback" not in result.stdout.str() and "INTERNALERROR" not in result.stdout.str()
+    assert result.ret == pytest.ExitCode.TESTS_FAILED
+    section = json.loads((pytester.path / "r.json").read_text())["refinement"]
+    assert section["output"] == str(pytester.path / "out" / "best.zip")
+    assert load_policy(pytester.path / "out" / "best.zip").format == "sb3"  # the policy stays written
+    assert "test_heavy_pole.json" in section["store_error"]
+    assert section["stored"]["files"] == [".policysafety/test_lander/test_always_tilted.json"]
+    entries = json.loads((pytester.path / ".policysafety/test_lander/test_always_tilted.json").read_text())
+    left = [e for e in entries["counterexamples"] if e["kind"] == "refinement"]
+    assert section["stored"]["added"] == len(left) > 0
+    (tilted,) = [s for s in section["specs"] if s["nodeid"].endswith("test_always_tilted")]
+    # every failure of the always-failing spec known at the end (the store's entries of pi_old's
+    # run among them) fails the written policy too, and the file now holds each of them once
+    assert len(entries["counterexamples"]) == tilted["after"]["known_failures"]
 
 
 def test_refine_seed_draws_another_refinement_and_is_recorded(pytester, heavy_pole_project):

@@ -21,17 +21,16 @@ from ..search.regions import group_failures
 from ..spec import SafetySpec
 from ..spec_item import ORIGIN_KEY, RESULT_KEY, RUN_KEY
 from ..store import CounterexampleStore, new_entry
-from .algorithm import (
-    Known,
-    RefineSettings,
+from .algorithm import judges_checkpoints
+from .evidence import Known, replay_trajectories
+from .network import save
+from .rounds import (
     SpecRun,
     counted,
-    judges_checkpoints,
     refine_until_safe,
-    replay_trajectories,
     try_named,
 )
-from .network import save
+from .settings import RefineSettings
 
 
 def stored_known(store: str | None, nodeid: str, spec: SafetySpec) -> list[Known]:
@@ -278,8 +277,12 @@ def refine_session(session: pytest.Session, options: Options) -> dict[str, Any] 
                 )
                 stop.refinement = section  # type: ignore[attr-defined]
                 raise
-            except (OSError, SpecError) as exc:
-                errors.append(f"{store.shown_path}: {exc.problem if isinstance(exc, SpecError) else exc}")
+            except SpecError as exc:
+                errors.append(f"{store.shown_path}: {exc.problem}")
+                continue
+            except OSError as exc:  # the file's own error by its reason; another file's in full
+                own = exc.strerror and exc.filename and Path(exc.filename) == store.path
+                errors.append(f"{store.shown_path}: {exc.strerror if own else exc}")
                 continue
             section["stored"]["added"] += added
             if added:
