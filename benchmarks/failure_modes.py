@@ -31,15 +31,13 @@ import argparse
 import contextlib
 import json
 import math
-import os
-import platform
 import statistics
 import time
 from datetime import date
 from pathlib import Path
 
 import numpy as np
-from examples import result_path
+from examples import machine, result_path
 from threadpoolctl import threadpool_limits
 
 from pytest_policysafety.falsify import SEARCHES
@@ -193,7 +191,7 @@ def main() -> None:
             )
     out = {
         "date": date.today().isoformat(),
-        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores (shared)",
+        "machine": machine(),
         "command": f"python benchmarks/failure_modes.py --problems {' '.join(args.problems)} --seeds "
         + " ".join(map(str, args.seeds))
         + f" --out {args.out}"

@@ -19,8 +19,6 @@ Writes ``benchmarks/results/first_failure/<--out>.json`` and prints a Markdown t
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import statistics
 import time
 from collections.abc import Callable
@@ -28,7 +26,7 @@ from datetime import date
 from pathlib import Path
 
 import numpy as np
-from examples import result_path, save_json
+from examples import machine, result_path, save_json
 from threadpoolctl import threadpool_limits
 
 from pytest_policysafety import load_policy, safety_spec
@@ -166,7 +164,7 @@ def main() -> None:
             )
     out = {
         "date": date.today().isoformat(),
-        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
+        "machine": machine(),
         "command": f"python benchmarks/first_failure.py --seeds {args.seeds} --first-seed {args.first_seed} "
         f"--budget {args.budget} "
         f"--searches {' '.join(args.searches)} --batch {args.batch} --out {args.out}",

@@ -23,14 +23,12 @@ Writes ``benchmarks/results/high_dim_search/<--out>.json`` and prints a Markdown
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import statistics
 from datetime import date
 from pathlib import Path
 
 import numpy as np
-from examples import result_path, save_json
+from examples import machine, result_path, save_json
 from first_failure import first_failure, spec_problem, styblinski_tang
 from threadpoolctl import threadpool_limits
 
@@ -112,7 +110,7 @@ def main() -> None:
             )
     out = {
         "date": date.today().isoformat(),
-        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, shared",
+        "machine": machine(),
         "command": f"python benchmarks/high_dim_search.py --seeds {args.seeds} "
         f"--first-seed {args.first_seed} "
         f"--bo-budget {args.bo_budget} "

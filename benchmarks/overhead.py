@@ -34,7 +34,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import statistics
 import time
 import warnings
@@ -43,7 +42,7 @@ from datetime import date
 from pathlib import Path
 
 import numpy as np
-from examples import result_path, save_json
+from examples import machine, result_path, save_json
 from scipy.linalg import cho_solve, cholesky, solve_triangular
 from scipy.optimize import minimize
 from sklearn.exceptions import ConvergenceWarning
@@ -250,7 +249,7 @@ def main() -> None:
         command += f" --sizes {' '.join(map(str, args.sizes))} --dims {' '.join(map(str, args.dims))}"
     out = {
         "date": date.today().isoformat(),
-        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
+        "machine": machine(),
         "command": command + f" --repeats {args.repeats} --refit-every {args.refit_every}",
         "blas_threads": sorted({i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"}),
         "load_average": [load_before, os.getloadavg()[0]],  # 1-minute, at the start and the end

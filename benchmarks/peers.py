@@ -41,7 +41,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import platform
 import statistics
 import time
@@ -51,7 +50,7 @@ from importlib import metadata
 from pathlib import Path
 
 import numpy as np
-from examples import parse_seeds, result_path, save_json
+from examples import machine, parse_seeds, result_path, save_json
 from failure_modes import problem as planted_problem
 from first_failure import analytic_problem, cartpole_problem
 from high_dim_search import synthetic_problem
@@ -343,7 +342,7 @@ def main() -> None:
         print("\n".join(summary(name, p, tools, budget)), flush=True)
     out = {
         "date": date.today().isoformat(),
-        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, shared",
+        "machine": machine(),
         "python": platform.python_version(),
         "command": f"python benchmarks/peers.py --problems {' '.join(args.problems)} --tools "
         f"{' '.join(args.tools)} --seeds {args.seeds}"

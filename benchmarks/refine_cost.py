@@ -25,7 +25,7 @@ import time
 from datetime import date
 from pathlib import Path
 
-from examples import ROOT, example_module, example_policy_path, result_path, save_json
+from examples import ROOT, example_module, example_policy_path, machine, result_path, save_json
 
 from pytest_policysafety import find_counterexamples, load_policy
 from pytest_policysafety.refine.evidence import nominal_states_and_reward
@@ -135,7 +135,9 @@ def main() -> None:
                 row = rows[-1]
                 print(f"repeat {repeat}: {name} {row['wall_s']:.1f} s, passed {row['passed']}", flush=True)
     path = result_path(__file__, args.out)
-    save_json(path, {"date": str(date.today()), "spec": SPEC, "train": trains, "refine": rows})
+    document = {"date": str(date.today()), "machine": machine(), "spec": SPEC}
+    document.update(train=trains, refine=rows)
+    save_json(path, document)
     print(table(rows, trains))
     print(f"-> {path}")
 

@@ -13,13 +13,11 @@ Writes ``benchmarks/results/search_settings/<--out>.json`` and prints a Markdown
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import statistics
 from datetime import date
 from pathlib import Path
 
-from examples import result_path, save_json
+from examples import machine, result_path, save_json
 from first_failure import analytic_problem, cartpole_problem, first_failure
 from high_dim_search import synthetic_problem
 from threadpoolctl import threadpool_limits
@@ -91,7 +89,7 @@ def main() -> None:
         print(f"| {design} | " + " | ".join(cells) + " |")
     out = {
         "date": date.today().isoformat(),
-        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, shared",
+        "machine": machine(),
         "command": f"python benchmarks/search_settings.py --seeds {args.seeds} --budget {args.budget} "
         f"--problems {' '.join(args.problems)} --out {args.out}",
         "rollouts_to_first_failure": results,

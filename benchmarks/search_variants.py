@@ -18,13 +18,11 @@ from __future__ import annotations
 import argparse
 import contextlib
 import math
-import os
-import platform
 import statistics
 from datetime import date
 
 import numpy as np
-from examples import result_path, save_json
+from examples import machine, result_path, save_json
 from first_failure import first_failure
 from scipy.special import erfcx, log_ndtr
 from search_settings import tuning_problem
@@ -317,7 +315,7 @@ def main() -> None:
         result_path(__file__.replace("search_variants", "search_settings"), f"{args.out}.json"),
         {
             "date": date.today().isoformat(),
-            "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, shared",
+            "machine": machine(),
             "command": f"python benchmarks/search_variants.py --seeds {args.seeds} --batch {args.batch} "
             f"--problems {' '.join(args.problems)} --variants {' '.join(args.variants)} --out {args.out}",
             "budgets": BUDGETS,

@@ -55,7 +55,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from examples import ROOT, example_policy_path, load_json, result_path, save_json
+from examples import ROOT, example_policy_path, load_json, machine, result_path, save_json
 from refinement import SPECS, load_spec
 from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback
@@ -449,6 +449,7 @@ def save(files: tuple, env: str, command: str, started: float, entry: dict, comp
         "rows": rows,
         "command": command,
         "saved": datetime.now(UTC).isoformat(timespec="seconds"),
+        "machine": machine(),
         "wall_s": time.perf_counter() - started,
         "complete": complete,
     }
