@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import math
 import os
+import stat
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -321,7 +322,8 @@ def _store(config: pytest.Config) -> str | None:
     blocked = _file_on_the_way(Path(store))
     if blocked is not None:
         raise pytest.UsageError(
-            f"--safety-store must be a directory (it is created if missing), but {blocked} is a file"
+            f"--safety-store must be a directory (it is created if missing), but {blocked} is "
+            f"{_kind_of(blocked)}"
         )
     return store
 
@@ -334,7 +336,8 @@ def _report(config: pytest.Config) -> str | None:
         raise pytest.UsageError(f"--safety-report must be a file path, but {report} is a directory")
     blocked = _file_on_the_way(Path(report).parent)
     if blocked is not None:
-        raise pytest.UsageError(f"--safety-report {report} cannot be written: {blocked} is a file")
+        what = f"{blocked} is {_kind_of(blocked)}"
+        raise pytest.UsageError(f"--safety-report {report} cannot be written: {what}")
     return report
 
 
@@ -344,6 +347,22 @@ def _file_on_the_way(directory: Path) -> Path | None:
         if path.exists():
             return None if path.is_dir() else path
     return None
+
+
+def _kind_of(path: Path) -> str:
+    """What an existing path that is not a directory is, for a message: "a file", "a character
+    device", ..."""
+    mode = path.stat().st_mode
+    for test, kind in (
+        (stat.S_ISREG, "a file"),
+        (stat.S_ISCHR, "a character device"),
+        (stat.S_ISBLK, "a block device"),
+        (stat.S_ISFIFO, "a named pipe"),
+        (stat.S_ISSOCK, "a socket"),
+    ):
+        if test(mode):
+            return kind
+    return "not a regular file"
 
 
 def default_output(policy: str | Path) -> Path:
@@ -356,7 +375,8 @@ def refined_output(policy: str, out: str | None) -> str:
     """The file ``--refine`` writes: ``out``, else :func:`default_output` of ``policy``.
 
     Raises ``pytest.UsageError`` before any work when it cannot be written: it is the input
-    policy, a directory, below a file, or in a directory without write permission.
+    policy, a directory, a device or a pipe, below a file, or in a directory without write
+    permission.
     """
     given = out is not None
     path = Path(out) if given else default_output(policy)
@@ -365,9 +385,11 @@ def refined_output(policy: str, out: str | None) -> str:
         raise pytest.UsageError(f"{what} is the input policy: the refined policy never overwrites it")
     if path.is_dir():
         raise pytest.UsageError(f"{what} must be a file path, but it is a directory")
+    if path.exists() and not path.is_file():  # a device or a pipe: the policy must be a file to run
+        raise pytest.UsageError(f"{what} must be a file path, but it is {_kind_of(path)}")
     blocked = _file_on_the_way(path.parent)
     if blocked is not None:
-        raise pytest.UsageError(f"{what} cannot be written: {blocked} is a file")
+        raise pytest.UsageError(f"{what} cannot be written: {blocked} is {_kind_of(blocked)}")
     existing = next(p for p in (path.parent, *path.parent.parents) if p.exists())
     try:  # a probe file: permission bits alone do not tell (root, read-only mounts, /proc)
         with tempfile.TemporaryFile(dir=existing):

@@ -1,6 +1,8 @@
 """The pytest plugin end to end: real policy, real rollouts, run through pytester."""
 
 import json
+import os
+import stat
 
 import pytest
 
@@ -279,6 +281,25 @@ def test_a_refine_output_that_cannot_be_written_stops_the_session_before_any_wor
     assert result.ret == pytest.ExitCode.USAGE_ERROR
     result.stderr.fnmatch_lines([f"ERROR: {problem}"])
     result.stdout.no_fnmatch_line("*collected*")  # before collection: no spec ran
+
+
+def test_a_refine_output_that_is_a_device_is_a_usage_error_and_is_left_as_it_was(
+    specs, cartpole_policy_path, tmp_path
+):
+    # --refine-out=/dev/null passed every check, and the refined policy then replaced the device
+    # with a regular file (as root: /dev/null for every process); a node in tmp_path stands in
+    (specs.path / "policy.zip").write_bytes(cartpole_policy_path.read_bytes())
+    device = tmp_path / "null"
+    try:
+        os.mknod(device, 0o666 | stat.S_IFCHR, os.makedev(1, 3))
+    except PermissionError:
+        pytest.skip("creating a device node needs root (CAP_MKNOD)")
+    result = specs.runpytest("--policy=policy.zip", "--refine", f"--refine-out={device}")
+    assert result.ret == pytest.ExitCode.USAGE_ERROR
+    result.stderr.fnmatch_lines(
+        [f"ERROR: --refine-out {device} must be a file path, but it is a character device"]
+    )
+    assert stat.S_ISCHR(device.stat().st_mode)
 
 
 def test_the_default_refine_output_is_checked_too(specs, cartpole_policy_path):

@@ -6,6 +6,9 @@ with everything the search found before it.
 """
 
 import json
+import os
+import stat
+import threading
 
 import gymnasium as gym
 import numpy as np
@@ -651,6 +654,48 @@ def test_an_unknown_env_module_and_bad_env_kwargs_are_one_line_spec_errors(pytes
     )
     out = result.stdout.str()
     assert "rollout.py" not in out and "gymnasium/envs/registration.py" not in out
+
+
+def _device_node(path):
+    """A character device at ``path`` with /dev/null's numbers (1, 3); skips without CAP_MKNOD."""
+    try:
+        os.mknod(path, 0o666 | stat.S_IFCHR, os.makedev(1, 3))
+    except PermissionError:
+        pytest.skip("creating a device node needs root (CAP_MKNOD)")
+
+
+def test_a_report_into_a_device_a_pipe_or_through_a_link_is_written_there_and_replaces_none(
+    pytester, cartpole_policy_path, tmp_path
+):
+    # --safety-report=/dev/null (no report kept) and /dev/stdout (the report piped on): an atomic
+    # replace put a regular file in the device's place, which as root broke /dev/null for every
+    # process on the machine; a device node in tmp_path stands in for it here
+    pytester.makepyfile(test_specs=STORE_FAULT_SPEC)
+    run = [f"--policy={cartpole_policy_path}", "--safety-store=none"]  # the spec fails: a report to write
+    device = tmp_path / "null"
+    _device_node(device)
+    result = pytester.runpytest(*run, f"--safety-report={device}")
+    assert result.ret == pytest.ExitCode.TESTS_FAILED, result.stdout.str()
+    assert stat.S_ISCHR(device.stat().st_mode)  # still the device, nothing left beside it
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["null"]
+    # a named pipe: the report is written into it, for the reader at its other end
+    pipe = tmp_path / "pipe"
+    os.mkfifo(pipe)
+    read: list[str] = []
+    reader = threading.Thread(target=lambda: read.append(pipe.read_text()))
+    reader.start()
+    result = pytester.runpytest(*run, f"--safety-report={pipe}")
+    reader.join(timeout=60)
+    assert result.ret == pytest.ExitCode.TESTS_FAILED and stat.S_ISFIFO(pipe.stat().st_mode)
+    assert json.loads(read[0])["specs"][0]["nodeid"].endswith("test_upright")
+    # a link stays a link: the file it points to gets the report
+    (tmp_path / "reports").mkdir()
+    link = tmp_path / "report.json"
+    link.symlink_to(tmp_path / "reports" / "latest.json")
+    result = pytester.runpytest(*run, f"--safety-report={link}")
+    assert result.ret == pytest.ExitCode.TESTS_FAILED and link.is_symlink()
+    assert json.loads((tmp_path / "reports" / "latest.json").read_text())["specs"]
+    assert sorted(p.name for p in (tmp_path / "reports").iterdir()) == ["latest.json"]
 
 
 def test_a_report_path_that_is_a_directory_and_a_store_that_is_a_file_are_usage_errors(
