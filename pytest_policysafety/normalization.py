@@ -101,8 +101,19 @@ def load_normalization(path: str | Path, *, trust: bool = False) -> ObservationN
     ``trust``, from SB3's pickled ``vecnormalize.pkl``. Raises :class:`PolicyError` naming the file."""
     shown = str(path)
     path = Path(path)
+    if path.exists() and not path.is_file():
+        raise PolicyError(f"{shown}: a directory, a device or a pipe, not an observation normalisation file")
     if not path.is_file():
         raise PolicyError(f"{shown}: no such observation normalisation file")
+    try:
+        return _read_normalization(shown, path, trust)
+    except OSError as exc:  # the file exists but its bytes cannot be read (EIO, EACCES, gone)
+        raise PolicyError(
+            f"{shown}: cannot read the observation normalisation file: {exc.strerror or exc}"
+        ) from None
+
+
+def _read_normalization(shown: str, path: Path, trust: bool) -> ObservationNormalization:
     with path.open("rb") as f:
         head = f.read(1)
     if zipfile.is_zipfile(path):  # .npz

@@ -721,14 +721,18 @@ def load_policy(
     ``prefix`` and ``activation`` (torch's class name: ``"Tanh"``, ``"ReLU"``, ...)
     describe a ``torch.save(state_dict)`` or ``.safetensors`` MLP; ``normalization`` is a file of
     observation statistics (:func:`~.normalization.load_normalization`); ``limits`` cap every
-    zip read without trust. Raises :class:`PolicyError` for a missing, empty, truncated, pickled,
-    oversized or unknown file, for non-finite weights, and, without ``trust``, for TorchScript and
-    for an SB3 file that only SB3's own (unpickling) loader can read.
+    zip read without trust. Raises :class:`PolicyError` for a missing, unreadable, empty,
+    truncated, pickled, oversized or unknown file (or a device or a pipe), for non-finite
+    weights, and, without ``trust``, for TorchScript and for an SB3 file that only SB3's own
+    (unpickling) loader can read.
     """
     path = Path(path)
     if activation not in _ACTIVATIONS:
         raise PolicyError(f"activation {activation!r} is not one of {sorted(_ACTIVATIONS)}")
-    policy = _load_file(path, trust, prefix, activation, limits or ArchiveLimits())
+    try:
+        policy = _load_file(path, trust, prefix, activation, limits or ArchiveLimits())
+    except OSError as exc:  # the file exists but its bytes cannot be read (EIO, EACCES, gone)
+        raise PolicyError(f"{path}: cannot read the policy file: {exc.strerror or exc}") from None
     if normalization is None:
         return policy
     return NormalizedPolicy(policy, load_normalization(normalization, trust=trust))  # type: ignore[arg-type]
@@ -739,6 +743,8 @@ def _load_file(
 ) -> MlpPolicy | TorchScriptPolicy | TrustedSB3Policy:
     if path.is_dir():
         raise PolicyError(f"{path}: a directory, not a policy file")
+    if path.exists() and not path.is_file():
+        raise PolicyError(f"{path}: a device or a pipe, not a policy file")
     if not path.is_file():
         raise PolicyError(f"{path}: no such policy file")
     with path.open("rb") as f:

@@ -252,6 +252,31 @@ def test_policy_file_problems_are_errors_naming_the_file(
     result.stdout.fnmatch_lines(["*ERROR at setup of test_good*", f"E   *PolicyError: {path}: {problem}"])
 
 
+@pytest.mark.parametrize(
+    "option, path, problem",
+    [
+        ("--policy", "/dev/zero", "a device or a pipe, not a policy file"),
+        ("--policy", "/proc/self/mem", "cannot read the policy file: Input/output error"),
+        ("--policy-normalization", "/proc/self/mem", "cannot read the observation normalisation file: *"),
+    ],
+)
+def test_a_policy_file_that_is_a_device_or_cannot_be_read_is_an_error_naming_it(
+    pytester, cartpole_policy_path, option, path, problem
+):
+    # /dev/zero would be read for ever; reading /proc/self/mem at 0 fails with EIO: before, an
+    # OSError's traceback through the loader
+    if not os.path.exists(path):
+        pytest.skip(f"{path} does not exist here")
+    policy = path if option == "--policy" else cartpole_policy_path
+    pytester.makepyfile(test_specs=MALFORMED)
+    extra = [] if option == "--policy" else [f"{option}={path}"]
+    result = pytester.runpytest(f"--policy={policy}", *extra, "-k", "good")
+    result.assert_outcomes(errors=1)
+    result.stdout.fnmatch_lines(["*ERROR at setup of test_good*", f"E   *PolicyError: {path}: {problem}"])
+    out = result.stdout.str()
+    assert "policies.py" not in out and "normalization.py" not in out and "OSError" not in out
+
+
 SPACES = """
 import gymnasium as gym
 from pytest_policysafety import safety_spec
