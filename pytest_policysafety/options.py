@@ -39,7 +39,7 @@ class Option:
     :class:`RefineOptions`); ``kind``: ``flag`` (on/off, ini type bool), ``int``, ``float``,
     ``fraction`` (strictly between 0 and 1), ``path`` (relative to the invocation directory, or
     to the ini file's for the ini key), ``text``, ``choice``, or one with its own rule
-    (``store``, ``report``, ``workers``, ``timeout``, ``activation``); ``minimum`` and
+    (``store``, ``report``, ``artifacts``, ``workers``, ``timeout``, ``activation``); ``minimum`` and
     ``maximum``: the least and greatest value a number may take; ``shown_default``: how the help
     shows the default when ``default`` itself would not say it.
     """
@@ -112,7 +112,7 @@ OPTIONS: tuple[Option, ...] = (
     Option("--safety-store", "safety_store", "store", "store",
            "counterexamples replayed before each search ('none': off)",
            shown_default="<rootdir>/.policysafety", metavar="PATH"),
-    Option("--safety-artifacts", "safety_artifacts", "artifacts", "path",
+    Option("--safety-artifacts", "safety_artifacts", "artifacts", "artifacts",
            "write each failing spec's trajectory, plots and failure map to this directory", metavar="DIR"),
     Option("--safety-render", "safety_render", "render", "flag",
            "with --safety-artifacts, also write a GIF of each counterexample", default=False),
@@ -338,7 +338,34 @@ def _report(config: pytest.Config) -> str | None:
     if blocked is not None:
         what = f"{blocked} is {_kind_of(blocked)}"
         raise pytest.UsageError(f"--safety-report {report} cannot be written: {what}")
+    if Path(report).is_file() or not Path(report).exists():  # a device or a pipe is written into
+        _writable_in(f"--safety-report {report}", Path(report).parent)
     return report
+
+
+def _artifacts(config: pytest.Config) -> str | None:
+    folder = _path(config, "safety_artifacts", "safety_artifacts")
+    if folder is None:
+        return None
+    blocked = _file_on_the_way(Path(folder))
+    if blocked is not None:
+        raise pytest.UsageError(
+            f"--safety-artifacts must be a directory (it is created if missing), but {blocked} is "
+            f"{_kind_of(blocked)}"
+        )
+    _writable_in(f"--safety-artifacts {folder}", Path(folder))
+    return folder
+
+
+def _writable_in(what: str, folder: Path) -> None:
+    """Raise ``pytest.UsageError`` (``what`` names the option and path) unless a file can be
+    created in ``folder``, or in its nearest existing ancestor when it does not exist yet."""
+    existing = next(p for p in (folder, *folder.parents) if p.exists())
+    try:  # a probe file: permission bits alone do not tell (root, read-only mounts, /proc)
+        with tempfile.TemporaryFile(dir=existing):
+            pass
+    except OSError as exc:
+        raise pytest.UsageError(f"{what} cannot be written in {existing}: {exc.strerror}") from None
 
 
 def _file_on_the_way(directory: Path) -> Path | None:
@@ -390,12 +417,7 @@ def refined_output(policy: str, out: str | None) -> str:
     blocked = _file_on_the_way(path.parent)
     if blocked is not None:
         raise pytest.UsageError(f"{what} cannot be written: {blocked} is {_kind_of(blocked)}")
-    existing = next(p for p in (path.parent, *path.parent.parents) if p.exists())
-    try:  # a probe file: permission bits alone do not tell (root, read-only mounts, /proc)
-        with tempfile.TemporaryFile(dir=existing):
-            pass
-    except OSError as exc:
-        raise pytest.UsageError(f"{what} cannot be written in {existing}: {exc.strerror}") from None
+    _writable_in(what, path.parent)
     return str(path)
 
 
@@ -469,6 +491,7 @@ def _value(config: pytest.Config, option: Option) -> Any:
         "activation": _activation,
         "store": lambda c, o: _store(c),
         "report": lambda c, o: _report(c),
+        "artifacts": lambda c, o: _artifacts(c),
     }
     return rules[kind](config, option)
 

@@ -146,6 +146,7 @@ class _Reporter:
         self.release_sigterm = release_sigterm  # interrupts.sigterm_as_interrupt's restore
         self.records: list[dict[str, Any]] = []
         self.refinement: dict[str, Any] | None = None
+        self.report_error = ""  # why --safety-report could not be written, if it could not
 
     @pytest.hookimpl(wrapper=True)
     def pytest_runtestloop(self, session: pytest.Session) -> Any:
@@ -208,11 +209,20 @@ class _Reporter:
         if self.options.report:
             from .report import write_report
 
-            write_report(Path(self.options.report), self.options, self.records, self.refinement)
+            try:
+                write_report(Path(self.options.report), self.options, self.records, self.refinement)
+            except OSError as exc:  # checked writable at the start; a full disk, a folder gone since
+                self.report_error = f"--safety-report {self.options.report} could not be written: {exc}"
+                if session.exitstatus == pytest.ExitCode.OK:  # a CI gate must not pass without it
+                    session.exitstatus = pytest.ExitCode.USAGE_ERROR
         self.release_sigterm()  # everything is written: a SIGTERM from here on just ends the process
 
     def pytest_terminal_summary(self, terminalreporter: Any) -> None:
-        if not self.records or hasattr(self.config, "workerinput"):
+        if hasattr(self.config, "workerinput"):
+            return
+        if not self.records:
+            if self.report_error:  # said even when no spec ran: the report was asked for
+                terminalreporter.write_line(self.report_error, red=True)
             return
         from .report import summary_lines
 
@@ -225,5 +235,7 @@ class _Reporter:
             terminalreporter.section("policysafety refinement")
             for line in refinement_lines(self.refinement):
                 terminalreporter.write_line(line)
-        if self.options.report:
+        if self.report_error:
+            terminalreporter.write_line(self.report_error, red=True)
+        elif self.options.report:
             terminalreporter.write_line(f"JSON report: {self.options.report}")

@@ -120,13 +120,18 @@ def run_spec_item(
     if options.artifacts is not None:
         from .artifacts import ArtifactWarning, write_spec_artifacts
 
-        artifacts = write_spec_artifacts(
-            options.artifacts, request.node.nodeid, spec, policy, result, fixtures, render=options.render
-        )
-        for problem in artifacts.problems:
+        try:
+            artifacts = write_spec_artifacts(
+                options.artifacts, request.node.nodeid, spec, policy, result, fixtures, render=options.render
+            )
+        except OSError as exc:  # a full disk, a folder gone: the spec's verdict still stands
+            problems = [f"could not write the artifacts of {request.node.nodeid}: {exc}"]
+        else:
+            problems = artifacts.problems
+            if artifacts.plot is not None:
+                request.node.stash[PLOT_KEY] = artifacts.plot
+        for problem in problems:
             warnings.warn(ArtifactWarning(problem), stacklevel=1)
-        if artifacts.plot is not None:
-            request.node.stash[PLOT_KEY] = artifacts.plot
     if result.passed:
         if result.known is not None:
             result.known.warn()

@@ -689,6 +689,99 @@ def _device_node(path):
         pytest.skip("creating a device node needs root (CAP_MKNOD)")
 
 
+@pytest.mark.parametrize(
+    ("option", "problem"),
+    [
+        (
+            "--safety-report=/proc/report.json",
+            "--safety-report /proc/report.json cannot be written in /proc: *",
+        ),
+        (
+            "--safety-artifacts=/proc/artifacts",
+            "--safety-artifacts /proc/artifacts cannot be written in /proc: *",
+        ),
+        (
+            "--safety-artifacts=afile",
+            "--safety-artifacts must be a directory (it is created if missing), but */afile is a file",
+        ),
+    ],
+)
+def test_a_report_or_artifacts_path_that_cannot_be_written_stops_the_session_before_any_work(
+    pytester, cartpole_policy_path, option, problem
+):
+    # before: the search ran, and the write failed at its end (the artifacts as a traceback in
+    # place of the spec's failure; the report as a traceback after the whole session)
+    pytester.makepyfile(test_specs=STORE_FAULT_SPEC)
+    (pytester.path / "afile").write_text("")
+    result = pytester.runpytest(f"--policy={cartpole_policy_path}", option)
+    assert result.ret == pytest.ExitCode.USAGE_ERROR
+    result.stderr.fnmatch_lines([f"ERROR: {problem}"])
+    result.stdout.no_fnmatch_line("*collected*")
+
+
+def test_a_report_or_artifacts_folder_gone_during_the_run_is_said_and_the_verdicts_stand(
+    pytester, cartpole_policy_path
+):
+    # the folders are fine at the start; a conftest replaces each by a file once the spec has
+    # run, before its artifacts and the session's report are written: real OSErrors at the end
+    pytester.makepyfile(test_specs=STORE_FAULT_SPEC)
+    pytester.makeconftest(
+        """
+import shutil
+from pathlib import Path
+
+import pytest
+
+
+def _block(folder):
+    shutil.rmtree(folder, ignore_errors=True)
+    Path(folder).write_text("")
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_pyfunc_call(pyfuncitem):
+    _block("artifacts")
+    return (yield)
+
+
+def pytest_sessionfinish(session):
+    _block("reports")
+"""
+    )
+    (pytester.path / "artifacts").mkdir()
+    (pytester.path / "reports").mkdir()
+    options = ["--safety-artifacts=artifacts", "--safety-report=reports/r.json", "--safety-store=none"]
+    result = pytester.runpytest(f"--policy={cartpole_policy_path}", *options)
+    out = result.stdout.str()
+    # the spec's own failure, its counterexample and notes, not an OSError in its place
+    result.assert_outcomes(failed=1)
+    result.stdout.fnmatch_lines(
+        [
+            "*SafetySpecFailure: safety spec 'test_upright' violated*",
+            "*ArtifactWarning: could not write the artifacts of test_specs.py::test_upright: *",
+            "--safety-report */reports/r.json could not be written: *",
+        ]
+    )
+    assert "Traceback" not in out and "JSON report:" not in out
+    assert result.ret == pytest.ExitCode.TESTS_FAILED  # the verdict's status, kept
+    # when every spec passed, the status says the report is missing: a CI gate must not go green
+    pytester.makepyfile(
+        test_specs="""
+from pytest_policysafety import safety_spec
+
+@safety_spec(env="CartPole-v1", bounds={"masspole": (0.05, 0.25)}, budget=3)
+def test_always_fine(trajectory):
+    return 1.0
+"""
+    )
+    (pytester.path / "reports").unlink()
+    (pytester.path / "reports").mkdir()
+    result = pytester.runpytest(f"--policy={cartpole_policy_path}", "--safety-report=reports/r.json")
+    result.assert_outcomes(passed=1)
+    result.stdout.fnmatch_lines(["--safety-report */reports/r.json could not be written: *"])
+    assert result.ret == pytest.ExitCode.USAGE_ERROR
+
+
 def test_a_report_into_a_device_a_pipe_or_through_a_link_is_written_there_and_replaces_none(
     pytester, cartpole_policy_path, tmp_path
 ):
