@@ -78,7 +78,7 @@ def failure_message(result: SpecResult) -> str:
     if result.fault is not None:
         return (
             f"{result.fault} ({fault_where(result.fault)}); "
-            f"{len(result.failures)} failing rollouts of {len(result.evaluations)} before it"
+            f"{_rollouts(len(result.failures))} of {len(result.evaluations)} before it"
         )
     return (
         f"safety spec {result.spec!r} violated: {violated_predicates(result)}; "
@@ -112,9 +112,14 @@ def _in_modes(result: SpecResult) -> str:
     return f" in {n} failure mode{'' if n == 1 else 's'}"
 
 
+def _rollouts(count: int) -> str:
+    """``"1 failing rollout"``, ``"3 failing rollouts"``."""
+    return f"{count} failing rollout{'' if count == 1 else 's'}"
+
+
 def _failing(result: SpecResult) -> str:
     """How many rollouts failed, of the search's and of certification's."""
-    text = f"{result.failing_evaluations} failing rollouts of {len(result.evaluations)}"
+    text = f"{_rollouts(result.failing_evaluations)} of {len(result.evaluations)}"
     if result.certificate is not None:
         text += f" and {result.certificate.failures} of {result.certificate.rollouts} certification rollouts"
     return text

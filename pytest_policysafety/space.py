@@ -61,6 +61,12 @@ def _pair(spec_name: str, label: str, value: object) -> tuple[float, float]:
         raise SpecError(spec_name, f"bounds for {label!r} must be numbers, got {value!r}") from None
     if not (math.isfinite(low) and math.isfinite(high)):
         raise SpecError(spec_name, f"bounds for {label!r} must be finite, got ({low}, {high})")
+    if low == high:  # a value held fixed: no dimension to search
+        raise SpecError(
+            spec_name,
+            f"bounds for {label!r} need low < high, got ({low}, {high}): a value held fixed is not "
+            "searched; set it in setup= instead (it runs after reset and the adapter)",
+        )
     if not low < high:
         raise SpecError(spec_name, f"bounds for {label!r} need low < high, got ({low}, {high})")
     return low, high

@@ -106,7 +106,8 @@ def test_good(trajectory):
 
 MALFORMED_MESSAGES = [
     "*SpecError: safety spec 'test_low_above_high': bounds for 'masspole' need low < high, got (0.2, 0.1)",
-    "*SpecError: safety spec 'test_low_equals_high': bounds for 'masspole' need low < high, got (0.1, 0.1)",
+    "*SpecError: safety spec 'test_low_equals_high': bounds for 'masspole' need low < high, got (0.1, 0.1): "
+    "a value held fixed is not searched; set it in setup= instead (it runs after reset and the adapter)",
     "*SpecError: safety spec 'test_nan_bound': bounds for 'masspole' must be finite, got (0.05, nan)",
     "*SpecError: safety spec 'test_infinite_bound': bounds for 'masspole' must be finite, got (-inf, 0.15)",
     "*SpecError: safety spec 'test_empty_bounds': bounds must be a non-empty mapping of name -> (low, high)",
