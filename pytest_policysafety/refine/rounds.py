@@ -15,7 +15,7 @@ import numpy as np
 
 from ..falsify import find_counterexamples
 from ..policies import Policy
-from ..result import SpecResult
+from ..result import Counterexample, SpecResult
 from ..search import DEFAULT_BATCH
 from ..spec import SafetySpec
 from .algorithm import Refinement, SpecFailures, refine_policy
@@ -135,6 +135,122 @@ def try_seed(seed: int, iteration: int, attempt: int) -> int:
     return seed + iteration + TRY_SEED_STRIDE * attempt
 
 
+@dataclass
+class _Evidence:
+    """What a refinement's candidates are judged on, growing as its searches find more: per spec
+    (nodeid), every failure found so far (``failures``: with trajectories, which the next round
+    refines on) and every known failure (``known``: params and episode seed; pi_old's, the
+    store's, the searches'), and pi_old's figures (``before``). ``say`` hears the phase lines."""
+
+    original: Policy
+    runs: Sequence[SpecRun]
+    settings: RefineSettings
+    iterations: int
+    say: Callable[[str], None]
+    failures: dict[str, list[Counterexample]] = field(init=False)
+    known: dict[str, list[Known]] = field(init=False)
+    before: dict[str, dict[str, Any]] = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.failures = {run.nodeid: list(run.result.failures) for run in self.runs}
+        self.known = {}
+        for run in self.runs:
+            self.known[run.nodeid] = known_of(run.result.failures)
+            merge_known(self.known[run.nodeid], run.stored)
+        self.before = {
+            run.nodeid: {
+                "known_failures": len(run.result.failures),
+                "failing_evaluations": len(run.result.failures),
+                "failure_modes": len(run.result.failure_modes),
+                "evaluations": len(run.result.evaluations),
+                "seed": run.result.seed,
+                "nominal_reward": self.reward(run.spec, self.original),
+            }
+            for run in self.runs
+        }
+
+    def reward(self, spec: SafetySpec, policy: Policy) -> float:
+        """``policy``'s nominal reward on ``spec``: the mean return of the settings' nominal
+        episodes, reset seeds 0, 1, ... (the same for every policy)."""
+        return nominal_states_and_reward(spec, policy, self.settings.reward_rollouts, 0)[1]
+
+    def check(
+        self,
+        kind: str,
+        policy: Policy,
+        iteration: int,
+        record: dict[str, Any],
+        rewards: Mapping[str, float] | None = None,
+        attempt: int = 0,
+    ) -> _Candidate:
+        """Replay the known failures on ``policy`` and run the round's fresh searches of it;
+        its figures go into ``record``. ``rewards``: its nominal reward per spec, if known;
+        ``attempt``: the round's try it came from (0 for the first)."""
+        checking = time.perf_counter()
+        where = _round_named(iteration, self.iterations, attempt, self.settings.tries)
+        replaying = counted(sum(len(self.known[run.nodeid]) for run in self.runs), "known failure")
+        fresh_searches = counted(self.settings.checks, "fresh search", "fresh searches")
+        self.say(f"{where}: re-checking {kind}: {replaying} replayed, {fresh_searches} per spec")
+        candidate = _Candidate(iteration, policy, record, {}, kind, attempt=attempt)
+        for run in self.runs:
+            # every failure known as the check begins, the round's earlier candidates' finds included
+            failed = replay_known(
+                run.spec, policy, self.known[run.nodeid], run.fixtures, self.settings.rollout_timeout
+            )
+            candidate.failed[run.nodeid] = list(failed)
+            searches, fresh = [], []
+            for index in range(self.settings.checks):
+                # a fresh search seed, in the same world (reset seed) the failures were found in
+                search = find_counterexamples(
+                    run.spec,
+                    policy,
+                    budget=run.budget,
+                    search=run.result.search,
+                    batch=run.batch,
+                    seed=run.seed + RECHECK_SEED_STRIDE * iteration + index,
+                    fixtures=run.fixtures,
+                    episode_seed=run.seed,
+                    workers=self.settings.workers,
+                    rollout_timeout=self.settings.rollout_timeout,
+                )
+                searches.append(_search_figures(search))
+                self.failures[run.nodeid].extend(search.failures)  # nothing found is lost
+                fresh += known_of(search.failures)
+            found = {known_key(k) for k in fresh}
+            merge_known(self.known[run.nodeid], fresh)  # the next candidate's check replays them
+            distance = paired_distance(
+                run.spec, self.original, policy, run.result.failures, self.settings.paired_rollouts, 0
+            )
+            nominal = rewards[run.nodeid] if rewards else self.reward(run.spec, policy)
+            lost = reward_shortfall({run.nodeid: nominal}, self.before, self.settings.reward_kept, "its")
+            candidate.reward_lost = candidate.reward_lost or lost
+            safe = not any(failed) and not any(f["failing_evaluations"] for f in searches)
+            candidate.after[run.nodeid] = {
+                "known_replayed": len(failed),
+                "known_failures": sum(failed),
+                "fresh_searches": searches,
+                "failing_evaluations": sum(f["failing_evaluations"] for f in searches),
+                # distinct (params, seed): the searches may evaluate a point more than once
+                "fresh_failures_distinct": len(found),
+                "passed": safe and not lost,  # a round's pass keeps the reward too
+                "nominal_reward": nominal,
+                "variation_distance": distance,
+                "keeps_reward": not lost,
+            }
+        candidate.reward = float(np.mean([f["nominal_reward"] for f in candidate.after.values()]))
+        if candidate.reward_lost:
+            record["reward_lost"] = candidate.reward_lost
+        self.say(f"{where}: {_verdict(kind, candidate, self.settings.checks)}")
+        record.update(
+            passed=candidate.passed,
+            known_failures=candidate.known_failing,
+            failing_evaluations=candidate.fresh_failing,
+            specs=candidate.after,
+            recheck_s=time.perf_counter() - checking,
+        )
+        return candidate
+
+
 def refine_until_safe(
     original: Policy,
     runs: Sequence[SpecRun],
@@ -196,97 +312,9 @@ def refine_until_safe(
     one line as each phase begins or ends (a try's refinement, a candidate's re-check).
     """
     started = time.perf_counter()
-    say = progress or (lambda text: None)
-    reward = lambda spec, policy: nominal_states_and_reward(spec, policy, settings.reward_rollouts, 0)[1]  # noqa: E731
-    failures = {run.nodeid: list(run.result.failures) for run in runs}
-    known: dict[str, list[Known]] = {}
-    for run in runs:
-        known[run.nodeid] = known_of(run.result.failures)
-        merge_known(known[run.nodeid], run.stored)
-    before = {
-        run.nodeid: {
-            "known_failures": len(run.result.failures),
-            "failing_evaluations": len(run.result.failures),
-            "failure_modes": len(run.result.failure_modes),
-            "evaluations": len(run.result.evaluations),
-            "seed": run.result.seed,
-            "nominal_reward": reward(run.spec, original),
-        }
-        for run in runs
-    }
-
-    def check(
-        kind: str,
-        policy: Policy,
-        iteration: int,
-        record: dict[str, Any],
-        rewards: Mapping[str, float] | None = None,
-        attempt: int = 0,
-    ) -> _Candidate:
-        """Replay the known failures on ``policy`` and run the round's fresh searches of it;
-        its figures go into ``record``. ``rewards``: its nominal reward per spec, if known;
-        ``attempt``: the round's try it came from (0 for the first)."""
-        checking = time.perf_counter()
-        where = _round_named(iteration, iterations, attempt, settings.tries)
-        replaying = counted(sum(len(known[run.nodeid]) for run in runs), "known failure")
-        fresh_searches = counted(settings.checks, "fresh search", "fresh searches")
-        say(f"{where}: re-checking {kind}: {replaying} replayed, {fresh_searches} per spec")
-        candidate = _Candidate(iteration, policy, record, {}, kind, attempt=attempt)
-        for run in runs:
-            # every failure known as the check begins, the round's earlier candidates' finds included
-            failed = replay_known(run.spec, policy, known[run.nodeid], run.fixtures, settings.rollout_timeout)
-            candidate.failed[run.nodeid] = list(failed)
-            searches, fresh = [], []
-            for index in range(settings.checks):
-                # a fresh search seed, in the same world (reset seed) the failures were found in
-                search = find_counterexamples(
-                    run.spec,
-                    policy,
-                    budget=run.budget,
-                    search=run.result.search,
-                    batch=run.batch,
-                    seed=run.seed + RECHECK_SEED_STRIDE * iteration + index,
-                    fixtures=run.fixtures,
-                    episode_seed=run.seed,
-                    workers=settings.workers,
-                    rollout_timeout=settings.rollout_timeout,
-                )
-                searches.append(_search_figures(search))
-                failures[run.nodeid].extend(search.failures)  # nothing found is lost
-                fresh += known_of(search.failures)
-            found = {known_key(k) for k in fresh}
-            merge_known(known[run.nodeid], fresh)  # the next candidate's check replays them
-            distance = paired_distance(
-                run.spec, original, policy, run.result.failures, settings.paired_rollouts, 0
-            )
-            nominal = rewards[run.nodeid] if rewards else reward(run.spec, policy)
-            lost = reward_shortfall({run.nodeid: nominal}, before, settings.reward_kept, "its")
-            candidate.reward_lost = candidate.reward_lost or lost
-            safe = not any(failed) and not any(f["failing_evaluations"] for f in searches)
-            candidate.after[run.nodeid] = {
-                "known_replayed": len(failed),
-                "known_failures": sum(failed),
-                "fresh_searches": searches,
-                "failing_evaluations": sum(f["failing_evaluations"] for f in searches),
-                # distinct (params, seed): the searches may evaluate a point more than once
-                "fresh_failures_distinct": len(found),
-                "passed": safe and not lost,  # a round's pass keeps the reward too
-                "nominal_reward": nominal,
-                "variation_distance": distance,
-                "keeps_reward": not lost,
-            }
-        candidate.reward = float(np.mean([f["nominal_reward"] for f in candidate.after.values()]))
-        if candidate.reward_lost:
-            record["reward_lost"] = candidate.reward_lost
-        say(f"{where}: {_verdict(kind, candidate, settings.checks)}")
-        record.update(
-            passed=candidate.passed,
-            known_failures=candidate.known_failing,
-            failing_evaluations=candidate.fresh_failing,
-            specs=candidate.after,
-            recheck_s=time.perf_counter() - checking,
-        )
-        return candidate
+    evidence = _Evidence(original, runs, settings, iterations, progress or (lambda text: None))
+    say, reward, check = evidence.say, evidence.reward, evidence.check
+    failures, known, before = evidence.failures, evidence.known, evidence.before
 
     records = [] if records is None else records
     current, reasons, steps = original, [], settings.subpolicy_steps
