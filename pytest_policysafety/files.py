@@ -3,7 +3,41 @@
 from __future__ import annotations
 
 import os
+import stat
+import sys
 from pathlib import Path
+
+#: Folders whose entries are the system's: a device, a process's file descriptor (``/dev/stdout``,
+#: ``/dev/fd/3``, ``/proc/self/fd/1``). A path there is written into, never replaced.
+SYSTEM_FOLDERS = (Path("/dev"), Path("/proc"))
+
+
+def kind_of(path: Path) -> str:
+    """What an existing ``path`` is, for a message: "a file", "a directory", "a character
+    device", "a block device", "a named pipe", "a socket" (following links)."""
+    mode = path.stat().st_mode
+    for test, kind in (
+        (stat.S_ISREG, "a file"),
+        (stat.S_ISDIR, "a directory"),
+        (stat.S_ISCHR, "a character device"),
+        (stat.S_ISBLK, "a block device"),
+        (stat.S_ISFIFO, "a named pipe"),
+        (stat.S_ISSOCK, "a socket"),
+    ):
+        if test(mode):
+            return kind
+    return "not a regular file"
+
+
+def written_in_place(path: Path) -> bool:
+    """Whether :func:`write_atomic` writes into ``path`` instead of replacing it: an existing
+    path that is neither a file nor a directory (a device, a named pipe), or any path under
+    :data:`SYSTEM_FOLDERS` (``/dev/stdout`` leads to whatever stdout is, a regular file too when
+    it is redirected to one: replacing that file would take the shell's output away from it)."""
+    absolute = Path(os.path.abspath(path))
+    if any(absolute.is_relative_to(folder) for folder in SYSTEM_FOLDERS):
+        return True
+    return path.exists() and not path.is_file() and not path.is_dir()
 
 
 def write_atomic(path: Path, data: str | bytes, mode: int | None = None) -> None:
@@ -12,15 +46,15 @@ def write_atomic(path: Path, data: str | bytes, mode: int | None = None) -> None
 
     Creates the parent directories; the temporary file (``.<name>.<pid>.tmp`` beside the file
     replaced) is fsynced before ``os.replace`` and removed whatever stops the write. A symbolic
-    link stays: the file it points to is replaced. An existing path that is neither a file nor a
-    directory (a device such as ``/dev/null``, a named pipe, ``/dev/stdout`` on a pipe or a
-    terminal) is written into and never replaced (``mode`` is not applied): replacing it would put
-    a file in a device's place, which as root breaks ``/dev/null`` for every process.
+    link stays: the file it points to is replaced. A path :func:`written_in_place` (``/dev/null``,
+    ``/dev/stdout``, a named pipe) is appended to and never replaced, and ``mode`` is not
+    applied: replacing ``/dev/null`` would put a file in the device's place, which as root breaks
+    it for every process. A named pipe without a reader raises ``OSError`` (ENXIO) at once
+    instead of waiting for one.
     """
     data = data.encode("utf-8") if isinstance(data, str) else data
-    if path.exists() and not path.is_file() and not path.is_dir():
-        with open(path, "wb") as handle:
-            handle.write(data)
+    if written_in_place(path):
+        _append(path, data)
         return
     path = Path(os.path.realpath(path))
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -36,3 +70,40 @@ def write_atomic(path: Path, data: str | bytes, mode: int | None = None) -> None
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+
+
+def _append(path: Path, data: bytes) -> None:
+    """Write ``data`` at the end of what ``path`` leads to, without truncating it; a path that is
+    not there raises ``FileNotFoundError``.
+
+    What is this process's own stdout or stderr (``/dev/stdout``, ``/dev/fd/1``, a log both are
+    redirected to) is written through that descriptor, after Python's buffers: a second open
+    of a log the shell opened without ``O_APPEND`` would be overwritten by the output after it."""
+    target = os.stat(path)
+    for fd, stream in ((1, sys.stdout), (2, sys.stderr)):
+        try:
+            ours = os.path.samestat(target, os.fstat(fd))
+        except OSError:  # not open
+            continue
+        if ours:
+            for buffered in {stream, sys.__stdout__, sys.__stderr__}:
+                if buffered is not None:
+                    buffered.flush()
+            _write_all(fd, data)
+            return
+    fifo = stat.S_ISFIFO(target.st_mode)
+    # a pipe opens at once or fails (ENXIO: no reader); the writes then block as usual
+    nonblocking = getattr(os, "O_NONBLOCK", 0) if fifo else 0
+    fd = os.open(path, os.O_WRONLY | os.O_APPEND | nonblocking)  # never created: it is there
+    try:
+        if nonblocking:
+            os.set_blocking(fd, True)
+        _write_all(fd, data)
+    finally:
+        os.close(fd)
+
+
+def _write_all(fd: int, data: bytes) -> None:
+    view = memoryview(data)
+    while view:
+        view = view[os.write(fd, view) :]

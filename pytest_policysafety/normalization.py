@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from .errors import PolicyError
+from .files import kind_of
 
 #: The names of the file's entries, in the order written.
 FIELDS = ("mean", "var", "epsilon", "clip")
@@ -102,21 +103,18 @@ def load_normalization(path: str | Path, *, trust: bool = False) -> ObservationN
     shown = str(path)
     path = Path(path)
     if path.exists() and not path.is_file():
-        raise PolicyError(f"{shown}: a directory, a device or a pipe, not an observation normalisation file")
+        raise PolicyError(f"{shown}: {kind_of(path)}, not an observation normalisation file")
     if not path.is_file():
         raise PolicyError(f"{shown}: no such observation normalisation file")
     try:
-        return _read_normalization(shown, path, trust)
+        with path.open("rb") as f:
+            head = f.read(1)
+        is_zip = zipfile.is_zipfile(path)
     except OSError as exc:  # the file exists but its bytes cannot be read (EIO, EACCES, gone)
         raise PolicyError(
             f"{shown}: cannot read the observation normalisation file: {exc.strerror or exc}"
         ) from None
-
-
-def _read_normalization(shown: str, path: Path, trust: bool) -> ObservationNormalization:
-    with path.open("rb") as f:
-        head = f.read(1)
-    if zipfile.is_zipfile(path):  # .npz
+    if is_zip:  # .npz
         try:
             with np.load(path, allow_pickle=False) as npz:
                 values = {name: npz[name] for name in npz.files if name in FIELDS}

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import math
 import os
-import stat
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -14,6 +13,7 @@ from typing import Any
 
 import pytest
 
+from .files import kind_of, written_in_place
 from .refine.settings import (
     CORRECTION_LEARNING_RATES,
     MAX_CHECKPOINTS,
@@ -323,7 +323,7 @@ def _store(config: pytest.Config) -> str | None:
     if blocked is not None:
         raise pytest.UsageError(
             f"--safety-store must be a directory (it is created if missing), but {blocked} is "
-            f"{_kind_of(blocked)}"
+            f"{kind_of(blocked)}"
         )
     return store
 
@@ -336,10 +336,17 @@ def _report(config: pytest.Config) -> str | None:
         raise pytest.UsageError(f"--safety-report must be a file path, but {report} is a directory")
     blocked = _file_on_the_way(Path(report).parent)
     if blocked is not None:
-        what = f"{blocked} is {_kind_of(blocked)}"
+        what = f"{blocked} is {kind_of(blocked)}"
         raise pytest.UsageError(f"--safety-report {report} cannot be written: {what}")
-    if Path(report).is_file() or not Path(report).exists():  # a device or a pipe is written into
-        _writable_in(f"--safety-report {report}", Path(report).parent)
+    if _asks_for_help(config):
+        return report
+    if not written_in_place(Path(report)):
+        _writable_in(f"--safety-report {report}", _replaced_in(Path(report)))
+    elif not Path(report).exists():
+        raise pytest.UsageError(
+            f"--safety-report {report} does not exist: under /dev and /proc the report goes only into "
+            "what is there (/dev/null, /dev/stdout)"
+        )
     return report
 
 
@@ -351,10 +358,23 @@ def _artifacts(config: pytest.Config) -> str | None:
     if blocked is not None:
         raise pytest.UsageError(
             f"--safety-artifacts must be a directory (it is created if missing), but {blocked} is "
-            f"{_kind_of(blocked)}"
+            f"{kind_of(blocked)}"
         )
-    _writable_in(f"--safety-artifacts {folder}", Path(folder))
+    if not _asks_for_help(config):
+        _writable_in(f"--safety-artifacts {folder}", Path(folder))
     return folder
+
+
+def _asks_for_help(config: pytest.Config) -> bool:
+    """``pytest --help``: it writes nothing, so an ini file's output paths are not probed (a
+    path meant for CI must not stop ``--help`` on another machine)."""
+    return bool(getattr(config.option, "help", False))
+
+
+def _replaced_in(path: Path) -> Path:
+    """The folder :func:`write_atomic` creates its temporary file in for ``path``: the folder of
+    the file a link points to."""
+    return Path(os.path.realpath(path)).parent
 
 
 def _writable_in(what: str, folder: Path) -> None:
@@ -365,7 +385,18 @@ def _writable_in(what: str, folder: Path) -> None:
         with tempfile.TemporaryFile(dir=existing):
             pass
     except OSError as exc:
-        raise pytest.UsageError(f"{what} cannot be written in {existing}: {exc.strerror}") from None
+        raise pytest.UsageError(
+            f"{what} cannot be written: nothing can be created in {existing} ({exc.strerror})"
+        ) from None
+
+
+def why_unwritable(path: Path, exc: OSError) -> str:
+    """Why writing ``path`` raised ``exc``, for a message: what blocks its folder ("<folder> is a
+    file"), else the reason and the file it concerns."""
+    blocked = _file_on_the_way(path.parent)
+    if blocked is not None:
+        return f"{blocked} is {kind_of(blocked)}"
+    return f"{exc.strerror}: {exc.filename}" if exc.strerror and exc.filename else str(exc)
 
 
 def _file_on_the_way(directory: Path) -> Path | None:
@@ -374,22 +405,6 @@ def _file_on_the_way(directory: Path) -> Path | None:
         if path.exists():
             return None if path.is_dir() else path
     return None
-
-
-def _kind_of(path: Path) -> str:
-    """What an existing path that is not a directory is, for a message: "a file", "a character
-    device", ..."""
-    mode = path.stat().st_mode
-    for test, kind in (
-        (stat.S_ISREG, "a file"),
-        (stat.S_ISCHR, "a character device"),
-        (stat.S_ISBLK, "a block device"),
-        (stat.S_ISFIFO, "a named pipe"),
-        (stat.S_ISSOCK, "a socket"),
-    ):
-        if test(mode):
-            return kind
-    return "not a regular file"
 
 
 def default_output(policy: str | Path) -> Path:
@@ -413,11 +428,13 @@ def refined_output(policy: str, out: str | None) -> str:
     if path.is_dir():
         raise pytest.UsageError(f"{what} must be a file path, but it is a directory")
     if path.exists() and not path.is_file():  # a device or a pipe: the policy must be a file to run
-        raise pytest.UsageError(f"{what} must be a file path, but it is {_kind_of(path)}")
+        raise pytest.UsageError(f"{what} must be a file path, but it is {kind_of(path)}")
+    if written_in_place(path):  # /dev/stdout, /proc/...: no place for a policy file
+        raise pytest.UsageError(f"{what} must be a file path outside /dev and /proc")
     blocked = _file_on_the_way(path.parent)
     if blocked is not None:
-        raise pytest.UsageError(f"{what} cannot be written: {blocked} is {_kind_of(blocked)}")
-    _writable_in(what, path.parent)
+        raise pytest.UsageError(f"{what} cannot be written: {blocked} is {kind_of(blocked)}")
+    _writable_in(what, _replaced_in(path))
     return str(path)
 
 

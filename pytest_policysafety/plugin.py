@@ -212,7 +212,10 @@ class _Reporter:
             try:
                 write_report(Path(self.options.report), self.options, self.records, self.refinement)
             except OSError as exc:  # checked writable at the start; a full disk, a folder gone since
-                self.report_error = f"--safety-report {self.options.report} could not be written: {exc}"
+                from .options import why_unwritable
+
+                why = why_unwritable(Path(self.options.report), exc)
+                self.report_error = f"--safety-report {self.options.report} could not be written: {why}"
                 if session.exitstatus == pytest.ExitCode.OK:  # a CI gate must not pass without it
                     session.exitstatus = pytest.ExitCode.USAGE_ERROR
         self.release_sigterm()  # everything is written: a SIGTERM from here on just ends the process

@@ -43,6 +43,7 @@ import numpy as np
 
 from .archives import ArchiveLimits, open_archive, read_member
 from .errors import PolicyError
+from .files import kind_of
 from .normalization import ObservationNormalization, load_normalization
 
 Actor = Callable[[np.ndarray], Any]
@@ -729,10 +730,7 @@ def load_policy(
     path = Path(path)
     if activation not in _ACTIVATIONS:
         raise PolicyError(f"activation {activation!r} is not one of {sorted(_ACTIVATIONS)}")
-    try:
-        policy = _load_file(path, trust, prefix, activation, limits or ArchiveLimits())
-    except OSError as exc:  # the file exists but its bytes cannot be read (EIO, EACCES, gone)
-        raise PolicyError(f"{path}: cannot read the policy file: {exc.strerror or exc}") from None
+    policy = _load_file(path, trust, prefix, activation, limits or ArchiveLimits())
     if normalization is None:
         return policy
     return NormalizedPolicy(policy, load_normalization(normalization, trust=trust))  # type: ignore[arg-type]
@@ -744,13 +742,17 @@ def _load_file(
     if path.is_dir():
         raise PolicyError(f"{path}: a directory, not a policy file")
     if path.exists() and not path.is_file():
-        raise PolicyError(f"{path}: a device or a pipe, not a policy file")
+        raise PolicyError(f"{path}: {kind_of(path)}, not a policy file")
     if not path.is_file():
         raise PolicyError(f"{path}: no such policy file")
-    with path.open("rb") as f:
-        head = f.read(16)
-    size = path.stat().st_size
-    if not zipfile.is_zipfile(path):
+    try:
+        with path.open("rb") as f:
+            head = f.read(16)
+        size = path.stat().st_size
+        is_zip = zipfile.is_zipfile(path)
+    except OSError as exc:  # the file exists but its bytes cannot be read (EIO, EACCES, gone)
+        raise PolicyError(f"{path}: cannot read the policy file: {exc.strerror or exc}") from None
+    if not is_zip:
         if not head:
             raise PolicyError(f"{path}: the file is empty")
         if head.startswith(b"PK"):

@@ -269,7 +269,8 @@ def test_refine_checkpoints_outside_box_mode_is_a_usage_error_naming_both_option
         ),
         (".", "--refine-out * must be a file path, but it is a directory"),
         ("afile/refined.zip", "--refine-out */afile/refined.zip cannot be written: */afile is a file"),
-        ("/proc/refined.zip", "--refine-out /proc/refined.zip cannot be written in /proc: *"),
+        ("/proc/refined.zip", "--refine-out /proc/refined.zip must be a file path outside /dev and /proc"),
+        ("/dev/stdout", "--refine-out /dev/stdout must be a file path*"),
     ],
 )
 def test_a_refine_output_that_cannot_be_written_stops_the_session_before_any_work(

@@ -8,6 +8,8 @@ with everything the search found before it.
 import json
 import os
 import stat
+import subprocess
+import sys
 import threading
 
 import gymnasium as gym
@@ -256,7 +258,7 @@ def test_policy_file_problems_are_errors_naming_the_file(
 @pytest.mark.parametrize(
     "option, path, problem",
     [
-        ("--policy", "/dev/zero", "a device or a pipe, not a policy file"),
+        ("--policy", "/dev/zero", "a character device, not a policy file"),
         ("--policy", "/proc/self/mem", "cannot read the policy file: Input/output error"),
         ("--policy-normalization", "/proc/self/mem", "cannot read the observation normalisation file: *"),
     ],
@@ -695,11 +697,12 @@ def _device_node(path):
     [
         (
             "--safety-report=/proc/report.json",
-            "--safety-report /proc/report.json cannot be written in /proc: *",
+            "--safety-report /proc/report.json does not exist: under /dev and /proc the report goes only "
+            "into what is there (/dev/null, /dev/stdout)",
         ),
         (
             "--safety-artifacts=/proc/artifacts",
-            "--safety-artifacts /proc/artifacts cannot be written in /proc: *",
+            "--safety-artifacts /proc/artifacts cannot be written: nothing can be created in /proc (*)",
         ),
         (
             "--safety-artifacts=afile",
@@ -718,6 +721,62 @@ def test_a_report_or_artifacts_path_that_cannot_be_written_stops_the_session_bef
     assert result.ret == pytest.ExitCode.USAGE_ERROR
     result.stderr.fnmatch_lines([f"ERROR: {problem}"])
     result.stdout.no_fnmatch_line("*collected*")
+
+
+def test_a_report_to_dev_stdout_redirected_to_a_log_is_appended_to_it_and_the_log_kept(
+    pytester, cartpole_policy_path, tmp_path
+):
+    # /dev/stdout leads to the log file then: replacing that file (as the atomic write did, as
+    # root) left the shell writing pytest's output into a deleted file and the log holding only
+    # the report; under a non-root user the probe of /dev refused the path
+    pytester.makepyfile(test_specs=STORE_FAULT_SPEC)
+    log = tmp_path / "out.log"
+    with log.open("w") as out:
+        inode = os.fstat(out.fileno()).st_ino
+        subprocess.run(
+            [sys.executable, "-m", "pytest", "-p", "no:cacheprovider", f"--policy={cartpole_policy_path}",
+             "--safety-store=none", "--safety-report=/dev/stdout"],
+            cwd=pytester.path, stdout=out, stderr=subprocess.STDOUT, timeout=120, check=False,
+        )  # fmt: skip
+    text = log.read_text()
+    assert log.stat().st_ino == inode  # the same file, not one put in its place
+    start = text.index('{\n "policy"')
+    report, _ = json.JSONDecoder().raw_decode(text[start:])
+    assert report["specs"][0]["nodeid"].endswith("test_upright")
+    assert "test_specs.py F" in text[:start] and "1 failed" in text[start:]  # pytest's output, around it
+
+
+def test_a_report_to_a_named_pipe_nobody_reads_is_said_at_once_instead_of_hanging(
+    pytester, cartpole_policy_path, tmp_path
+):
+    pytester.makepyfile(
+        test_specs="""
+from pytest_policysafety import safety_spec
+
+@safety_spec(env="CartPole-v1", bounds={"masspole": (0.05, 0.25)}, budget=3)
+def test_always_fine(trajectory):
+    return 1.0
+"""
+    )
+    pipe = tmp_path / "pipe"
+    os.mkfifo(pipe)
+    result = pytester.runpytest_subprocess(
+        f"--policy={cartpole_policy_path}", f"--safety-report={pipe}", timeout=120
+    )
+    result.stdout.fnmatch_lines([f"--safety-report {pipe} could not be written: No such device or address*"])
+    assert result.ret == pytest.ExitCode.USAGE_ERROR  # every spec passed, and the report is missing
+
+
+def test_help_does_not_probe_an_ini_files_output_paths(pytester):
+    # a path meant for CI (where /proc/ci stands for a folder this machine lacks) must not stop
+    # pytest --help here; a run still checks it
+    pytester.makeini(
+        "[pytest]\nsafety_report = /proc/ci/report.json\nsafety_artifacts = /proc/ci/artifacts\n"
+    )
+    assert pytester.runpytest("--help").ret == pytest.ExitCode.OK
+    result = pytester.runpytest()
+    assert result.ret == pytest.ExitCode.USAGE_ERROR
+    result.stderr.fnmatch_lines(["ERROR: --safety-report /proc/ci/report.json does not exist*"])
 
 
 def test_a_report_or_artifacts_folder_gone_during_the_run_is_said_and_the_verdicts_stand(

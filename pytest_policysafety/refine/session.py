@@ -280,8 +280,10 @@ def refine_session(session: pytest.Session, options: Options) -> dict[str, Any] 
             except SpecError as exc:
                 errors.append(f"{store.shown_path}: {exc.problem}")
                 continue
-            except OSError as exc:  # the file's own error by its reason; another file's in full
-                own = exc.strerror and exc.filename and Path(exc.filename) == store.path
+            except OSError as exc:  # the store's own files (its temporary, its lock) by the reason
+                ours = (store.path.parent, store.root)  # the file, its temporary, its folder, the lock
+                where = Path(exc.filename) if exc.filename else None
+                own = exc.strerror and where is not None and (where in ours or where.parent in ours)
                 errors.append(f"{store.shown_path}: {exc.strerror if own else exc}")
                 continue
             section["stored"]["added"] += added
