@@ -24,7 +24,7 @@ import statistics
 import time
 from datetime import date
 
-from examples import example_policy_path, example_specs, result_path
+from examples import example_policy_path, example_specs, machine, result_path
 from threadpoolctl import threadpool_info
 
 import pytest_policysafety.falsify as falsify
@@ -100,6 +100,7 @@ def main() -> None:
             print(json.dumps(row), flush=True)
             out = {  # after every row: the slow rows can take many minutes
                 "date": date.today().isoformat(),
+                "machine": machine(),
                 "command": command,
                 "cores": len(os.sched_getaffinity(0)),
                 "default_blas_threads": threads,

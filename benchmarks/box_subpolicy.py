@@ -23,7 +23,7 @@ import time
 from datetime import date
 
 import numpy as np
-from examples import example_policy_path, result_path
+from examples import example_policy_path, machine, result_path
 from refinement import RECHECK_SEEDS, load_spec, uniform_failing
 
 from pytest_policysafety import find_counterexamples, load_policy
@@ -114,6 +114,7 @@ def main() -> None:
     def save() -> None:
         out = {
             "date": date.today().isoformat(),
+            "machine": machine(),
             "command": f"python benchmarks/box_subpolicy.py {args.env} --steps "
             f"{' '.join(map(str, args.steps))} --draws {args.draws} --seed {args.seed} --lr {args.lr} "
             f"--rollout {args.rollout} --gamma {args.gamma} --warmup {args.warmup}"

@@ -30,7 +30,7 @@ import time
 from datetime import date
 from pathlib import Path
 
-from examples import result_path
+from examples import machine, result_path
 
 ROOT = Path(__file__).resolve().parent.parent
 POLICY = ROOT / "example_project" / "policies" / "cartpole.zip"
@@ -103,7 +103,8 @@ def main() -> None:
         "date": date.today().isoformat(),
         "command": "python benchmarks/disturbance_throughput.py "
         f"--steps {args.steps} --repeats {args.repeats}" + (" --baseline DIR" if args.baseline else ""),
-        "machine": "shared 2-core machine (other test runs alongside): compare rows, not absolutes",
+        "machine": machine(),
+        "note": "shared 2-core machine (other test runs alongside): compare rows, not absolutes",
         "median_steps_per_cpu_s": medians,
         "all_steps_per_cpu_s": rates,
     }

@@ -22,7 +22,7 @@ import subprocess
 import time
 from datetime import date
 
-from examples import ROOT, example_policy_path, example_specs
+from examples import ROOT, example_policy_path, example_specs, machine
 
 from pytest_policysafety import find_counterexamples, load_policy
 from pytest_policysafety.result import SpecResult, format_params
@@ -78,6 +78,7 @@ def main() -> None:
     path = ROOT / "benchmarks" / "results" / args.out
     run = {
         "date": date.today().isoformat(),
+        "machine": machine(),
         "commit": _commit(),
         "command": f"python benchmarks/environments.py {' '.join(args.envs)} --seeds {args.seeds}"
         + (" --merge" if args.merge else ""),

@@ -24,7 +24,7 @@ from datetime import date
 from pathlib import Path
 
 import numpy as np
-from examples import result_path
+from examples import machine, result_path
 
 from pytest_policysafety import load_policy
 from pytest_policysafety.rollout import Simulator
@@ -71,6 +71,7 @@ def main() -> None:
     step_us = 1e6 / without_check
     result = {
         "date": str(date.today()),
+        "machine": machine(),
         "rollouts": args.rollouts,
         "repeats": args.repeats,
         "steps_per_s_with_episode_check": round(with_check),

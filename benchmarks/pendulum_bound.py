@@ -33,7 +33,7 @@ from datetime import date
 
 import numpy as np
 import torch
-from examples import example_policy_path, load_json, result_path, save_json
+from examples import example_policy_path, load_json, machine, result_path, save_json
 from refinement import load_spec
 
 from pytest_policysafety import find_counterexamples, load_policy
@@ -219,6 +219,7 @@ def main() -> None:
     fine = np.linspace(-MAX_TORQUE, MAX_TORQUE, 4 * (args.actions - 1) + 1)
     out = {
         "date": date.today().isoformat(),
+        "machine": machine(),
         "command": " ".join(["python benchmarks/pendulum_bound.py", *sys.argv[1:]]),
         "settings": vars(args),
         "box": [],

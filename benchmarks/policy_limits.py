@@ -22,7 +22,7 @@ import zipfile
 from datetime import date
 from pathlib import Path
 
-from examples import result_path
+from examples import machine, result_path
 
 ROOT = Path(__file__).resolve().parent.parent
 CHILD = """
@@ -87,7 +87,8 @@ def main() -> None:
             }
             rows.append(row)
             print(f"{package}: {float(seconds):.2f} s, peak RSS {float(rss):.0f} MiB: {outcome[:120]}")
-    result = {"date": str(date.today()), "member_mib": args.mib, "file_bytes": size, "rows": rows}
+    result = {"date": str(date.today()), "machine": machine(), "member_mib": args.mib, "file_bytes": size}
+    result["rows"] = rows
     out = result_path(__file__, "summary.json")
     out.write_text(json.dumps(result, indent=1) + "\n")
 

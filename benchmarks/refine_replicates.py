@@ -23,7 +23,7 @@ import statistics
 import time
 from datetime import date
 
-from examples import example_policy_path, parse_seeds, result_path
+from examples import example_policy_path, machine, parse_seeds, result_path
 from refinement import load_spec, uniform_failing
 
 from pytest_policysafety import find_counterexamples, load_policy
@@ -104,6 +104,7 @@ def main() -> None:
         }
     out = {
         "date": date.today().isoformat(),
+        "machine": machine(),
         "command": f"python benchmarks/refine_replicates.py {args.env} --seeds {args.seeds} "
         f"--variants {' '.join(args.variants)} --draws {args.draws}",
         "pi_old": {

@@ -41,7 +41,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from examples import example_policy_path, result_path
+from examples import example_policy_path, machine, result_path
 from refinement import RECHECK_SEEDS, load_spec, uniform_failing
 
 from pytest_policysafety import find_counterexamples, load_policy
@@ -282,6 +282,7 @@ def evaluate(seeds: list[int], merges: list[str], work: Path, out: str, parts: l
     bests = {f"best{s}": dataclasses.replace(old, layers=r["best_layers"]) for s, r in runs.items()}
     report = {
         "date": date.today().isoformat(),
+        "machine": machine(),
         "seeds": seeds,
         "shared": len(shared),
         "inputs": len(inputs),

@@ -24,7 +24,7 @@ from datetime import date
 from pathlib import Path
 
 import numpy as np
-from examples import example_policy_path, result_path
+from examples import example_policy_path, machine, result_path
 from refinement import load_spec
 
 from pytest_policysafety import load_policy
@@ -81,6 +81,7 @@ def main() -> None:
         print(json.dumps(sizes[-1]), flush=True)
     report = {
         "date": date.today().isoformat(),
+        "machine": machine(),
         "episodes": EPISODES,
         "kept": KEPT,
         "pi_old": {

@@ -18,7 +18,7 @@ import json
 from datetime import date
 
 import torch
-from examples import example_policy_path, result_path
+from examples import example_policy_path, machine, result_path
 from refinement import load_spec, uniform_failing
 
 from pytest_policysafety import find_counterexamples, load_policy
@@ -77,6 +77,7 @@ def main() -> None:
         print(json.dumps(rows[-1]), flush=True)
     out = {
         "date": date.today().isoformat(),
+        "machine": machine(),
         "command": f"python benchmarks/subpolicy_quality.py {args.env} --seeds "
         f"{' '.join(map(str, args.seeds))} --draws {args.draws}",
         "first_search_failing": len(before.failures),

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
-from examples import result_path
+from examples import machine, result_path
 
 from pytest_policysafety import load_policy
 from pytest_policysafety.adapters import adapter_for
@@ -83,6 +83,7 @@ def main() -> None:
         }
     out = {
         "date": date.today().isoformat(),
+        "machine": machine(),
         "command": f"python benchmarks/throughput.py --steps {args.steps}",
         "results": rows,
     }

@@ -18,7 +18,7 @@ import statistics
 import time
 from datetime import date
 
-from examples import example_policy_path, example_specs, result_path
+from examples import example_policy_path, example_specs, machine, result_path
 
 from pytest_policysafety import find_counterexamples, load_policy
 
@@ -66,6 +66,7 @@ def main() -> None:
     out = result_path(__file__, "summary.json")
     payload = {
         "date": date.today().isoformat(),
+        "machine": machine(),
         "command": "python benchmarks/workers.py " + " ".join(args.envs),
         "cores": len(os.sched_getaffinity(0)),
         "results": rows,
