@@ -250,6 +250,73 @@ class _Evidence:
         )
         return candidate
 
+    def refine_once(
+        self,
+        current: Policy,
+        groups: Sequence[SpecFailures],
+        iteration: int,
+        attempt: int,
+        steps: int,
+        refined_from: Mapping[str, Any] | None,
+    ) -> tuple[Refinement, dict[str, Any], list[_Candidate]]:
+        """Round ``iteration``'s try ``attempt`` (0-based): refine ``current`` (named by
+        ``refined_from``, None for pi_old) on ``groups`` with pi_c trained ``steps`` steps, then
+        check pi_new, and in box mode pi_c if pi_new did not pass and pi_c keeps the reward.
+        Returns the refinement, the try's figures (``unchanged`` says why when it corrected
+        nothing; then no candidate) and its candidates, in order."""
+        where = _round_named(iteration, self.iterations, attempt, self.settings.tries)
+        name = "pi_old" if refined_from is None else _candidate_named(refined_from)
+        grown = ", more than --refine-steps after a round that corrected nothing"
+        self.say(
+            f"{where}: refining {name} on "
+            f"{counted(sum(len(g.failures) for g in groups), 'failing rollout')} "
+            f"(pi_c: {steps} steps{grown if steps != self.settings.subpolicy_steps else ''})"
+        )
+        refined = refine_policy(
+            current,
+            groups,
+            dataclasses.replace(
+                self.settings, seed=try_seed(self.settings.seed, iteration, attempt), subpolicy_steps=steps
+            ),
+        )
+        figures: dict[str, Any] = {
+            "iteration": iteration,
+            "refined_from": refined_from,
+            "subpolicy_steps": refined.subpolicy_steps,
+            "subpolicy_ppo": refined.subpolicy_ppo,
+            "corrected_trajectories": refined.corrected_trajectories,
+            "corrected_states": refined.corrected_states,
+            "correction_epochs": int(refined.stats.get("epochs", 0)),
+            "correction_kept_epoch": refined.stats.get("best_epoch"),
+            "correction_failing": refined.stats.get("failing"),
+            "subpolicy_s": refined.subpolicy_s,
+            "correction_s": refined.correction_s,
+            "wall_s": refined.wall_s,
+        }
+        if refined.subpolicy_checkpoints:
+            figures["subpolicy_checkpoints"] = refined.subpolicy_checkpoints
+            self.say(f"{where}: {_checkpoint_kept(refined.subpolicy_checkpoints)}")
+        if attempt:
+            figures["try"] = attempt + 1
+        if not refined.corrected_trajectories:  # pi_new is pi_old: nothing to re-check
+            figures.update(passed=False, unchanged=_unchanged_reason(refined, self.settings))
+            self.say(f"{where}: pi_new unchanged: {figures['unchanged']}")
+            return refined, figures, []
+        tried = [self.check("pi_new", refined.policy, iteration, figures, attempt=attempt)]
+        pi_c = refined.subpolicy_policy
+        if not tried[0].passed and pi_c is not None:
+            rewards = {run.nodeid: self.reward(run.spec, pi_c) for run in self.runs}
+            why = reward_shortfall(rewards, self.before, self.settings.reward_kept, "pi_c's")
+            figures["pi_c"] = {"passed": False, "skipped": why} if why else {}
+            if why:
+                self.say(f"{where}: pi_c not re-checked: {why}")
+            else:
+                tried.append(self.check("pi_c", pi_c, iteration, figures["pi_c"], rewards, attempt))
+        figures["wall_s"] = (
+            refined.wall_s + figures["recheck_s"] + figures.get("pi_c", {}).get("recheck_s", 0.0)
+        )
+        return refined, figures, tried
+
 
 def refine_until_safe(
     original: Policy,
@@ -313,7 +380,7 @@ def refine_until_safe(
     """
     started = time.perf_counter()
     evidence = _Evidence(original, runs, settings, iterations, progress or (lambda text: None))
-    say, reward, check = evidence.say, evidence.reward, evidence.check
+    say = evidence.say
     failures, known, before = evidence.failures, evidence.known, evidence.before
 
     records = [] if records is None else records
@@ -330,59 +397,11 @@ def refine_until_safe(
         done: list[dict[str, Any]] = []  # the figures of the round's finished tries
         try:
             for attempt in range(settings.tries):
-                where = _round_named(iteration, iterations, attempt, settings.tries)
-                name = "pi_old" if refined_from is None else _candidate_named(refined_from)
-                grown = ", more than --refine-steps after a round that corrected nothing"
-                say(
-                    f"{where}: refining {name} on "
-                    f"{counted(sum(len(g.failures) for g in groups), 'failing rollout')} "
-                    f"(pi_c: {steps} steps{grown if steps != settings.subpolicy_steps else ''})"
+                refined, figures, tried = evidence.refine_once(
+                    current, groups, iteration, attempt, steps, refined_from
                 )
-                refined = refine_policy(
-                    current,
-                    groups,
-                    dataclasses.replace(
-                        settings, seed=try_seed(settings.seed, iteration, attempt), subpolicy_steps=steps
-                    ),
-                )
-                figures: dict[str, Any] = {
-                    "iteration": iteration,
-                    "refined_from": refined_from,
-                    "subpolicy_steps": refined.subpolicy_steps,
-                    "subpolicy_ppo": refined.subpolicy_ppo,
-                    "corrected_trajectories": refined.corrected_trajectories,
-                    "corrected_states": refined.corrected_states,
-                    "correction_epochs": int(refined.stats.get("epochs", 0)),
-                    "correction_kept_epoch": refined.stats.get("best_epoch"),
-                    "correction_failing": refined.stats.get("failing"),
-                    "subpolicy_s": refined.subpolicy_s,
-                    "correction_s": refined.correction_s,
-                    "wall_s": refined.wall_s,
-                }
-                if refined.subpolicy_checkpoints:
-                    figures["subpolicy_checkpoints"] = refined.subpolicy_checkpoints
-                    say(f"{where}: {_checkpoint_kept(refined.subpolicy_checkpoints)}")
-                if attempt:
-                    figures["try"] = attempt + 1
-                if not refined.corrected_trajectories:  # pi_new is pi_old: nothing to re-check
-                    reasons.append(_unchanged_reason(refined, settings))
-                    figures.update(passed=False, unchanged=reasons[-1])
-                    say(f"{where}: pi_new unchanged: {reasons[-1]}")
-                    done.append(figures)
-                    continue
-                tried = [check("pi_new", refined.policy, iteration, figures, attempt=attempt)]
-                pi_c = refined.subpolicy_policy
-                if not tried[0].passed and pi_c is not None:
-                    rewards = {run.nodeid: reward(run.spec, pi_c) for run in runs}
-                    why = reward_shortfall(rewards, before, settings.reward_kept, "pi_c's")
-                    figures["pi_c"] = {"passed": False, "skipped": why} if why else {}
-                    if why:
-                        say(f"{where}: pi_c not re-checked: {why}")
-                    else:
-                        tried.append(check("pi_c", pi_c, iteration, figures["pi_c"], rewards, attempt))
-                figures["wall_s"] = (
-                    refined.wall_s + figures["recheck_s"] + figures.get("pi_c", {}).get("recheck_s", 0.0)
-                )
+                if "unchanged" in figures:
+                    reasons.append(figures["unchanged"])
                 done.append(figures)
                 round_ += tried
                 if any(c.passed for c in tried):
