@@ -7,9 +7,9 @@ import stat
 import sys
 from pathlib import Path
 
-#: Folders whose entries are the system's: a device, a process's file descriptor (``/dev/stdout``,
-#: ``/dev/fd/3``, ``/proc/self/fd/1``). A path there is written into, never replaced.
-SYSTEM_FOLDERS = (Path("/dev"), Path("/proc"))
+#: Where a path is a process's file descriptor (``/proc/<pid>/fd/N``, ``/dev/fd/N``; ``/dev/stdout``
+#: and ``/dev/stderr`` link there): written into, never replaced.
+DESCRIPTOR_FOLDERS = (Path("/proc"), Path("/dev/fd"))
 
 
 def kind_of(path: Path) -> str:
@@ -31,13 +31,21 @@ def kind_of(path: Path) -> str:
 
 def written_in_place(path: Path) -> bool:
     """Whether :func:`write_atomic` writes into ``path`` instead of replacing it: an existing
-    path that is neither a file nor a directory (a device, a named pipe), or any path under
-    :data:`SYSTEM_FOLDERS` (``/dev/stdout`` leads to whatever stdout is, a regular file too when
-    it is redirected to one: replacing that file would take the shell's output away from it)."""
-    absolute = Path(os.path.abspath(path))
-    if any(absolute.is_relative_to(folder) for folder in SYSTEM_FOLDERS):
+    path that is neither a file nor a directory (a device such as ``/dev/null``, a named pipe),
+    or one that is or links to a process's descriptor (:data:`DESCRIPTOR_FOLDERS`:
+    ``/dev/stdout`` leads to whatever stdout is, a regular file when it is redirected to one, and
+    replacing that file would take the shell's output away from it). A file or a folder
+    elsewhere, ``/dev/shm`` included, is replaced as usual."""
+    if path.exists() and not path.is_file() and not path.is_dir():
         return True
-    return path.exists() and not path.is_file() and not path.is_dir()
+    step = Path(os.path.abspath(path))
+    for _ in range(40):  # the links as written, not resolved: /dev/stdout -> /proc/self/fd/1
+        if any(step.is_relative_to(folder) for folder in DESCRIPTOR_FOLDERS):
+            return True
+        if not step.is_symlink():
+            return False
+        step = Path(os.path.abspath(step.parent / os.readlink(step)))
+    return False
 
 
 def write_atomic(path: Path, data: str | bytes, mode: int | None = None) -> None:

@@ -344,8 +344,8 @@ def _report(config: pytest.Config) -> str | None:
         _writable_in(f"--safety-report {report}", _replaced_in(Path(report)))
     elif not Path(report).exists():
         raise pytest.UsageError(
-            f"--safety-report {report} does not exist: under /dev and /proc the report goes only into "
-            "what is there (/dev/null, /dev/stdout)"
+            f"--safety-report {report} does not exist: a process's descriptor (/dev/fd, /proc) is "
+            "written into only when it is there"
         )
     return report
 
@@ -430,7 +430,9 @@ def refined_output(policy: str, out: str | None) -> str:
     if path.exists() and not path.is_file():  # a device or a pipe: the policy must be a file to run
         raise pytest.UsageError(f"{what} must be a file path, but it is {kind_of(path)}")
     if written_in_place(path):  # /dev/stdout, /proc/...: no place for a policy file
-        raise pytest.UsageError(f"{what} must be a file path outside /dev and /proc")
+        raise pytest.UsageError(
+            f"{what} must be a file path, not a process's descriptor (/dev/stdout, /proc)"
+        )
     blocked = _file_on_the_way(path.parent)
     if blocked is not None:
         raise pytest.UsageError(f"{what} cannot be written: {blocked} is {kind_of(blocked)}")

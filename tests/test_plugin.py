@@ -269,7 +269,10 @@ def test_refine_checkpoints_outside_box_mode_is_a_usage_error_naming_both_option
         ),
         (".", "--refine-out * must be a file path, but it is a directory"),
         ("afile/refined.zip", "--refine-out */afile/refined.zip cannot be written: */afile is a file"),
-        ("/proc/refined.zip", "--refine-out /proc/refined.zip must be a file path outside /dev and /proc"),
+        (
+            "/proc/refined.zip",
+            "--refine-out /proc/refined.zip must be a file path, not a process's descriptor (/dev/stdout, /proc)",
+        ),
         ("/dev/stdout", "--refine-out /dev/stdout must be a file path*"),
     ],
 )

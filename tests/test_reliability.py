@@ -7,10 +7,13 @@ with everything the search found before it.
 
 import json
 import os
+import shutil
 import stat
 import subprocess
 import sys
+import tempfile
 import threading
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -697,8 +700,8 @@ def _device_node(path):
     [
         (
             "--safety-report=/proc/report.json",
-            "--safety-report /proc/report.json does not exist: under /dev and /proc the report goes only "
-            "into what is there (/dev/null, /dev/stdout)",
+            "--safety-report /proc/report.json does not exist: a process's descriptor (/dev/fd, /proc) is "
+            "written into only when it is there",
         ),
         (
             "--safety-artifacts=/proc/artifacts",
@@ -744,6 +747,26 @@ def test_a_report_to_dev_stdout_redirected_to_a_log_is_appended_to_it_and_the_lo
     report, _ = json.JSONDecoder().raw_decode(text[start:])
     assert report["specs"][0]["nodeid"].endswith("test_upright")
     assert "test_specs.py F" in text[:start] and "1 failed" in text[start:]  # pytest's output, around it
+
+
+def test_a_report_and_a_store_in_dev_shm_are_replaced_atomically_like_any_other_file(
+    pytester, cartpole_policy_path
+):
+    # /dev/shm is a plain tmpfs folder: its files must be replaced, not appended to (an appended
+    # store file would hold two JSON documents)
+    if not os.path.isdir("/dev/shm"):
+        pytest.skip("no /dev/shm here")
+    folder = Path(tempfile.mkdtemp(dir="/dev/shm"))
+    try:
+        pytester.makepyfile(test_specs=STORE_FAULT_SPEC)
+        options = [f"--safety-report={folder}/r.json", f"--safety-store={folder}/store"]
+        for _ in range(2):
+            pytester.runpytest(f"--policy={cartpole_policy_path}", *options)
+            assert json.loads((folder / "r.json").read_text())["specs"]  # one document, not two
+        (stored,) = (folder / "store").rglob("*.json")
+        assert json.loads(stored.read_text())["counterexamples"]
+    finally:
+        shutil.rmtree(folder)
 
 
 def test_a_report_to_a_named_pipe_nobody_reads_is_said_at_once_instead_of_hanging(
