@@ -78,7 +78,7 @@ def failure_message(result: SpecResult) -> str:
     if result.fault is not None:
         return (
             f"{result.fault} ({fault_where(result.fault)}); "
-            f"{_rollouts(len(result.failures))} of {len(result.evaluations)} before it"
+            f"{counted(len(result.failures), 'failing rollout')} of {len(result.evaluations)} before it"
         )
     return (
         f"safety spec {result.spec!r} violated: {violated_predicates(result)}; "
@@ -106,20 +106,19 @@ def _stored_message(result: SpecResult) -> str:
     )
 
 
+def counted(count: int, singular: str, plural: str | None = None) -> str:
+    """``"1 known failure"``, ``"3 known failures"``: ``count`` and the noun in its number."""
+    return f"{count} {singular if count == 1 else plural or singular + 's'}"
+
+
 def _in_modes(result: SpecResult) -> str:
     """`` in 3 failure modes``: how many modes the failing rollouts fall into."""
-    n = len(result.failure_modes)
-    return f" in {n} failure mode{'' if n == 1 else 's'}"
-
-
-def _rollouts(count: int) -> str:
-    """``"1 failing rollout"``, ``"3 failing rollouts"``."""
-    return f"{count} failing rollout{'' if count == 1 else 's'}"
+    return f" in {counted(len(result.failure_modes), 'failure mode')}"
 
 
 def _failing(result: SpecResult) -> str:
     """How many rollouts failed, of the search's and of certification's."""
-    text = f"{_rollouts(result.failing_evaluations)} of {len(result.evaluations)}"
+    text = f"{counted(result.failing_evaluations, 'failing rollout')} of {len(result.evaluations)}"
     if result.certificate is not None:
         text += f" and {result.certificate.failures} of {result.certificate.rollouts} certification rollouts"
     return text

@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 
 from ..falsify import find_counterexamples
+from ..notes import counted
 from ..policies import Policy
 from ..result import Counterexample, SpecResult
 from ..search import DEFAULT_BATCH
@@ -478,11 +479,6 @@ def refine_until_safe(
         best_try=best.attempt + 1,
         known=known,
     )
-
-
-def counted(count: int, singular: str, plural: str | None = None) -> str:
-    """``"1 known failure"``, ``"3 known failures"``: ``count`` and the noun in its number."""
-    return f"{count} {singular if count == 1 else plural or singular + 's'}"
 
 
 def _verdict(kind: str, candidate: _Candidate, checks: int) -> str:

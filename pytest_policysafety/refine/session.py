@@ -13,6 +13,7 @@ import pytest
 from ..errors import SpecError
 from ..falsify import SearchInterrupted
 from ..known import misfit
+from ..notes import counted
 from ..options import Options
 from ..policies import Policy, TorchScriptPolicy, TrustedSB3Policy, load_policy
 from ..progress import phase_lines
@@ -24,12 +25,7 @@ from ..store import CounterexampleStore, new_entry
 from .algorithm import judges_checkpoints
 from .evidence import Known, replay_trajectories
 from .network import save
-from .rounds import (
-    SpecRun,
-    counted,
-    refine_until_safe,
-    try_named,
-)
+from .rounds import SpecRun, refine_until_safe, try_named
 from .settings import RefineSettings
 
 
