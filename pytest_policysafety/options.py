@@ -319,12 +319,7 @@ def _store(config: pytest.Config) -> str | None:
     if given.strip().lower() == "none":
         return None
     store = _path(config, "safety_store", "safety_store") or str(config.rootpath / ".policysafety")
-    blocked = _file_on_the_way(Path(store))
-    if blocked is not None:
-        raise pytest.UsageError(
-            f"--safety-store must be a directory (it is created if missing), but {blocked} is "
-            f"{kind_of(blocked)}"
-        )
+    _folder_on_the_way("--safety-store", Path(store))
     return store
 
 
@@ -354,12 +349,7 @@ def _artifacts(config: pytest.Config) -> str | None:
     folder = _path(config, "safety_artifacts", "safety_artifacts")
     if folder is None:
         return None
-    blocked = _file_on_the_way(Path(folder))
-    if blocked is not None:
-        raise pytest.UsageError(
-            f"--safety-artifacts must be a directory (it is created if missing), but {blocked} is "
-            f"{kind_of(blocked)}"
-        )
+    _folder_on_the_way("--safety-artifacts", Path(folder))
     if not _asks_for_help(config):
         _writable_in(f"--safety-artifacts {folder}", Path(folder))
     return folder
@@ -397,6 +387,16 @@ def why_unwritable(path: Path, exc: OSError) -> str:
     if blocked is not None:
         return f"{blocked} is {kind_of(blocked)}"
     return f"{exc.strerror}: {exc.filename}" if exc.strerror and exc.filename else str(exc)
+
+
+def _folder_on_the_way(flag: str, folder: Path) -> None:
+    """Raise ``pytest.UsageError`` naming ``flag`` when ``folder`` (a directory option's value,
+    created if missing) or one of its ancestors exists and is not a directory."""
+    blocked = _file_on_the_way(folder)
+    if blocked is not None:
+        raise pytest.UsageError(
+            f"{flag} must be a directory (it is created if missing), but {blocked} is {kind_of(blocked)}"
+        )
 
 
 def _file_on_the_way(directory: Path) -> Path | None:
