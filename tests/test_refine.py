@@ -672,20 +672,23 @@ def test_a_refinement_no_better_than_its_input_on_the_evidence_writes_nothing_sa
     assert [s["batch"] for s in after["fresh_searches"]] == [2, 2]
 
 
+#: One round with 8,000 pi_c steps, which repairs most of the heavy-pole spec's failures and not
+#: all of them: its best goes to out/best.zip, the report to r.json.
+ONE_ROUND_TO_BEST = (
+    "--refine",
+    "--refine-steps=8000",
+    "--refine-iterations=1",
+    "--refine-out=out/best.zip",
+    "--safety-report=r.json",
+)
+
+
 def test_a_refinement_better_than_its_input_that_does_not_pass_writes_its_best_and_exits_1(
     pytester, heavy_pole_project
 ):
     policy = heavy_pole_project
     policy.chmod(0o644)
-    # one round with 8,000 pi_c steps repairs most of pi_old's failures, not all of them
-    result = pytester.runpytest(
-        f"--policy={policy}",
-        "--refine",
-        "--refine-steps=8000",
-        "--refine-iterations=1",
-        "--refine-out=out/best.zip",
-        "--safety-report=r.json",
-    )
+    result = pytester.runpytest(f"--policy={policy}", *ONE_ROUND_TO_BEST)
     result.stdout.fnmatch_lines(
         [
             "*refinement could not remove every failure: the best policy (iteration 1 of 1) still fails * "
@@ -754,14 +757,7 @@ def sabotaged(store, *args, **kwargs):
 session.store_left = sabotaged
 """
     )
-    result = pytester.runpytest(
-        f"--policy={policy}",
-        "--refine",
-        "--refine-steps=8000",
-        "--refine-iterations=1",
-        "--refine-out=out/best.zip",
-        "--safety-report=r.json",
-    )
+    result = pytester.runpytest(f"--policy={policy}", *ONE_ROUND_TO_BEST)
     result.stdout.fnmatch_lines(
         [
             "*written to*out/best.zip",
