@@ -623,7 +623,8 @@ def test_a_refinement_no_better_than_its_input_on_the_evidence_writes_nothing_sa
         [
             "*refinement found no policy better than the input, so none was written (*out/best.zip from "
             "before is left as it was): the best policy (iteration * of 2) fails * of the * failures known "
-            "at the end, its fresh searches' * among them, and the input fails * of them",
+            "at the end, its fresh searches' * among them, and the input fails * of them; of the input's "
+            "own * failing rollouts it still fails *",
             "*test_heavy_pole* -> * of * (pi_old *, 0 new; of pi_old's *, * left)*",
         ]
     )
@@ -692,7 +693,9 @@ def test_a_refinement_better_than_its_input_that_does_not_pass_writes_its_best_a
     result.stdout.fnmatch_lines(
         [
             "*refinement could not remove every failure: the best policy (iteration 1 of 1) still fails * "
-            "of the * failures known at the end, its fresh searches' * among them (the input fails * of them)",
+            "of the * failures known at the end, its fresh searches' * among them (the input fails * of "
+            "them); of the input's own * failing rollouts and the store's * it still fails *",
+            "*test_heavy_pole* -> * of * (pi_old *, * new; of pi_old's *, * left; of the store's *, * left)*",
             "*written to*out/best.zip",
             "* failures that *out/best.zip still fails were added to the counterexample store "
             "(.policysafety/test_lander/test_heavy_pole.json): pytest --policy=*out/best.zip replays them first",
@@ -706,6 +709,14 @@ def test_a_refinement_better_than_its_input_that_does_not_pass_writes_its_best_a
     spec = section["specs"][0]
     assert section["output"] == str(out) and not section["passed"]
     assert 0 < spec["after"]["known_failures"] < spec["before"]["known_failures_at_end"]
+    # pi_old's run stored its mode's shrunk counterexample, a point its search did not evaluate:
+    # the refinement knew it from the start, beside pi_old's own, and counts it apart
+    before, after = spec["before"], spec["after"]
+    assert before["stored_known"] >= 1 and after["stored_failures_left"] <= before["stored_known"]
+    assert after["input_failures_left"] + after["stored_failures_left"] <= after["known_failures"]
+    left = after["input_failures_left"] + after["stored_failures_left"]
+    assert result.stdout.str().count(f"and the store's {before['stored_known']} ") == 1
+    assert f"it still fails {left}\n" in result.stdout.str()
     # the store holds what the written policy still fails, so a later run of it fails on them
     # first instead of passing where --refine said it fails (a search with the spec's seed may
     # well find nothing on it)
@@ -891,7 +902,8 @@ def test_a_refined_policy_that_loses_reward_does_not_pass_and_is_not_written_unl
             "policysafety refinement: no round passed: judging the one candidate on every failure known at the end *",
             "*refinement found no policy that keeps 95% of the input's nominal reward (--refine-reward-kept), "
             "so none was written: the best policy (iteration 1 of 1) fails 0 of the * failures known at the "
-            "end (the input fails * of them), and its nominal reward * on test_lander.py::test_heavy_pole "
+            "end (the input fails * of them); of the input's own * failing rollouts it still fails 0, and "
+            "its nominal reward * on test_lander.py::test_heavy_pole "
             "is under 475 (95% of pi_old's 500)",
         ]
     )
@@ -989,13 +1001,14 @@ def test_a_refined_policy_that_fails_fewer_in_all_but_more_of_one_spec_than_the_
             "test_stays_on_the_track: * of * known, * fresh) (* s)",
             "*refinement found no policy better than the input, so none was written: the best policy "
             "(iteration 1 of 1) fails * of the * failures known at the end, its fresh searches' * among "
-            "them, and the input fails * of them; it fails more of them than the input on "
-            "test_track.py::test_stays_on_the_track",
+            "them, and the input fails * of them; of the input's own * failing rollouts it still "
+            "fails *; it fails more of them than the input on test_track.py::test_stays_on_the_track",
             "*test_heavy_pole* -> 0 of * (pi_old *, 0 new; of pi_old's *, 0 left)*",
             "*test_stays_on_the_track*0 -> * of * (pi_old 0, * new; of pi_old's 0, 0 left)*",
         ]
     )
     assert result.ret == pytest.ExitCode.TESTS_FAILED
+    assert "the store's" not in result.stdout.str()  # --safety-store none: no entry known before
     assert sorted(p.name for p in pytester.path.glob("*.zip")) == ["cartpole.zip"]
     section = json.loads((pytester.path / "r.json").read_text())["refinement"]
     assert section["output"] is None

@@ -161,6 +161,8 @@ class _Evidence:
         self.before = {
             run.nodeid: {
                 "known_failures": len(run.result.failures),
+                # the store's entries known beside them (those not among pi_old's own)
+                "stored_known": len(self.known[run.nodeid]) - len(run.result.failures),
                 "failing_evaluations": len(run.result.failures),
                 "failure_modes": len(run.result.failure_modes),
                 "evaluations": len(run.result.evaluations),
@@ -368,8 +370,10 @@ def refine_until_safe(
     then pi_new before pi_c. The best's ``known_replayed``/``known_failures`` are then those of
     that whole set, each round's record carries its ``known_failures_at_end``, and so does
     ``before`` for pi_old (replayed on the same set), the best's ``known_failures_new``
-    counts those of its failing ones that pi_old passes, and its ``input_failures_left`` those
-    of pi_old's own failing rollouts (its first search's) it still fails; the outcome is
+    counts those of its failing ones that pi_old passes, its ``input_failures_left`` those
+    of pi_old's own failing rollouts (its first search's) it still fails, and its
+    ``stored_failures_left`` those of the store's entries (``before``'s ``stored_known``, the
+    ones not among pi_old's own); the outcome is
     ``improved`` only if the best keeps the reward and fails fewer of them than pi_old in total,
     and no more of any spec's.
 
@@ -452,7 +456,7 @@ def refine_until_safe(
         for run in runs:  # pi_old on the same set, so that before -> after compares like with like
             old = replay_known(run.spec, original, known[run.nodeid], run.fixtures, settings.rollout_timeout)
             before[run.nodeid]["known_failures_at_end"] = sum(old)
-            new = best.failed[run.nodeid]
+            new, own = best.failed[run.nodeid], before[run.nodeid]["known_failures"]
             after[run.nodeid] = {
                 **best.after[run.nodeid],
                 "known_replayed": len(new),
@@ -460,7 +464,9 @@ def refine_until_safe(
                 # of them, those pi_old passes: failures the refinement brought in
                 "known_failures_new": sum(n and not o for n, o in zip(new, old, strict=True)),
                 # of pi_old's own failing rollouts (the first entries): those it was asked to repair
-                "input_failures_left": sum(new[: before[run.nodeid]["known_failures"]]),
+                "input_failures_left": sum(new[:own]),
+                # of the store's entries (the next ones): known before the refinement began too
+                "stored_failures_left": sum(new[own : own + before[run.nodeid]["stored_known"]]),
                 "passed": best.after[run.nodeid]["passed"] and not any(new),
             }
     failing = sum(f["known_failures"] for f in after.values())

@@ -87,6 +87,20 @@ def store_left(
     return store.add(spec, entries)
 
 
+def _repaired(before: dict[str, dict[str, Any]], after: dict[str, dict[str, Any]]) -> str:
+    """``"; of the input's own 12 failing rollouts and the store's 3 entries it still fails 0"``:
+    how many of the failures known as the refinement began (pi_old's own, and the store's
+    entries beside them), summed over the specs, the best still fails; "" if a round passed
+    (then it fails none of any)."""
+    if not all("input_failures_left" in a for a in after.values()):
+        return ""
+    own = sum(b["known_failures"] for b in before.values())
+    stored = sum(b["stored_known"] for b in before.values())
+    left = sum(a["input_failures_left"] + a["stored_failures_left"] for a in after.values())
+    store = f" and the store's {counted(stored, 'entry', 'entries')}" if stored else ""
+    return f"; of the input's own {counted(own, 'failing rollout')}{store} it still fails {left}"
+
+
 def refine_session(session: pytest.Session, options: Options) -> dict[str, Any] | None:
     """Refine ``--policy`` on every spec's failures, accept pi_new only on evidence, save the best.
 
@@ -203,6 +217,7 @@ def refine_session(session: pytest.Session, options: Options) -> dict[str, Any] 
     which = try_named(outcome.best_try, settings.tries)
     best = f"the best policy (iteration {outcome.best_iteration} of {len(outcome.iterations)}{which})"
     kept = "" if outcome.improved or not out.exists() else f" ({out} from before is left as it was)"
+    repaired = _repaired(outcome.before, after)
     if outcome.passed:
         message = (
             f"the refined policy passes every spec: each of its {replayed} known failures replayed, "
@@ -212,20 +227,20 @@ def refine_session(session: pytest.Session, options: Options) -> dict[str, Any] 
         message = (
             f"refinement could not remove every failure: {best} still fails {known} of the "
             f"{replayed} failures known at the end, its fresh searches' {fresh} among them (the "
-            f"input fails {old} of them)"
+            f"input fails {old} of them){repaired}"
         )
     elif outcome.reward_lost:
         message = (
             f"refinement found no policy that keeps {percent(settings.reward_kept)} of the input's "
             f"nominal reward (--refine-reward-kept), so none was written{kept}: {best} fails {known} of "
-            f"the {replayed} failures known at the end (the input fails {old} of them), and "
+            f"the {replayed} failures known at the end (the input fails {old} of them){repaired}, and "
             f"{outcome.reward_lost}{worse}"
         )
     else:
         message = (
             f"refinement found no policy better than the input, so none was written{kept}: {best} "
             f"fails {known} of the {replayed} failures known at the end, its fresh searches' {fresh} "
-            f"among them, and the input fails {old} of them{worse}"
+            f"among them, and the input fails {old} of them{repaired}{worse}"
         )
     section.update(
         output=str(out) if outcome.improved else None,
@@ -333,8 +348,8 @@ def exit_status(section: dict[str, Any], status: int, failed: list[str]) -> int:
 def summary_lines(section: dict[str, Any]) -> list[str]:
     """The before/after table per spec (known failures replayed; when no round passed, how many
     of them pi_old fails, how many of the best's it passes, "new", and how many of pi_old's own
-    the best still fails; fresh searches, failure modes, nominal reward, D_v), and where pi_new
-    went; an option the run could not use."""
+    and of the store's entries the best still fails; fresh searches, failure modes, nominal
+    reward, D_v), and where pi_new went; an option the run could not use."""
     lines = [section.get("message", "")]
     if section.get("checkpoints_unused"):
         lines.append(section["checkpoints_unused"])
@@ -349,7 +364,12 @@ def summary_lines(section: dict[str, Any]) -> list[str]:
                     f"{b['known_failures']} -> {a['known_failures']} of {a['known_replayed']}"
                     + (
                         f" (pi_old {b['known_failures_at_end']}, {a['known_failures_new']} new;"
-                        f" of pi_old's {b['known_failures']}, {a['input_failures_left']} left)"
+                        f" of pi_old's {b['known_failures']}, {a['input_failures_left']} left"
+                        + (
+                            f"; of the store's {b['stored_known']}, {a['stored_failures_left']} left)"
+                            if b["stored_known"]
+                            else ")"
+                        )
                         if "known_failures_at_end" in b
                         else ""
                     ),
