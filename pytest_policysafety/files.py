@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import os
 import stat
 import sys
@@ -12,9 +13,34 @@ from pathlib import Path
 DESCRIPTOR_FOLDERS = (Path("/proc"), Path("/dev/fd"))
 
 
+def is_link_loop(path: Path) -> bool:
+    """Whether ``path`` cannot be reached for a loop of symbolic links (``ELOOP``), in itself or
+    in a folder on its way."""
+    try:
+        os.stat(path)
+    except OSError as exc:
+        return exc.errno == errno.ELOOP
+    return False
+
+
+def link_to_nowhere(path: Path) -> str | None:
+    """What ``path`` is when it is a symbolic link that leads to nothing, for a message: "a
+    symbolic link loop", "a symbolic link to <target>, which does not exist"; None for any
+    other path (a link to something, a path that is no link)."""
+    if not path.is_symlink() or path.exists():
+        return None
+    if is_link_loop(path):
+        return "a symbolic link loop"
+    return f"a symbolic link to {os.readlink(path)}, which does not exist"
+
+
 def kind_of(path: Path) -> str:
     """What an existing ``path`` is, for a message: "a file", "a directory", "a character
-    device", "a block device", "a named pipe", "a socket" (following links)."""
+    device", "a block device", "a named pipe", "a socket" (following links), or what
+    :func:`link_to_nowhere` says of a link that leads to nothing."""
+    nowhere = link_to_nowhere(path)
+    if nowhere is not None:
+        return nowhere
     mode = path.stat().st_mode
     for test, kind in (
         (stat.S_ISREG, "a file"),

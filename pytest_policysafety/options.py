@@ -13,7 +13,7 @@ from typing import Any
 
 import pytest
 
-from .files import kind_of, written_in_place
+from .files import is_link_loop, kind_of, link_to_nowhere, written_in_place
 from .refine.settings import (
     CORRECTION_LEARNING_RATES,
     MAX_CHECKPOINTS,
@@ -333,6 +333,7 @@ def _report(config: pytest.Config) -> str | None:
     if blocked is not None:
         what = f"{blocked} is {kind_of(blocked)}"
         raise pytest.UsageError(f"--safety-report {report} cannot be written: {what}")
+    _no_link_loop(f"--safety-report {report}", Path(report))
     if _asks_for_help(config):
         return report
     if not written_in_place(Path(report)):
@@ -400,11 +401,23 @@ def _folder_on_the_way(flag: str, folder: Path) -> None:
 
 
 def _file_on_the_way(directory: Path) -> Path | None:
-    """The first existing non-directory among ``directory`` and its ancestors, or None."""
+    """The first existing non-directory among ``directory`` and its ancestors, or None; a
+    symbolic link that leads to nothing (a loop, a missing target) is one too: no folder can be
+    made there."""
     for path in (directory, *directory.parents):
+        if link_to_nowhere(path) is not None:
+            return path
         if path.exists():
             return None if path.is_dir() else path
     return None
+
+
+def _no_link_loop(what: str, path: Path) -> None:
+    """Raise ``pytest.UsageError`` (``what`` names the option and path) when ``path`` itself is a
+    loop of symbolic links: writing it would replace the link, and resolving it fails. A link to
+    a file that does not exist yet is followed, and the file is created."""
+    if is_link_loop(path):
+        raise pytest.UsageError(f"{what} cannot be written: {path} is a symbolic link loop")
 
 
 def default_output(policy: str | Path) -> Path:
@@ -423,7 +436,11 @@ def refined_output(policy: str, out: str | None) -> str:
     given = out is not None
     path = Path(out) if given else default_output(policy)
     what = f"--refine-out {path}" if given else f"--refine-out (default {path})"
-    if path.resolve() == Path(policy).resolve():
+    blocked = _file_on_the_way(path.parent)
+    if blocked is not None:
+        raise pytest.UsageError(f"{what} cannot be written: {blocked} is {kind_of(blocked)}")
+    _no_link_loop(what, path)
+    if os.path.realpath(path) == os.path.realpath(policy):
         raise pytest.UsageError(f"{what} is the input policy: the refined policy never overwrites it")
     if path.is_dir():
         raise pytest.UsageError(f"{what} must be a file path, but it is a directory")
@@ -433,9 +450,6 @@ def refined_output(policy: str, out: str | None) -> str:
         raise pytest.UsageError(
             f"{what} must be a file path, not a process's descriptor (/dev/stdout, /proc)"
         )
-    blocked = _file_on_the_way(path.parent)
-    if blocked is not None:
-        raise pytest.UsageError(f"{what} cannot be written: {blocked} is {kind_of(blocked)}")
     _writable_in(what, _replaced_in(path))
     return str(path)
 

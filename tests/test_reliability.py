@@ -899,6 +899,44 @@ def test_a_report_into_a_device_a_pipe_or_through_a_link_is_written_there_and_re
     assert sorted(p.name for p in (tmp_path / "reports").iterdir()) == ["latest.json"]
 
 
+def test_links_that_lead_nowhere_are_named_before_any_spec_runs_and_none_is_replaced(
+    pytester, cartpole_policy_path, tmp_path
+):
+    # a loop of links: the report's atomic replace put a file in the link's place, --refine-out's
+    # Path.resolve raised an INTERNALERROR, and the store and the artifacts failed at the spec's
+    # end (the store as an OSError in place of its verdict); a link to a missing target as a
+    # folder: the store could not make its folder there, and a report below it made the target's
+    pytester.makepyfile(test_specs=STORE_FAULT_SPEC)
+    loop, gone = tmp_path / "loop", tmp_path / "gone"
+    loop.symlink_to(loop)
+    gone.symlink_to(tmp_path / "missing" / "folder")
+    run = [f"--policy={cartpole_policy_path}"]
+    cases = {
+        (
+            f"--safety-report={loop}",
+        ): f"--safety-report {loop} cannot be written: {loop} is a symbolic link loop",
+        (f"--safety-report={gone}/r.json",): f"--safety-report {gone}/r.json cannot be written: {gone} is a "
+        f"symbolic link to {tmp_path}/missing/folder, which does not exist",
+        (f"--safety-store={loop}",): "--safety-store must be a directory (it is created if missing), but "
+        f"{loop} is a symbolic link loop",
+        (f"--safety-artifacts={gone}",): "--safety-artifacts must be a directory (it is created if missing), "
+        f"but {gone} is a symbolic link to {tmp_path}/missing/folder, which does not exist",
+        ("--refine", f"--refine-out={loop}"): f"--refine-out {loop} cannot be written: {loop} is a symbolic "
+        "link loop",
+        ("--refine", f"--refine-out={loop}/best.zip"): f"--refine-out {loop}/best.zip cannot be written: "
+        f"{loop} is a symbolic link loop",
+    }
+    for args, message in cases.items():
+        result = pytester.runpytest(*run, *args)
+        assert result.ret == pytest.ExitCode.USAGE_ERROR, args
+        result.stderr.fnmatch_lines([f"ERROR: {message}"])
+        assert "Traceback" not in result.stderr.str() + result.stdout.str()
+    assert loop.is_symlink() and gone.is_symlink() and not (tmp_path / "missing").exists()
+    # a policy there: the spec's error names the link, not only a missing file
+    result = pytester.runpytest(f"--policy={loop}")
+    result.stdout.fnmatch_lines([f"*PolicyError: {loop}: no such policy file (a symbolic link loop)"])
+
+
 def test_a_report_path_that_is_a_directory_and_a_store_that_is_a_file_are_usage_errors(
     pytester, cartpole_policy_path, tmp_path
 ):

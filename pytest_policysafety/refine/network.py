@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import io
+import os
 import stat
 import zipfile
 from pathlib import Path
@@ -125,7 +126,7 @@ def save(policy: Policy, original_path: str | Path, out: str | Path) -> Path:
     gets the input's permission bits.
     """
     original_path, out = Path(original_path), Path(out)
-    if out.resolve() == original_path.resolve():
+    if os.path.realpath(out) == os.path.realpath(original_path):  # no RuntimeError on a link loop
         raise ValueError(f"refusing to overwrite the input policy {original_path}")
     mode = stat.S_IMODE(original_path.stat().st_mode)
     if isinstance(policy, TorchScriptPolicy):
