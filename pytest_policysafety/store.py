@@ -145,12 +145,20 @@ class CounterexampleStore:
         """The stored entries, in file order; [] when the file does not exist.
 
         Raises :class:`SpecError` naming the file when it is not a store file (bad JSON, an
-        unresolved merge, an entry without ``params`` or ``episode_seed``).
+        unresolved merge, an entry without ``params`` or ``episode_seed``) or cannot be read (a
+        directory, a loop of symbolic links, no permission, bytes that are not UTF-8).
         """
         try:
             text = self.path.read_text(encoding="utf-8")
         except FileNotFoundError:
             return []
+        except (OSError, UnicodeDecodeError) as exc:
+            why = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
+            raise SpecError(
+                spec_name,
+                f"the counterexample store file {self.shown_path} cannot be read ({why}); "
+                "fix it or delete it",
+            ) from None
         try:
             data = json.loads(text)
         except json.JSONDecodeError as exc:

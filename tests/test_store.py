@@ -229,6 +229,26 @@ def test_a_broken_store_file_is_an_error_naming_it(pytester, cartpole_policy_pat
             "*safety spec 'test_heavy_pole': the counterexample store file *test_heavy_pole.json is not valid JSON*"
         ]
     )
+    # a file that cannot be read at all: before, an OSError or UnicodeDecodeError traceback
+    for unreadable, why in (
+        (path.mkdir, "Is a directory"),
+        (lambda: path.symlink_to(path.name), "Too many levels of symbolic links"),
+        (
+            lambda: path.write_bytes(b'{"counterexamples": ["\xff"]}'),
+            "'utf-8' codec can't decode byte 0xff*",
+        ),
+    ):
+        path.rmdir() if path.is_dir() and not path.is_symlink() else path.unlink()
+        unreadable()
+        result = pytester.runpytest(f"--policy={cartpole_policy_path}", "-p", "no:cacheprovider")
+        result.assert_outcomes(errors=1)
+        result.stdout.fnmatch_lines(
+            [
+                "E   pytest_policysafety.SpecError: safety spec 'test_heavy_pole': the counterexample store "
+                f"file .policysafety/test_specs/test_heavy_pole.json cannot be read ({why}); fix it or delete it"
+            ]
+        )
+        assert "Traceback" not in result.stdout.str()
 
 
 @safety_spec(env="CartPole-v1", bounds=HEAVY, budget=3, shrink_budget=0)
