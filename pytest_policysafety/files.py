@@ -23,6 +23,16 @@ def is_link_loop(path: Path) -> bool:
     return False
 
 
+def why_missing(path: Path) -> str:
+    """Why ``path``, which is not there to read, is not: "" for a plain missing path, else
+    " (a symbolic link loop)", " (a symbolic link loop on its way)" or " (a symbolic link to
+    <target>, which does not exist)", to follow a message's "no such ... file"."""
+    nowhere = link_to_nowhere(path)
+    if nowhere is None and is_link_loop(path):
+        nowhere = "a symbolic link loop on its way"
+    return f" ({nowhere})" if nowhere else ""
+
+
 def link_to_nowhere(path: Path) -> str | None:
     """What ``path`` is when it is a symbolic link that leads to nothing, for a message: "a
     symbolic link loop", "a symbolic link to <target>, which does not exist"; None for any

@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from .errors import PolicyError
-from .files import kind_of, link_to_nowhere
+from .files import kind_of, why_missing
 
 #: The names of the file's entries, in the order written.
 FIELDS = ("mean", "var", "epsilon", "clip")
@@ -105,10 +105,7 @@ def load_normalization(path: str | Path, *, trust: bool = False) -> ObservationN
     if path.exists() and not path.is_file():
         raise PolicyError(f"{shown}: {kind_of(path)}, not an observation normalisation file")
     if not path.is_file():
-        nowhere = link_to_nowhere(path)
-        raise PolicyError(
-            f"{shown}: no such observation normalisation file" + (f" ({nowhere})" if nowhere else "")
-        )
+        raise PolicyError(f"{shown}: no such observation normalisation file{why_missing(path)}")
     try:
         with path.open("rb") as f:
             head = f.read(1)

@@ -319,7 +319,8 @@ def _store(config: pytest.Config) -> str | None:
     if given.strip().lower() == "none":
         return None
     store = _path(config, "safety_store", "safety_store") or str(config.rootpath / ".policysafety")
-    _folder_on_the_way("--safety-store", Path(store))
+    if not _asks_for_help(config):
+        _folder_on_the_way("--safety-store", Path(store))
     return store
 
 
@@ -327,15 +328,15 @@ def _report(config: pytest.Config) -> str | None:
     report = _path(config, "safety_report", "safety_report")
     if report is None:
         return None
+    if _asks_for_help(config):
+        return report
     if Path(report).is_dir():
         raise pytest.UsageError(f"--safety-report must be a file path, but {report} is a directory")
-    blocked = _file_on_the_way(Path(report).parent)
+    blocked = _file_on_the_way(Path(report).parent, follow=True)
     if blocked is not None:
         what = f"{blocked} is {kind_of(blocked)}"
         raise pytest.UsageError(f"--safety-report {report} cannot be written: {what}")
     _no_link_loop(f"--safety-report {report}", Path(report))
-    if _asks_for_help(config):
-        return report
     if not written_in_place(Path(report)):
         _writable_in(f"--safety-report {report}", _replaced_in(Path(report)))
     elif not Path(report).exists():
@@ -350,15 +351,15 @@ def _artifacts(config: pytest.Config) -> str | None:
     folder = _path(config, "safety_artifacts", "safety_artifacts")
     if folder is None:
         return None
-    _folder_on_the_way("--safety-artifacts", Path(folder))
     if not _asks_for_help(config):
+        _folder_on_the_way("--safety-artifacts", Path(folder))
         _writable_in(f"--safety-artifacts {folder}", Path(folder))
     return folder
 
 
 def _asks_for_help(config: pytest.Config) -> bool:
-    """``pytest --help``: it writes nothing, so an ini file's output paths are not probed (a
-    path meant for CI must not stop ``--help`` on another machine)."""
+    """``pytest --help``: it writes nothing, so no output path is checked (an ini file's path
+    meant for CI must not stop ``--help`` on another machine)."""
     return bool(getattr(config.option, "help", False))
 
 
@@ -384,7 +385,7 @@ def _writable_in(what: str, folder: Path) -> None:
 def why_unwritable(path: Path, exc: OSError) -> str:
     """Why writing ``path`` raised ``exc``, for a message: what blocks its folder ("<folder> is a
     file"), else the reason and the file it concerns."""
-    blocked = _file_on_the_way(path.parent)
+    blocked = _file_on_the_way(path.parent, follow=True)
     if blocked is not None:
         return f"{blocked} is {kind_of(blocked)}"
     return f"{exc.strerror}: {exc.filename}" if exc.strerror and exc.filename else str(exc)
@@ -400,13 +401,14 @@ def _folder_on_the_way(flag: str, folder: Path) -> None:
         )
 
 
-def _file_on_the_way(directory: Path) -> Path | None:
+def _file_on_the_way(directory: Path, follow: bool = False) -> Path | None:
     """The first existing non-directory among ``directory`` and its ancestors, or None; a
-    symbolic link that leads to nothing (a loop, a missing target) is one too: no folder can be
-    made there."""
+    symbolic link that leads to nothing is one too, a loop always, a link to a missing target
+    unless ``follow`` (a file option: :func:`~.files.write_atomic` follows the link and makes the
+    target's folders; a directory option's folder cannot be made there)."""
     for path in (directory, *directory.parents):
         if link_to_nowhere(path) is not None:
-            return path
+            return None if follow and not is_link_loop(path) else path
         if path.exists():
             return None if path.is_dir() else path
     return None
@@ -436,7 +438,7 @@ def refined_output(policy: str, out: str | None) -> str:
     given = out is not None
     path = Path(out) if given else default_output(policy)
     what = f"--refine-out {path}" if given else f"--refine-out (default {path})"
-    blocked = _file_on_the_way(path.parent)
+    blocked = _file_on_the_way(path.parent, follow=True)
     if blocked is not None:
         raise pytest.UsageError(f"{what} cannot be written: {blocked} is {kind_of(blocked)}")
     _no_link_loop(what, path)

@@ -43,7 +43,7 @@ import numpy as np
 
 from .archives import ArchiveLimits, open_archive, read_member
 from .errors import PolicyError
-from .files import kind_of, link_to_nowhere
+from .files import kind_of, why_missing
 from .normalization import ObservationNormalization, load_normalization
 
 Actor = Callable[[np.ndarray], Any]
@@ -744,8 +744,7 @@ def _load_file(
     if path.exists() and not path.is_file():
         raise PolicyError(f"{path}: {kind_of(path)}, not a policy file")
     if not path.is_file():
-        nowhere = link_to_nowhere(path)
-        raise PolicyError(f"{path}: no such policy file" + (f" ({nowhere})" if nowhere else ""))
+        raise PolicyError(f"{path}: no such policy file{why_missing(path)}")
     try:
         with path.open("rb") as f:
             head = f.read(16)

@@ -144,19 +144,30 @@ class CounterexampleStore:
     def entries(self, spec_name: str) -> list[dict[str, Any]]:
         """The stored entries, in file order; [] when the file does not exist.
 
-        Raises :class:`SpecError` naming the file when it is not a store file (bad JSON, an
-        unresolved merge, an entry without ``params`` or ``episode_seed``) or cannot be read (a
-        directory, a loop of symbolic links, no permission, bytes that are not UTF-8).
+        Raises :class:`SpecError` naming the file when it is not a store file (bad JSON or text
+        that is not UTF-8, an unresolved merge, an entry without ``params`` or ``episode_seed``)
+        or cannot be read (a directory, a loop of symbolic links, no permission).
         """
+        try:
+            return self._entries(spec_name)
+        except OSError as exc:
+            raise SpecError(
+                spec_name,
+                f"the counterexample store file {self.shown_path} cannot be read "
+                f"({exc.strerror or exc}); fix it or delete it",
+            ) from None
+
+    def _entries(self, spec_name: str) -> list[dict[str, Any]]:
+        """:meth:`entries`, but an ``OSError`` reading the file is raised as it is: under
+        :meth:`add` it is a write's error, which does not stand in for the spec's verdict."""
         try:
             text = self.path.read_text(encoding="utf-8")
         except FileNotFoundError:
             return []
-        except (OSError, UnicodeDecodeError) as exc:
-            why = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
+        except UnicodeDecodeError as exc:
             raise SpecError(
                 spec_name,
-                f"the counterexample store file {self.shown_path} cannot be read ({why}); "
+                f"the counterexample store file {self.shown_path} is not UTF-8 text ({exc}); "
                 "fix it or delete it",
             ) from None
         try:
@@ -192,8 +203,9 @@ class CounterexampleStore:
         Writes nothing when nothing failed, when a stored counterexample failed the spec or
         faulted (no search ran: nothing new was found) or when every entry is already stored: the
         file changes only when something is added, so a run that only replays the store leaves it
-        byte for byte unchanged (a CI job commits only new entries). A write error goes to
-        ``known.write_error`` and a :class:`StoreWarning`, not over the spec's own outcome.
+        byte for byte unchanged (a CI job commits only new entries). A write error (or a
+        file that stopped being a store file during the run) goes to ``known.write_error`` and a
+        :class:`StoreWarning`, not over the spec's own outcome.
         """
         if result.passed or known.findings:  # still-failing and faulting replays are stored already
             return
@@ -215,11 +227,14 @@ class CounterexampleStore:
         ]
         try:
             known.added = self.add(spec, entries)
-        except OSError as exc:
-            known.write_error = f"{self.shown_path}: {exc}"
-            warnings.warn(
-                StoreWarning(f"could not write the counterexample store {known.write_error}"), stacklevel=2
-            )
+        except (OSError, SpecError) as exc:  # the file went bad during the run: a write's error
+            if isinstance(exc, SpecError):  # its problem names the file
+                known.write_error = exc.problem
+                warning = f"could not write the counterexample store: {exc.problem}"
+            else:
+                known.write_error = f"{self.shown_path}: {exc}"
+                warning = f"could not write the counterexample store {known.write_error}"
+            warnings.warn(StoreWarning(warning), stacklevel=2)
             return
         if known.added:
             known.new_modes = len(result.failure_modes)
@@ -242,7 +257,7 @@ class CounterexampleStore:
             ) from None
         extra = {"policy": identity, "bounds": _bounds(spec), "first_seen": now}
         with _locked(self.root):
-            stored = self.entries(spec.name)
+            stored = self._entries(spec.name)
             keys = {_key(e, spec) for e in stored}
             added = 0
             for entry in entries:

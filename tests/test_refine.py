@@ -1001,8 +1001,8 @@ def test_a_refined_policy_that_fails_fewer_in_all_but_more_of_one_spec_than_the_
             "test_stays_on_the_track: * of * known, * fresh) (* s)",
             "*refinement found no policy better than the input, so none was written: the best policy "
             "(iteration 1 of 1) fails * of the * failures known at the end, its fresh searches' * among "
-            "them, and the input fails * of them; of the input's own * failing rollouts it still "
-            "fails *; it fails more of them than the input on test_track.py::test_stays_on_the_track",
+            "them, and the input fails * of them; it fails more of them than the input on "
+            "test_track.py::test_stays_on_the_track; of the input's own * failing rollouts it still fails *",
             "*test_heavy_pole* -> 0 of * (pi_old *, 0 new; of pi_old's *, 0 left)*",
             "*test_stays_on_the_track*0 -> * of * (pi_old 0, * new; of pi_old's 0, 0 left)*",
         ]

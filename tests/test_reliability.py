@@ -905,7 +905,7 @@ def test_links_that_lead_nowhere_are_named_before_any_spec_runs_and_none_is_repl
     # a loop of links: the report's atomic replace put a file in the link's place, --refine-out's
     # Path.resolve raised an INTERNALERROR, and the store and the artifacts failed at the spec's
     # end (the store as an OSError in place of its verdict); a link to a missing target as a
-    # folder: the store could not make its folder there, and a report below it made the target's
+    # directory option: its folder cannot be made there (the store failed at the spec's end)
     pytester.makepyfile(test_specs=STORE_FAULT_SPEC)
     loop, gone = tmp_path / "loop", tmp_path / "gone"
     loop.symlink_to(loop)
@@ -915,10 +915,12 @@ def test_links_that_lead_nowhere_are_named_before_any_spec_runs_and_none_is_repl
         (
             f"--safety-report={loop}",
         ): f"--safety-report {loop} cannot be written: {loop} is a symbolic link loop",
-        (f"--safety-report={gone}/r.json",): f"--safety-report {gone}/r.json cannot be written: {gone} is a "
-        f"symbolic link to {tmp_path}/missing/folder, which does not exist",
+        (f"--safety-report={loop}/r.json",): f"--safety-report {loop}/r.json cannot be written: {loop} is a "
+        "symbolic link loop",
         (f"--safety-store={loop}",): "--safety-store must be a directory (it is created if missing), but "
         f"{loop} is a symbolic link loop",
+        (f"--safety-store={gone}",): "--safety-store must be a directory (it is created if missing), but "
+        f"{gone} is a symbolic link to {tmp_path}/missing/folder, which does not exist",
         (f"--safety-artifacts={gone}",): "--safety-artifacts must be a directory (it is created if missing), "
         f"but {gone} is a symbolic link to {tmp_path}/missing/folder, which does not exist",
         ("--refine", f"--refine-out={loop}"): f"--refine-out {loop} cannot be written: {loop} is a symbolic "
@@ -935,6 +937,21 @@ def test_links_that_lead_nowhere_are_named_before_any_spec_runs_and_none_is_repl
     # a policy there: the spec's error names the link, not only a missing file
     result = pytester.runpytest(f"--policy={loop}")
     result.stdout.fnmatch_lines([f"*PolicyError: {loop}: no such policy file (a symbolic link loop)"])
+    result = pytester.runpytest(f"--policy={loop}/cartpole.zip")
+    result.stdout.fnmatch_lines(
+        [f"*PolicyError: {loop}/cartpole.zip: no such policy file (a symbolic link loop on its way)"]
+    )
+    # --help checks no output path: an ini file's, meant for CI, may be anything on this machine
+    pytester.makeini(f"[pytest]\nsafety_report = {loop}\nsafety_store = {gone}\nsafety_artifacts = {loop}\n")
+    result = pytester.runpytest("--help")
+    assert result.ret == pytest.ExitCode.OK and "--safety-report" in result.stdout.str()
+    # a file option's folder that links to a missing one is followed, as a link to a file is:
+    # the write makes the target's folders, and the link stays
+    (pytester.path / "tox.ini").unlink()  # makeini writes tox.ini
+    result = pytester.runpytest(*run, "--safety-store=none", f"--safety-report={gone}/r.json")
+    assert result.ret == pytest.ExitCode.TESTS_FAILED, result.stdout.str()
+    assert json.loads((tmp_path / "missing" / "folder" / "r.json").read_text())["specs"]
+    assert gone.is_symlink()
 
 
 def test_a_report_path_that_is_a_directory_and_a_store_that_is_a_file_are_usage_errors(

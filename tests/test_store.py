@@ -1,5 +1,6 @@
 """The counterexample store: real CartPole rollouts with the committed policy, run through pytester."""
 
+import fnmatch
 import hashlib
 import json
 import multiprocessing
@@ -231,11 +232,11 @@ def test_a_broken_store_file_is_an_error_naming_it(pytester, cartpole_policy_pat
     )
     # a file that cannot be read at all: before, an OSError or UnicodeDecodeError traceback
     for unreadable, why in (
-        (path.mkdir, "Is a directory"),
-        (lambda: path.symlink_to(path.name), "Too many levels of symbolic links"),
+        (path.mkdir, "cannot be read (Is a directory)"),
+        (lambda: path.symlink_to(path.name), "cannot be read (Too many levels of symbolic links)"),
         (
             lambda: path.write_bytes(b'{"counterexamples": ["\xff"]}'),
-            "'utf-8' codec can't decode byte 0xff*",
+            "is not UTF-8 text ('utf-8' codec can't decode byte 0xff*)",
         ),
     ):
         path.rmdir() if path.is_dir() and not path.is_symlink() else path.unlink()
@@ -245,10 +246,61 @@ def test_a_broken_store_file_is_an_error_naming_it(pytester, cartpole_policy_pat
         result.stdout.fnmatch_lines(
             [
                 "E   pytest_policysafety.SpecError: safety spec 'test_heavy_pole': the counterexample store "
-                f"file .policysafety/test_specs/test_heavy_pole.json cannot be read ({why}); fix it or delete it"
+                f"file .policysafety/test_specs/test_heavy_pole.json {why}; fix it or delete it"
             ]
         )
         assert "Traceback" not in result.stdout.str()
+
+
+def test_a_store_file_that_goes_bad_before_the_findings_are_added_keeps_the_verdict(
+    pytester, cartpole_policy_path
+):
+    # the file is read at the start (its replay) and again under the lock as the findings are
+    # added: made a directory, or given bad JSON, in between (another process, a merge) it is a
+    # write's error, a warning and the report's write_error, and the spec still fails on its own
+    pytester.makepyfile(test_specs=spec_module(spec_source()))
+    pytester.makeconftest(
+        """
+import os
+import pytest_policysafety.store as store
+
+real = store.CounterexampleStore.record
+
+
+def record(self, known, result, spec):
+    self.path.parent.mkdir(parents=True, exist_ok=True)
+    if os.environ["GO_BAD"] == "directory":
+        self.path.mkdir()
+    else:
+        self.path.write_text("<<<<<<< HEAD")
+    return real(self, known, result, spec)
+
+
+store.CounterexampleStore.record = record
+"""
+    )
+    shown = ".policysafety/test_specs/test_heavy_pole.json"
+    for bad, problem in (
+        ("directory", f"{shown}: [[]Errno 21[]] Is a directory: *"),
+        (
+            "json",
+            f"the counterexample store file {shown} is not valid JSON (*); fix it (an unresolved merge?) or delete it",
+        ),
+    ):
+        os.environ["GO_BAD"] = bad
+        try:
+            result = pytester.runpytest(
+                f"--policy={cartpole_policy_path}", "-p", "no:cacheprovider", f"--safety-report={bad}.json"
+            )
+        finally:
+            del os.environ["GO_BAD"]
+        result.assert_outcomes(failed=1)  # the search's verdict, not an error in its place
+        result.stdout.fnmatch_lines([f"*StoreWarning: could not write the counterexample store*{problem}"])
+        record = record_of(pytester.path / f"{bad}.json", "test_heavy_pole")
+        assert record["failing_evaluations"] > 0 and record["store"]["added"] == 0
+        assert fnmatch.fnmatch(record["store"]["write_error"], problem)
+        path = pytester.path / shown
+        path.rmdir() if path.is_dir() else path.unlink()
 
 
 @safety_spec(env="CartPole-v1", bounds=HEAVY, budget=3, shrink_budget=0)

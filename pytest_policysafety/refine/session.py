@@ -233,14 +233,14 @@ def refine_session(session: pytest.Session, options: Options) -> dict[str, Any] 
         message = (
             f"refinement found no policy that keeps {percent(settings.reward_kept)} of the input's "
             f"nominal reward (--refine-reward-kept), so none was written{kept}: {best} fails {known} of "
-            f"the {replayed} failures known at the end (the input fails {old} of them){repaired}, and "
-            f"{outcome.reward_lost}{worse}"
+            f"the {replayed} failures known at the end (the input fails {old} of them){worse}{repaired}, "
+            f"and {outcome.reward_lost}"
         )
     else:
         message = (
             f"refinement found no policy better than the input, so none was written{kept}: {best} "
             f"fails {known} of the {replayed} failures known at the end, its fresh searches' {fresh} "
-            f"among them, and the input fails {old} of them{repaired}{worse}"
+            f"among them, and the input fails {old} of them{worse}{repaired}"
         )
     section.update(
         output=str(out) if outcome.improved else None,
@@ -288,8 +288,8 @@ def refine_session(session: pytest.Session, options: Options) -> dict[str, Any] 
                 )
                 stop.refinement = section  # type: ignore[attr-defined]
                 raise
-            except SpecError as exc:
-                errors.append(f"{store.shown_path}: {exc.problem}")
+            except SpecError as exc:  # its problem names the file
+                errors.append(exc.problem)
                 continue
             except OSError as exc:  # the store's own files (its temporary, its lock) by the reason
                 ours = (store.path.parent, store.root)  # the file, its temporary, its folder, the lock
