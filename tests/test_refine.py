@@ -766,6 +766,10 @@ def sabotaged(store, *args, **kwargs):
 
 
 session.store_left = sabotaged
+
+
+def pytest_unconfigure(config):  # the run is in this process: leave the module as it was
+    session.store_left = real
 """
     )
     result = pytester.runpytest(f"--policy={policy}", *ONE_ROUND_TO_BEST)

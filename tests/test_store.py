@@ -259,9 +259,17 @@ def test_a_store_file_that_goes_bad_before_the_findings_are_added_keeps_the_verd
     # added: made a directory, or given bad JSON, in between (another process, a merge) it is a
     # write's error, a warning and the report's write_error, and the spec still fails on its own
     pytester.makepyfile(test_specs=spec_module(spec_source()))
-    pytester.makeconftest(
-        """
-import os
+    shown = ".policysafety/test_specs/test_heavy_pole.json"
+    for bad, problem in (
+        ("self.path.mkdir()", f"{shown}: [[]Errno 21[]] Is a directory: *"),
+        (
+            "self.path.write_text('<<<<<<< HEAD')",
+            f"the counterexample store file {shown} is not valid JSON (*); fix it (an unresolved merge?) "
+            "or delete it",
+        ),
+    ):
+        pytester.makeconftest(
+            f"""
 import pytest_policysafety.store as store
 
 real = store.CounterexampleStore.record
@@ -269,34 +277,23 @@ real = store.CounterexampleStore.record
 
 def record(self, known, result, spec):
     self.path.parent.mkdir(parents=True, exist_ok=True)
-    if os.environ["GO_BAD"] == "directory":
-        self.path.mkdir()
-    else:
-        self.path.write_text("<<<<<<< HEAD")
+    {bad}
     return real(self, known, result, spec)
 
 
 store.CounterexampleStore.record = record
+
+
+def pytest_unconfigure(config):  # the run is in this process: leave the class as it was
+    store.CounterexampleStore.record = real
 """
-    )
-    shown = ".policysafety/test_specs/test_heavy_pole.json"
-    for bad, problem in (
-        ("directory", f"{shown}: [[]Errno 21[]] Is a directory: *"),
-        (
-            "json",
-            f"the counterexample store file {shown} is not valid JSON (*); fix it (an unresolved merge?) or delete it",
-        ),
-    ):
-        os.environ["GO_BAD"] = bad
-        try:
-            result = pytester.runpytest(
-                f"--policy={cartpole_policy_path}", "-p", "no:cacheprovider", f"--safety-report={bad}.json"
-            )
-        finally:
-            del os.environ["GO_BAD"]
+        )
+        result = pytester.runpytest(
+            f"--policy={cartpole_policy_path}", "-p", "no:cacheprovider", "--safety-report=r.json"
+        )
         result.assert_outcomes(failed=1)  # the search's verdict, not an error in its place
         result.stdout.fnmatch_lines([f"*StoreWarning: could not write the counterexample store*{problem}"])
-        record = record_of(pytester.path / f"{bad}.json", "test_heavy_pole")
+        record = record_of(pytester.path / "r.json", "test_heavy_pole")
         assert record["failing_evaluations"] > 0 and record["store"]["added"] == 0
         assert fnmatch.fnmatch(record["store"]["write_error"], problem)
         path = pytester.path / shown
