@@ -332,11 +332,7 @@ def _report(config: pytest.Config) -> str | None:
         return report
     if Path(report).is_dir():
         raise pytest.UsageError(f"--safety-report must be a file path, but {report} is a directory")
-    blocked = _file_on_the_way(Path(report).parent, follow=True)
-    if blocked is not None:
-        what = f"{blocked} is {kind_of(blocked)}"
-        raise pytest.UsageError(f"--safety-report {report} cannot be written: {what}")
-    _no_link_loop(f"--safety-report {report}", Path(report))
+    _nothing_on_the_way(f"--safety-report {report}", Path(report))
     if not written_in_place(Path(report)):
         _writable_in(f"--safety-report {report}", _replaced_in(Path(report)))
     elif not Path(report).exists():
@@ -414,12 +410,16 @@ def _file_on_the_way(directory: Path, follow: bool = False) -> Path | None:
     return None
 
 
-def _no_link_loop(what: str, path: Path) -> None:
-    """Raise ``pytest.UsageError`` (``what`` names the option and path) when ``path`` itself is a
-    loop of symbolic links: writing it would replace the link, and resolving it fails. A link to
-    a file that does not exist yet is followed, and the file is created."""
-    if is_link_loop(path):
-        raise pytest.UsageError(f"{what} cannot be written: {path} is a symbolic link loop")
+def _nothing_on_the_way(what: str, path: Path) -> None:
+    """Raise ``pytest.UsageError`` (``what`` names the file option and its path) when a folder on
+    ``path``'s way is not a folder (:func:`_file_on_the_way`, links followed) or ``path`` itself
+    is a loop of symbolic links: writing it would replace the link, and resolving it fails. A link
+    to a file or a folder that does not exist yet is followed, and the target made."""
+    blocked = _file_on_the_way(path.parent, follow=True)
+    if blocked is None and is_link_loop(path):
+        blocked = path
+    if blocked is not None:
+        raise pytest.UsageError(f"{what} cannot be written: {blocked} is {kind_of(blocked)}")
 
 
 def default_output(policy: str | Path) -> Path:
@@ -438,10 +438,7 @@ def refined_output(policy: str, out: str | None) -> str:
     given = out is not None
     path = Path(out) if given else default_output(policy)
     what = f"--refine-out {path}" if given else f"--refine-out (default {path})"
-    blocked = _file_on_the_way(path.parent, follow=True)
-    if blocked is not None:
-        raise pytest.UsageError(f"{what} cannot be written: {blocked} is {kind_of(blocked)}")
-    _no_link_loop(what, path)
+    _nothing_on_the_way(what, path)
     if os.path.realpath(path) == os.path.realpath(policy):
         raise pytest.UsageError(f"{what} is the input policy: the refined policy never overwrites it")
     if path.is_dir():
